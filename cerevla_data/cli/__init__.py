@@ -1,0 +1,24 @@
+"""`cerevla-data`: one subcommand per module in this folder, each with `register(subparsers)`."""
+
+from __future__ import annotations
+
+import importlib
+
+from cerevla_data.cli.runner import build_parser, run
+
+# Subcommands in data-flow order; each module registers its own parser and handler.
+COMMANDS = ("info", "convert", "collect", "anchors", "label", "twin_check")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser("cerevla-data", "LeRobot episodes -> labelled Parquet tables, and the SO-101 twin.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"cerevla_data.cli.{name}")
+        except ModuleNotFoundError as err:  # a command not written yet must not break the others
+            if err.name != f"cerevla_data.cli.{name}":
+                raise
+            continue
+        module.register(sub)
+    return run(parser, argv)

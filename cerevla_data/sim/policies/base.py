@@ -1,0 +1,22 @@
+"""What every twin policy is: given an observation, a chunk of CHUNK goal-position actions."""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from cerevla_data.sim.twin import Observation
+
+CHUNK = 50  # actions per chunk, as the paper's VLAs
+
+
+class ChunkPolicy(abc.ABC):
+    replan_every: int  # R: ticks between chunks (1 = closed loop)
+
+    def reset(self, seed: int) -> None:
+        """Start a new episode (re-seed any noise)."""
+
+    @abc.abstractmethod
+    def plan(self, obs: Observation) -> np.ndarray:
+        """(CHUNK, 6) actions in follower units, the first one for this tick."""

@@ -1,0 +1,53 @@
+"""Scripted nominal "VLA" stand-in: good but imperfect in the ways a frozen VLA is.
+
+- it sees the orange through a stale, noisy estimate: the position from `lag` ticks ago, plus a
+  per-episode bias and fresh noise at every replan (a perception error that persists);
+- it executes its 50-action chunks open loop and replans only every R = 5 ticks.
+`imperfection` scales the bias and noise together (0 = perfect perception); it is seeded by
+the episode seed, so an episode is reproducible.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from cerevla_data.sim.policies.base import ChunkPolicy
+from cerevla_data.sim.policies.planner import Planner, PlannerConfig
+from cerevla_data.sim.twin import Observation, Twin
+
+
+@dataclass(frozen=True)
+class NominalConfig:
+    replan_every: int = 5
+    imperfection: float = 1.0
+    bias_std: float = 0.010  # m, per episode, x and y
+    noise_std: float = 0.004  # m, per replan, x and y
+    lag: int = 6  # ticks of staleness of the object estimate
+
+
+class ScriptedNominal(ChunkPolicy):
+    def __init__(self, twin: Twin, cfg: NominalConfig = NominalConfig(), planner: PlannerConfig = PlannerConfig()):
+        self.cfg = cfg
+        self.replan_every = cfg.replan_every
+        self.planner = Planner(twin, planner)
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.planner.reset()
+        # A stream of its own: the nominal's noise must not depend on how the twin was seeded.
+        self.rng = np.random.default_rng([seed, 0x4E4F4D])
+        self.bias = np.zeros(3)
+        self.bias[:2] = self.rng.normal(0.0, self.cfg.bias_std * self.cfg.imperfection, 2)
+        self.history: deque[np.ndarray] = deque(maxlen=self.cfg.lag + 1)
+
+    def estimate(self, obs: Observation) -> np.ndarray:
+        self.history.append(obs.env_state[:3].copy())
+        noise = np.zeros(3)
+        noise[:2] = self.rng.normal(0.0, self.cfg.noise_std * self.cfg.imperfection, 2)
+        return self.history[0] + self.bias + noise
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        return self.planner.chunk(obs, self.estimate(obs), obs.grasped)

@@ -1,0 +1,24 @@
+"""`cerevla-models`: one subcommand per module in this folder, each with `register(subparsers)`."""
+
+from __future__ import annotations
+
+import importlib
+
+from cerevla_data.cli.runner import build_parser, run
+
+# Subcommands in data-flow order; each module registers its own parser and handler.
+COMMANDS = ("fit_h5", "choose_thresholds", "train_frr", "train_rssm", "train_nominal")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser("cerevla-models", "Fit H5, choose governor thresholds, train FRR / RSSM / nominal models.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"cerevla_models.cli.{name}")
+        except ModuleNotFoundError as err:  # a command not written yet must not break the others
+            if err.name != f"cerevla_models.cli.{name}":
+                raise
+            continue
+        module.register(sub)
+    return run(parser, argv)

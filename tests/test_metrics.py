@@ -1,0 +1,87 @@
+"""Metrics against values computed by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import polars as pl
+import pytest
+
+from cerevla_models.metrics import (
+    action_d3_rms,
+    eef_jerk_rms,
+    local_decision_metrics,
+    paired_recovery_harm,
+    success_rate,
+    wilson_interval,
+)
+
+
+def test_wilson_7_of_10():
+    # Hand computation, z = 1.96: centre (0.7 + 0.19208) / 1.38416 = 0.64449,
+    # half 1.96 * sqrt(0.021 + 0.009604) / 1.38416 = 0.24772 -> [0.39677, 0.89220]
+    rate = success_rate([True] * 7 + [False] * 3)
+    assert (rate.n, rate.successes, rate.rate) == (10, 7, 0.7)
+    assert rate.low == pytest.approx(0.39677, abs=2e-5)
+    assert rate.high == pytest.approx(0.89220, abs=2e-5)
+    # independently: the bounds are the roots p of (0.7 - p)^2 = z^2 p (1 - p) / n
+    z2 = 1.959963984540054**2
+    roots = np.sort(np.roots([1 + z2 / 10, -(1.4 + z2 / 10), 0.49]))
+    np.testing.assert_allclose([rate.low, rate.high], roots, rtol=1e-12)
+
+
+def test_wilson_edges():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == pytest.approx(0.0) and 0.25 < hi < 0.35  # 0.2775 for 0/10
+    lo, hi = wilson_interval(10, 10)
+    assert hi == pytest.approx(1.0) and 0.65 < lo < 0.75
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+    assert success_rate([]).as_dict()["rate"] is None
+
+
+def test_paired_recovery_harm_by_hand():
+    ref = pl.DataFrame({"seed": range(8), "success": [0, 0, 0, 1, 1, 1, 1, 0]}).cast({"success": pl.Boolean})
+    # method rows in another order: seeds 0, 1 recover (n01 = 2), seed 3 is harmed (n10 = 1)
+    new = pl.DataFrame({"seed": range(7, -1, -1), "success": [0, 1, 1, 1, 0, 0, 1, 1]}).cast({"success": pl.Boolean})
+    out = paired_recovery_harm(ref, new)
+    assert (out.n, out.n00, out.n01, out.n10, out.n11) == (8, 2, 2, 1, 3)
+    assert out.recovery == 25.0 and out.harm == 12.5 and out.net == 12.5
+    # Net is the paired success difference in points: 100 * (5 - 4) / 8
+    assert out.net == pytest.approx(100 * (new["success"].sum() - ref["success"].sum()) / 8)
+
+
+def test_paired_needs_matching_seeds():
+    ref = pl.DataFrame({"seed": [0, 1, 2], "success": [True, False, True]})
+    with pytest.raises(ValueError, match="seeds do not match"):
+        paired_recovery_harm(ref, ref.filter(pl.col("seed") != 2))
+    with pytest.raises(ValueError, match="seeds do not match"):
+        paired_recovery_harm(ref, ref.with_columns(seed=pl.col("seed") + 1))
+    with pytest.raises(ValueError, match="repeated"):
+        paired_recovery_harm(ref, pl.concat([ref, ref.head(1)]))
+    keyed = ref.with_columns(task=pl.lit("t"))
+    assert paired_recovery_harm(keyed, keyed, on=["task", "seed"]).net == 0.0
+
+
+def test_local_decision_metrics_by_hand():
+    label = np.array([1, 1, 1, -1, -1, 0, 0])
+    veto = np.array([0, 1, 0, 1, 0, 1, 0], dtype=bool)
+    m = local_decision_metrics(label, veto)
+    # beneficial kept 2/3, harmful vetoed 1/2, vetoed non-neutral {+1, -1}: precision 1/2
+    assert (m.n_beneficial, m.n_harmful, m.n_vetoed) == (3, 2, 2)
+    assert m.br == pytest.approx(2 / 3) and m.hr == 0.5 and m.veto_precision == 0.5
+    none_vetoed = local_decision_metrics(label, np.zeros(7, dtype=bool))
+    assert none_vetoed.br == 1.0 and none_vetoed.hr == 0.0 and none_vetoed.as_dict()["veto_precision"] is None
+
+
+def test_motion_third_differences():
+    t = np.arange(12, dtype=np.float64)
+    # third difference of t^3 on a unit grid is 6 everywhere
+    actions = np.column_stack([t**3, 2 * t**3])
+    assert action_d3_rms(actions) == pytest.approx(math.sqrt((6**2 + 12**2) / 2))
+    dt = 0.05
+    pos = np.column_stack([(t * dt) ** 3, 2 * (t * dt) ** 3, np.zeros_like(t)])
+    # Delta^3 = 6 dt^3 and 12 dt^3 per axis; divided by dt^3 the jerk magnitude is sqrt(36 + 144)
+    assert eef_jerk_rms(pos, dt) == pytest.approx(math.sqrt(180))
+    assert action_d3_rms(t[:, None] * 0.3 + 1) == pytest.approx(0.0, abs=1e-12)  # linear: smooth
+    assert math.isnan(action_d3_rms(actions[:3]))
