@@ -1,38 +1,104 @@
-"""Run one twin episode under a chunked policy, replanning every R ticks, open loop in between."""
+"""Run twin episodes under an execution mode (DESIGN.md, "Execution modes").
+
+Every tick: the nominal chunk (replanned every R ticks, or every tick in `frequent`), the
+expert's chunk from the true state (the FRR training target), the residual proposal, and the
+executed action the mode picks. A `TickLog` can record all of it with the exact snapshot taken
+before the tick's action.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
-from cerevla_data.sim.policies.base import ChunkPolicy
+from cerevla_data.sim.policies import Expert, ScriptedNominal
+from cerevla_data.sim.residual import ResidualSource
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.units import clip_units
+
+MODES = ("expert", "base", "frequent", "frr", "frr_mod")
+
+# Chooses the executed action: (tick, a_nominal, a_native) -> a_exec. The governed mode of
+# cerevla_deploy plugs in here; the modes above are fixed choices.
+Executor = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass
-class Episode:
+class TickLog:
+    """Per-tick columns of one episode (lists of arrays, stacked by `arrays()`)."""
+
+    columns: dict[str, list] = field(default_factory=dict)
+
+    def add(self, **values) -> None:
+        for k, v in values.items():
+            self.columns.setdefault(k, []).append(v)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.columns.items()}
+
+
+@dataclass
+class EpisodeResult:
     seed: int
-    success: bool = False
-    ticks: int = 0
-    actions: list[np.ndarray] = field(default_factory=list)
+    mode: str
+    success: bool
+    ticks: int
+    log: TickLog | None = None
 
 
-def run_episode(twin: Twin, policy: ChunkPolicy, seed: int, record: bool = False) -> Episode:
-    obs = twin.reset(seed)
-    policy.reset(seed)
-    ep = Episode(seed)
-    chunk, age = None, policy.replan_every
-    while not twin.time_up():
-        if age >= policy.replan_every:
-            chunk, age = policy.plan(obs), 0
-        action = chunk[age]
-        age += 1
-        obs = twin.step(action)
-        if record:
-            ep.actions.append(action)
-        if twin.is_success():
-            ep.success = True
-            break
-    ep.ticks = twin.tick
-    return ep
+class Runner:
+    """Owns the twin and the policies; runs one seeded episode per call."""
+
+    def __init__(self, twin: Twin, residual: ResidualSource | None = None, nominal: ScriptedNominal | None = None):
+        self.twin = twin
+        self.expert = Expert(twin)
+        self.nominal = nominal or ScriptedNominal(twin)
+        self.residual = residual
+
+    def run(self, seed: int, mode: str, record: bool = False, executor: Executor | None = None) -> EpisodeResult:
+        if mode not in MODES and executor is None:
+            raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
+        needs_residual = mode in ("frr", "frr_mod") or executor is not None
+        if needs_residual and self.residual is None:
+            raise ValueError(f"mode {mode!r} needs a residual source")
+        twin = self.twin
+        obs = twin.reset(seed)
+        self.expert.reset(seed)
+        self.nominal.reset(seed)
+        if self.residual is not None:
+            self.residual.reset(seed)
+        replan = 1 if mode == "frequent" else self.nominal.replan_every
+        log = TickLog() if record else None
+        chunk, age, chunk_id, success = None, replan, -1, False
+        while not twin.time_up():
+            if age >= replan:
+                chunk, age, chunk_id = self.nominal.plan(obs), 0, chunk_id + 1
+            a_nom = chunk[age]
+            expert_chunk = self.expert.plan(obs)
+            if needs_residual:
+                delta, alpha = self.residual.propose(obs, chunk, age, expert_chunk)
+                alpha = 1.0 if mode == "frr" else float(alpha)
+                a_nat = clip_units(a_nom + alpha * delta)
+                if not np.all(np.isfinite(a_nat)):
+                    a_nat = a_nom  # non-finite native output executes the nominal action
+            else:
+                a_nat, alpha = a_nom, 0.0
+            if executor is not None:
+                a_exec = executor(twin.tick, a_nom, a_nat)
+            else:
+                a_exec = {"expert": expert_chunk[0], "base": a_nom, "frequent": a_nom}.get(mode, a_nat)
+            if log is not None:
+                log.add(
+                    sim_state=twin.physics.get_state(), state=obs.joints, eef_pos=obs.eef_pos,
+                    env_state=obs.env_state, stage=obs.stage, action=a_exec, action_nominal=a_nom,
+                    action_native=a_nat, alpha=alpha, plan_age=age, chunk_id=chunk_id,
+                    expert_chunk=expert_chunk.reshape(-1),
+                )
+            obs = twin.step(a_exec)
+            age += 1
+            if twin.is_success():
+                success = True
+                break
+        return EpisodeResult(seed, mode, success, twin.tick, log)

@@ -20,13 +20,14 @@ from cerevla_data.sim.twin import Observation, Twin
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    speed: float = 0.12  # m/s of the grasp point between waypoints
+    speed: float = 0.05  # m/s of the grasp point along a plan (the lookahead makes it faster)
     travel_height: float = 0.09  # grasp-point height for travel, m (orange clears the walls)
     open_rad: float = 1.0  # gripper opening to approach the orange
     close_rad: float = -0.17  # squeeze target: the servo stops on the orange
     gripper_speed: float = 4.0  # rad/s
     xy_tol: float = 0.008  # "above the target" tolerance to start descending, m
     descend_tol: float = 0.015  # keep descending while within this, once below travel height
+    lookahead: int = 3  # ticks the chunk leads the measured posture (servo lag)
     ik_spacing: float = 0.015  # IK every this many metres along a segment (straight lines)
     grasp_tol: float = 0.005  # jaws "around" the orange, m
     release_tol: float = 0.015  # orange "above the basket", m
@@ -87,10 +88,15 @@ class Planner:
         return rise + [Waypoint(up(target), c.open_rad)] + grasp
 
     def chunk(self, obs: Observation, orange: np.ndarray, grasped: bool) -> np.ndarray:
-        """(CHUNK, 6) goal positions in follower units."""
+        """(CHUNK, 6) goal positions in follower units.
+
+        The plan starts from the measured joints plus the servos' gravity sag (the command that
+        holds them there) and is sampled `lookahead` ticks ahead: position servos lag their
+        target, and leading them is what lets a policy that replans from measurements keep pace.
+        """
         c = self.cfg
         q = self.units.to_radians(obs.joints)
-        q[:5] += self.kin.gravity_offset(q, self.kp)[:5]  # commanded, not measured, posture
+        q[:5] += self.kin.gravity_offset(q, self.kp)[:5]
         pos = obs.eef_pos.copy()
         out: list[np.ndarray] = []
         for wp in self.waypoints(obs, orange, grasped):
@@ -116,8 +122,8 @@ class Planner:
             grip = q[5] + t * (wp.gripper - q[5])
             out.extend(np.column_stack([seg, grip]))
             q, pos = knots[-1], wp.pos
-            if len(out) >= CHUNK:
+            if len(out) >= CHUNK + c.lookahead:
                 break
-        out.extend([q] * max(0, CHUNK - len(out)))  # hold the last waypoint
-        traj = np.array(out[:CHUNK])
+        out.extend([q] * max(0, CHUNK + c.lookahead - len(out)))  # hold the last waypoint
+        traj = np.array(out[c.lookahead : c.lookahead + CHUNK])
         return self.units.from_radians(traj)
