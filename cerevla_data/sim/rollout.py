@@ -20,6 +20,12 @@ from cerevla_data.sim.units import clip_units
 
 MODES = ("expert", "base", "frequent", "frr", "frr_mod")
 
+def as_recorded(action: np.ndarray) -> np.ndarray:
+    """Round to float32, the dtype LeRobot stores actions in, so the run executes exactly what is
+    recorded and replaying the table reproduces the run bit for bit."""
+    return np.asarray(action, dtype=np.float32).astype(np.float64)
+
+
 # Chooses the executed action: (tick, a_nominal, a_native) -> a_exec. The governed mode of
 # cerevla_deploy plugs in here; the modes above are fixed choices.
 Executor = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -75,20 +81,20 @@ class Runner:
         while not twin.time_up():
             if age >= replan:
                 chunk, age, chunk_id = self.nominal.plan(obs), 0, chunk_id + 1
-            a_nom = chunk[age]
+            a_nom = as_recorded(chunk[age])
             expert_chunk = self.expert.plan(obs)
             if needs_residual:
                 delta, alpha = self.residual.propose(obs, chunk, age, expert_chunk)
                 alpha = 1.0 if mode == "frr" else float(alpha)
-                a_nat = clip_units(a_nom + alpha * delta)
+                a_nat = as_recorded(clip_units(a_nom + alpha * delta))
                 if not np.all(np.isfinite(a_nat)):
                     a_nat = a_nom  # non-finite native output executes the nominal action
             else:
                 a_nat, alpha = a_nom, 0.0
             if executor is not None:
-                a_exec = executor(twin.tick, a_nom, a_nat)
+                a_exec = as_recorded(executor(twin.tick, a_nom, a_nat))
             else:
-                a_exec = {"expert": expert_chunk[0], "base": a_nom, "frequent": a_nom}.get(mode, a_nat)
+                a_exec = {"expert": as_recorded(expert_chunk[0]), "base": a_nom, "frequent": a_nom}.get(mode, a_nat)
             if log is not None:
                 log.add(
                     sim_state=twin.physics.get_state(), state=obs.joints, eef_pos=obs.eef_pos,

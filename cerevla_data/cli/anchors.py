@@ -1,0 +1,51 @@
+"""`cerevla-data anchors frames.parquet --out anchors.parquet`: the ticks worth labelling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+
+from cerevla_data.atomic import write_parquet
+from cerevla_data.cli.runner import add_common
+from cerevla_data.errors import InputError
+from cerevla_data.labels.anchors import AnchorConfig, select_anchors
+
+
+def add_anchor_flags(p) -> None:
+    d = AnchorConfig()
+    p.add_argument("--k", type=int, default=d.k, help="prefix length K (ticks)")
+    p.add_argument("--min-correction", type=float, default=d.min_correction,
+                   help="smallest ||a_native - a_nominal||_2 (follower units) that makes an anchor")
+    p.add_argument("--stride", type=int, default=d.stride, help="keep every n-th candidate")
+    p.add_argument("--per-episode", type=int, default=None, help="at most this many anchors per episode (stratified by stage)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the per-episode sampling")
+
+
+def anchor_config(args) -> AnchorConfig:
+    return AnchorConfig(k=args.k, min_correction=args.min_correction, stride=args.stride,
+                        per_episode=args.per_episode, seed=args.seed)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("anchors", help="select anchors (ticks with a nontrivial native correction)")
+    p.add_argument("frames", type=Path, help="frames.parquet")
+    p.add_argument("--out", type=Path, required=True)
+    add_anchor_flags(p)
+    add_common(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> dict:
+    try:
+        frames = pl.read_parquet(args.frames)
+    except FileNotFoundError:
+        raise InputError(args.frames, "no such file") from None
+    except Exception as err:
+        raise InputError(args.frames, f"cannot read as Parquet ({type(err).__name__})") from None
+    anchors = select_anchors(frames, anchor_config(args), str(args.frames))
+    write_parquet(anchors.to_arrow(), args.out)
+    per_stage = {str(s): int(n) for s, n in anchors.group_by("stage").len().sort("stage").iter_rows()}
+    if not args.json:
+        print(f"wrote {args.out}: {anchors.height} anchors in {anchors['episode_index'].n_unique()} episodes; by stage {per_stage}")
+    return {"out": str(args.out), "anchors": anchors.height, "by_stage": per_stage}

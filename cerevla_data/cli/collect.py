@@ -1,0 +1,43 @@
+"""`cerevla-data collect`: run the SO-101 twin under an execution mode and record a LeRobot v3.0 dataset."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from cerevla_data.cli.runner import add_common
+from cerevla_data.sim.rollout import MODES
+from cerevla_data.sim.tasks import TASKS
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect",
+        help="run the twin and record a LeRobot v3.0 dataset (state-only)",
+        description="Run seeded twin episodes (episode i uses seed S+i) under one execution mode and record "
+        "them with LeRobot's own writer; frr/frr_mod use the NoisyExpertResidual stand-in (see meta/cerevla.json). "
+        "Needs the `deploy` extra.",
+    )
+    # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
+    p.add_argument("--task", default="so101_orange_basket", help=f"twin task ({', '.join(sorted(TASKS))})")
+    p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(MODES)})")
+    p.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes the dataset should hold")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0 (default 0)")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset root to write")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a dataset collected with the same task, mode and seed up to N episodes")
+    p.add_argument("--commit-every", type=int, default=50, metavar="K",
+                   help="finalize and commit the dataset every K episodes (what a killed run keeps; default 50)")
+    add_common(p)
+    p.set_defaults(func=handle)
+
+
+def handle(args: argparse.Namespace) -> dict[str, Any]:
+    from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
+
+    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every)
+    if not args.json:
+        print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
+              f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")
+    return s

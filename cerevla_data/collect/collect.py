@@ -1,0 +1,207 @@
+"""The collect job: seeded twin episodes under one execution mode -> a LeRobot v3.0 dataset.
+
+Episode i runs seed `seed + i`. Episodes are written in batches of `commit_every`; each batch
+is written into a staging copy next to the output (meta copied, existing data files
+hard-linked: LeRobot's `resume` only ever writes new data files), finalized, and then swapped
+in by rename. A killed run therefore leaves the last committed dataset intact, and `--resume`
+continues after its episodes without redoing them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import asdict
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+import cerevla_data
+from cerevla_data.atomic import write_json
+from cerevla_data.collect.writer import FPS, EpisodeWriter, features, lerobot_version
+from cerevla_data.errors import InputError
+from cerevla_data.sim.policies.base import CHUNK
+from cerevla_data.sim.residual import NoisyExpertResidual
+from cerevla_data.sim.rollout import MODES, Runner
+from cerevla_data.sim.tasks import TASKS
+from cerevla_data.sim.twin import Twin
+
+SIDECAR = "meta/cerevla.json"
+FORMAT = "cerevla.collect/1"
+RESIDUAL_MODES = ("frr", "frr_mod")
+# What a resumed dataset must share with the run that continues it.
+SPEC_KEYS = ("format", "task", "mode", "seed", "residual")
+
+
+class RecordedPrecisionTwin(Twin):
+    """Executes actions at the float32 precision LeRobot records them with.
+
+    Without this, stepping a recorded (float32) action from a recorded sim_state would not
+    reproduce the next recorded sim_state: the actuator targets would differ in the last bits.
+    """
+
+    def step(self, action: np.ndarray):
+        return super().step(np.asarray(action, dtype=np.float32))
+
+
+def _spec(task: str, mode: str, seed: int) -> dict[str, Any]:
+    residual = None
+    if mode in RESIDUAL_MODES:  # until FRR is trained, the residual is the noisy-expert stand-in
+        residual = {"source": NoisyExpertResidual.__name__, "params": asdict(NoisyExpertResidual())}
+    return {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual}
+
+
+def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int) -> None:
+    if task not in TASKS:
+        raise InputError(None, f"unknown --task {task!r}; known: {', '.join(sorted(TASKS))}")
+    if mode not in MODES:
+        raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(MODES)}")
+    if episodes < 1 or seed < 0 or commit_every < 1:
+        raise InputError(None, "--episodes and --commit-every must be >= 1 and --seed >= 0")
+
+
+def _old(out: Path) -> Path:
+    return out.with_name(f".{out.name}.old")
+
+
+def _recover(out: Path) -> None:
+    """Finish a swap that a kill interrupted (see `_swap`)."""
+    old = _old(out)
+    if old.exists():
+        if out.exists():
+            shutil.rmtree(old)
+        else:
+            os.replace(old, out)
+
+
+def _swap(out: Path, new: Path) -> None:
+    old = _old(out)
+    if out.exists():
+        os.replace(out, old)
+    os.replace(new, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _link_copy(src: Path, dst: Path) -> None:
+    """Copy a dataset, hard-linking its data files (never rewritten by LeRobot) where possible."""
+    data = src / "data"
+
+    def copy(s: str, d: str) -> str:
+        if Path(s).is_relative_to(data):
+            try:
+                os.link(s, d)
+                return d
+            except OSError:
+                pass
+        return shutil.copy2(s, d)
+
+    shutil.copytree(src, dst, copy_function=copy)
+
+
+@contextmanager
+def _staged(out: Path, copy_existing: bool) -> Iterator[Path]:
+    """A dataset root next to `out`; swapped onto `out` on clean exit, removed otherwise."""
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    root = stage / "dataset"
+    try:
+        if copy_existing:
+            _link_copy(out, root)
+        yield root
+        _swap(out, root)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _load_existing(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
+    """The sidecar of a dataset being resumed, checked against this run's spec and info.json."""
+    path = out / SIDECAR
+    if not path.is_file():
+        raise InputError(out, f"cannot --resume: no {SIDECAR} (not a finalized `cerevla-data collect` dataset)")
+    try:
+        meta = json.loads(path.read_text())
+        total = json.loads((out / "meta/info.json").read_text())["total_episodes"]
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(out, f"cannot --resume: unreadable metadata ({err})") from None
+    for key in SPEC_KEYS:
+        if meta.get(key) != spec[key]:
+            raise InputError(path, f"cannot --resume: dataset has {key}={meta.get(key)!r}, this run {spec[key]!r}")
+    if total != len(meta["episodes"]):
+        raise InputError(path, f"lists {len(meta['episodes'])} episodes, meta/info.json has {total}")
+    return meta
+
+
+def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        **spec,
+        "repo_id": repo_id,
+        "instruction": instruction,
+        "fps": FPS,
+        "episode_seed": "seed + episode_index",
+        "action_precision": "float32 (executed as recorded)",
+        "versions": {"cerevla": cerevla_data.__version__, "lerobot": lerobot_version(), "mujoco": version("mujoco")},
+        "episodes": done,
+    }
+
+
+def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
+            commit_every: int = 50) -> dict[str, Any]:
+    """Collect until `out` holds `episodes` episodes; returns the summary dict."""
+    started = time.perf_counter()
+    _check_args(task, mode, episodes, seed, commit_every)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _recover(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a directory")
+    spec = _spec(task, mode, seed)
+    has_dataset = out.is_dir() and any(out.iterdir())
+    if has_dataset and not resume:
+        raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")
+    meta = _load_existing(out, spec) if has_dataset else None
+    done: list[dict[str, Any]] = list(meta["episodes"]) if meta else []
+    before = len(done)
+    repo_id = meta["repo_id"] if meta else f"cerevla/{out.name}"
+
+    twin = RecordedPrecisionTwin(task)
+    runner = Runner(twin, NoisyExpertResidual() if spec["residual"] else None)
+    instruction = twin.task.instruction
+    feats = features(twin.physics.state_size, CHUNK * 6)
+    new_frames = 0
+    with tqdm(total=episodes, initial=min(len(done), episodes), unit="episode", desc=f"collect {mode}",
+              disable=None) as bar:
+        for start in range(len(done), episodes, commit_every):
+            with _staged(out, copy_existing=has_dataset) as root:
+                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats)
+                for i in range(start, min(start + commit_every, episodes)):
+                    result = runner.run(seed + i, mode, record=True)
+                    frames = writer.write(result, instruction)
+                    done.append({"episode_index": i, "seed": seed + i, "success": result.success, "frames": frames})
+                    new_frames += frames
+                    bar.update()
+                    bar.set_postfix(success=f"{np.mean([e['success'] for e in done]):.2f}")
+                writer.finalize()
+                write_json(_sidecar(spec, repo_id, instruction, done), root / SIDECAR)
+            has_dataset = True
+
+    seconds = time.perf_counter() - started
+    successes = sum(e["success"] for e in done)
+    return {
+        "out": str(out),
+        "task": task,
+        "mode": mode,
+        "episodes": len(done),
+        "new_episodes": len(done) - before,
+        "frames": sum(e["frames"] for e in done),
+        "new_frames": new_frames,
+        "successes": successes,
+        "success_rate": round(successes / len(done), 4),
+        "seconds": round(seconds, 3),
+        "frames_per_s": round(new_frames / seconds, 1),
+    }

@@ -1,0 +1,130 @@
+"""Episodes -> a LeRobot v3.0 dataset, written by LeRobot's own writer.
+
+lerobot (and with it torch) is imported only here, lazily: `cerevla_data` must import without
+it, and only `collect` needs it. Feature names are the first candidates of
+`tables.FEATURE_CANDIDATES`, so `cerevla-data convert` maps every column without `--map`.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from cerevla_data.atomic import write_json
+from cerevla_data.errors import InputError
+from cerevla_data.sim.rollout import EpisodeResult
+from cerevla_data.sim.units import ACTION_NAMES
+
+FPS = 30
+ROBOT_TYPE = "so101_follower"
+XYZ = ["x", "y", "z"]
+
+
+def features(sim_state_size: int, expert_chunk_size: int) -> dict[str, dict[str, Any]]:
+    """The LeRobot features dict: shapes are tuples, as LeRobot compares them with `==`."""
+
+    def f(dtype: str, size: int, names: list[str] | None = None) -> dict[str, Any]:
+        return {"dtype": dtype, "shape": (size,), "names": names}
+
+    joints = list(ACTION_NAMES)
+    return {
+        "observation.state": f("float32", 6, joints),
+        "action": f("float32", 6, joints),
+        "action_nominal": f("float32", 6, joints),
+        "action_native": f("float32", 6, joints),
+        "alpha": f("float32", 1),
+        "plan_age": f("int64", 1),
+        "chunk_id": f("int64", 1),
+        "stage": f("int64", 1),
+        "observation.eef_pos": f("float32", 3, XYZ),
+        "observation.environment_state": f("float32", 6, [f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ]),
+        # float64 on purpose: the labeller restores this exact mjSTATE_INTEGRATION vector.
+        "sim_state": f("float64", sim_state_size),
+        "expert_chunk": f("float32", expert_chunk_size),
+        "seed": f("int64", 1),
+        "next.success": f("bool", 1),
+    }
+
+
+def episode_frames(result: EpisodeResult, instruction: str) -> Iterator[dict[str, Any]]:
+    """`add_frame` dicts of one recorded episode, in the dtypes and shapes of `features`."""
+    cols = result.log.arrays()
+    n = len(cols["action"])
+
+    def vec(name: str, dtype: type) -> np.ndarray:
+        return cols[name].astype(dtype)
+
+    def one(name: str, dtype: type) -> np.ndarray:
+        return cols[name].astype(dtype).reshape(n, 1)
+
+    per_frame = {
+        "observation.state": vec("state", np.float32),
+        "action": vec("action", np.float32),
+        "action_nominal": vec("action_nominal", np.float32),
+        "action_native": vec("action_native", np.float32),
+        "alpha": one("alpha", np.float32),
+        "plan_age": one("plan_age", np.int64),
+        "chunk_id": one("chunk_id", np.int64),
+        "stage": one("stage", np.int64),
+        "observation.eef_pos": vec("eef_pos", np.float32),
+        "observation.environment_state": vec("env_state", np.float32),
+        "sim_state": vec("sim_state", np.float64),
+        "expert_chunk": vec("expert_chunk", np.float32),
+    }
+    seed = np.array([result.seed], np.int64)
+    for t in range(n):
+        frame = {k: v[t] for k, v in per_frame.items()}
+        frame["seed"] = seed
+        frame["next.success"] = np.array([result.success and t == n - 1])
+        frame["task"] = instruction
+        yield frame
+
+
+def _lerobot_dataset() -> type:
+    try:
+        from lerobot.datasets import LeRobotDataset
+    except ImportError as err:
+        raise InputError(None, f"collect needs the `deploy` extra (cannot import {err.name or 'lerobot'}): "
+                         "pip install -e .[deploy]") from None
+    return LeRobotDataset
+
+
+def lerobot_version() -> str:
+    return version("lerobot")
+
+
+class EpisodeWriter:
+    """A write-mode LeRobotDataset: new (`create`) or appending to a finalized one (`resume`)."""
+
+    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None):
+        cls = _lerobot_dataset()
+        # State-only: naming the video backend skips LeRobot's torchcodec probe and its warning.
+        if feats is None:
+            self.ds = cls.resume(repo_id, root=root, video_backend="pyav")
+        else:
+            self.ds = cls.create(repo_id, fps=FPS, root=root, robot_type=ROBOT_TYPE, features=feats, use_videos=False,
+                                 video_backend="pyav")
+        # LeRobot's per-episode "Map" bars would clutter our episode bar; silenced after
+        # construction, since loading metadata (resume) turns them back on.
+        import datasets
+
+        datasets.disable_progress_bars()
+
+    def write(self, result: EpisodeResult, instruction: str) -> int:
+        frames = 0
+        for frame in episode_frames(result, instruction):
+            self.ds.add_frame(frame)
+            frames += 1
+        self.ds.save_episode()
+        return frames
+
+    def finalize(self) -> None:
+        self.ds.finalize()
+        # LeRobot orders stats.json by set iteration (varies with the hash seed); sorted keys make
+        # reruns byte-identical.
+        path = self.ds.root / "meta/stats.json"
+        write_json(json.loads(path.read_text()), path)

@@ -1,0 +1,182 @@
+"""`cerevla-data collect`: twin episodes -> a LeRobot v3.0 dataset that LeRobot and `convert` both read.
+
+Seeds 1 and 2 give one failure (the full 600 ticks) and one success (133 ticks) under `frr`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from lerobot_fixtures import last_json, run_cli
+
+from cerevla_data.cli import main
+from cerevla_data.collect import SIDECAR
+from cerevla_data.collect.collect import RecordedPrecisionTwin
+from cerevla_data.collect.writer import _lerobot_dataset
+from cerevla_data.errors import InputError
+from cerevla_data.sim.residual import NoisyExpertResidual
+from cerevla_data.sim.rollout import Runner
+from cerevla_data.tables import FEATURE_CANDIDATES
+
+SEED, EPISODES, MODE = 1, 2, "frr"
+
+
+def _collect(out: Path, *extra: str, episodes: int = EPISODES) -> dict:
+    argv = ["collect", "--mode", MODE, "--episodes", str(episodes), "--seed", str(SEED), "--out", str(out), "--json"]
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main([*argv, *extra]) == 0
+    return last_json(stdout.getvalue())
+
+
+def _data(root: Path) -> pa.Table:
+    return pa.concat_tables(pq.read_table(f) for f in sorted(root.glob("data/chunk-*/file-*.parquet")))
+
+
+def _episode(table: pa.Table, episode: int, column: str) -> np.ndarray:
+    rows = table.filter(pa.compute.equal(table["episode_index"], episode))
+    return np.stack(rows[column].to_numpy(zero_copy_only=False))
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("collect") / "so101_frr"
+    return out, _collect(out)
+
+
+@pytest.mark.slow
+def test_summary_and_sidecar(collected):
+    out, summary = collected
+    meta = json.loads((out / SIDECAR).read_text())
+    assert [e["success"] for e in meta["episodes"]] == [False, True]
+    assert [e["seed"] for e in meta["episodes"]] == [SEED, SEED + 1]
+    assert summary["episodes"] == EPISODES and summary["success_rate"] == 0.5
+    assert summary["frames"] == sum(e["frames"] for e in meta["episodes"]) == _data(out).num_rows
+    assert meta["residual"]["source"] == "NoisyExpertResidual" and meta["mode"] == MODE
+
+
+@pytest.mark.slow
+def test_lerobot_reads_it_back(collected):
+    import torch
+
+    out, summary = collected
+    repo_id = json.loads((out / SIDECAR).read_text())["repo_id"]
+    ds = _lerobot_dataset()(repo_id, root=out, video_backend="pyav")
+    assert len(ds) == summary["frames"] and ds.num_episodes == EPISODES
+    table = _data(out)
+    row = summary["frames"] - 1  # the success frame of the last episode
+    item = ds[row]
+    np.testing.assert_array_equal(item["action"].numpy(), table["action"][row].values.to_numpy())
+    assert bool(item["next.success"]) and item["task"] == "Grab the orange to basket" and int(item["seed"]) == SEED + 1
+    # LeRobot keeps float64 in its Arrow table, but __getitem__ builds tensors with torch.tensor(list of
+    # floats), i.e. float32: exact sim_state must be read with pyarrow (or `convert`), not through torch.
+    stored = ds.hf_dataset.data.column("sim_state")
+    assert stored.type.value_type == pa.float64() and stored.equals(table["sim_state"])
+    assert item["sim_state"].dtype == torch.float32
+
+
+@pytest.mark.slow
+def test_convert_maps_every_column(collected, tmp_path, capsys):
+    out, summary = collected
+    frames = tmp_path / "frames.parquet"
+    rc, stdout, stderr = run_cli(["convert", str(out), "--out", str(frames), "--json"], capsys)
+    assert rc == 0, stderr
+    assert set(last_json(stdout)["mapping"]["columns"]) == set(FEATURE_CANDIDATES)
+    table = pq.read_table(frames)
+    assert table.num_rows == summary["frames"]
+    assert table.schema.field("sim_state").type == pa.list_(pa.float64(), RecordedPrecisionTwin().physics.state_size)
+    success = table.group_by("episode_index").aggregate([("success", "all")]).sort_by("episode_index")
+    assert success["success_all"].to_pylist() == [False, True]
+
+
+@pytest.mark.slow
+def test_sim_state_is_exact(collected):
+    """Recorded sim_state is the log's float64 bit for bit, and recorded actions replay it exactly."""
+    out, _ = collected
+    table = _data(out)
+    twin = RecordedPrecisionTwin()
+    log = Runner(twin, NoisyExpertResidual()).run(SEED + 1, MODE, record=True).log.arrays()
+    sim_state = _episode(table, 1, "sim_state")
+    assert sim_state.dtype == np.float64 and np.array_equal(sim_state, log["sim_state"])
+    for episode in range(EPISODES):
+        sim_state, action = _episode(table, episode, "sim_state"), _episode(table, episode, "action")
+        for t in range(len(action) - 1):
+            twin.physics.set_state(sim_state[t])
+            twin.step(action[t])
+            assert np.array_equal(twin.physics.get_state(), sim_state[t + 1]), (episode, t)
+
+
+@pytest.mark.slow
+def test_deterministic_and_resumable(collected, tmp_path):
+    out, _ = collected
+    again = tmp_path / "again"
+    _collect(again, episodes=1)
+    reference = _data(out)
+    first = json.loads((out / SIDECAR).read_text())["episodes"][0]["frames"]
+    assert _data(again).equals(reference.slice(0, first))
+    resumed = _collect(again, "--resume")
+    assert (resumed["episodes"], resumed["new_episodes"]) == (EPISODES, 1)
+    assert len(list(again.glob("data/chunk-*/file-*.parquet"))) == 2  # resume appends a file, never rewrites
+    assert _data(again).equals(reference)
+    assert json.loads((again / SIDECAR).read_text()) == json.loads((out / SIDECAR).read_text()) | {"repo_id": "cerevla/again"}
+
+
+@pytest.mark.slow
+def test_resume_finishes_an_interrupted_swap(collected, tmp_path):
+    out, summary = collected
+    # A kill between the two renames of a commit leaves only the previous dataset, under `.NAME.old`.
+    shutil.copytree(out, tmp_path / ".ds.old")
+    resumed = _collect(tmp_path / "ds", "--resume")
+    assert (resumed["episodes"], resumed["new_episodes"], resumed["frames"]) == (EPISODES, 0, summary["frames"])
+    assert not (tmp_path / ".ds.old").exists()
+
+
+@pytest.mark.parametrize("argv, problem", [
+    (["--mode", "teleop"], "unknown --mode 'teleop'"),
+    (["--mode", "frr", "--task", "libero_10"], "unknown --task 'libero_10'"),
+    (["--mode", "frr", "--episodes", "0"], "must be >= 1"),
+])
+def test_bad_arguments_are_one_line(argv, problem, tmp_path, capsys):
+    rc, _, stderr = run_cli(["collect", "--episodes", "1", "--out", str(tmp_path / "ds"), *argv], capsys)
+    assert rc == 2 and problem in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_existing_dir_is_refused(tmp_path, capsys):
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "ds/notes.txt").write_text("mine")
+    base = ["collect", "--mode", "base", "--episodes", "1", "--out", str(tmp_path / "ds")]
+    rc, _, stderr = run_cli(base, capsys)
+    assert rc == 2 and "--resume" in stderr and len(stderr.strip().splitlines()) == 1
+    rc, _, stderr = run_cli([*base, "--resume"], capsys)
+    assert rc == 2 and "not a finalized" in stderr and len(stderr.strip().splitlines()) == 1
+    assert os.listdir(tmp_path) == ["ds"]  # nothing staged or left behind
+
+
+@pytest.mark.slow
+def test_resume_refuses_another_mode(collected, capsys):
+    out, _ = collected
+    rc, _, stderr = run_cli(["collect", "--mode", "base", "--episodes", "3", "--seed", str(SEED), "--out", str(out),
+                             "--resume"], capsys)
+    assert rc == 2 and "mode='frr'" in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_missing_lerobot_is_one_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "lerobot.datasets", None)
+    with pytest.raises(InputError, match=r"pip install -e \.\[deploy\]"):
+        _lerobot_dataset()
+
+
+def test_core_imports_without_lerobot():
+    code = "import sys, cerevla_data.cli, cerevla_data.collect; assert not {'lerobot', 'torch'} & set(sys.modules)"
+    subprocess.run([sys.executable, "-c", code], check=True)

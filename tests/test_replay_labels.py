@@ -1,0 +1,84 @@
+"""Labels on hand-built cases (eq:h5_oracle): the sign follows the stage's utility at t+K."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cerevla_data.labels.replay import LabelConfig, Replayer, label_episode
+from cerevla_data.sim.kinematics import Kinematics
+from cerevla_data.sim.tasks.base import APPROACH, PLACE
+
+K = 5
+
+
+@pytest.fixture(scope="module")
+def rep() -> Replayer:
+    return Replayer("so101_orange_basket")
+
+
+def _prefix_toward(rep: Replayer, target: np.ndarray) -> np.ndarray:
+    """K actions (follower units) holding the IK posture that puts the grasp point at `target`."""
+    tw = rep.twin
+    q = Kinematics(tw.model).solve(target, tw.units.to_radians(tw.observe().joints))
+    return np.repeat(tw.units.from_radians(q)[None], K, axis=0)
+
+
+def _episode(rep: Replayer, native: np.ndarray, nominal: np.ndarray) -> dict[str, np.ndarray]:
+    state = rep.twin.physics.get_state()
+    return {"sim_state": np.repeat(state[None], K, axis=0), "action_native": native, "action_nominal": nominal}
+
+
+def _label(rep, native, nominal, stage, eps=1e-3):
+    ep = _episode(rep, native, nominal)
+    return label_episode(rep, ep, np.array([0]), np.array([stage]), LabelConfig(k=K, eps=eps))
+
+
+def test_toward_the_orange_is_plus_one_and_away_is_minus_one(rep):
+    obs = rep.twin.reset(0)
+    eef, orange = obs.eef_pos, obs.env_state[:3]
+    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
+    away = _prefix_toward(rep, eef - 0.5 * (orange - eef) * [1, 1, 0])
+    hold = np.repeat(obs.joints[None], K, axis=0)
+    rep.twin.reset(0)
+    assert _label(rep, toward, hold, APPROACH)["label"][0] == 1
+    assert _label(rep, away, hold, APPROACH)["label"][0] == -1
+    out = _label(rep, hold, hold, APPROACH)
+    assert out["label"][0] == 0 and out["delta_u"][0] == 0.0
+    assert out["u_native"][0] == pytest.approx(-np.linalg.norm(orange - rep.twin.observe().eef_pos), abs=0.02)
+
+
+def test_place_stage_scores_the_orange_basket_distance(rep):
+    # The orange lies on the table: moving the gripper changes nothing about orange-goal,
+    # so under a (frozen) place stage the same prefixes are neutral.
+    obs = rep.twin.reset(0)
+    eef, orange = obs.eef_pos, obs.env_state[:3]
+    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
+    hold = np.repeat(obs.joints[None], K, axis=0)
+    rep.twin.reset(0)
+    out = _label(rep, toward, hold, PLACE)
+    goal = obs.env_state[3:6]
+    assert out["label"][0] == 0
+    assert out["u_native"][0] == pytest.approx(-np.linalg.norm(orange - goal), abs=1e-3)
+
+
+def test_stage_stays_frozen_at_the_anchor(rep):
+    """Same branches, stage given at the anchor decides the utility, not the branch's end state."""
+    obs = rep.twin.reset(1)
+    eef, orange = obs.eef_pos, obs.env_state[:3]
+    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
+    hold = np.repeat(obs.joints[None], K, axis=0)
+    rep.twin.reset(1)
+    a = _label(rep, toward, hold, APPROACH)
+    p = _label(rep, toward, hold, PLACE)
+    assert a["delta_u"][0] > 1e-3 and abs(p["delta_u"][0]) < 1e-3
+
+
+def test_dead_band(rep):
+    obs = rep.twin.reset(0)
+    eef, orange = obs.eef_pos, obs.env_state[:3]
+    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
+    hold = np.repeat(obs.joints[None], K, axis=0)
+    rep.twin.reset(0)
+    big = _label(rep, toward, hold, APPROACH, eps=10.0)
+    assert big["label"][0] == 0 and big["delta_u"][0] > 0
