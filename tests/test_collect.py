@@ -22,11 +22,11 @@ from lerobot_fixtures import last_json, run_cli
 
 from cerevla_data.cli import main
 from cerevla_data.collect import SIDECAR
-from cerevla_data.collect.collect import RecordedPrecisionTwin
 from cerevla_data.collect.writer import _lerobot_dataset
 from cerevla_data.errors import InputError
 from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
+from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_CANDIDATES
 
 SEED, EPISODES, MODE = 1, 2, "frr"
@@ -95,7 +95,7 @@ def test_convert_maps_every_column(collected, tmp_path, capsys):
     assert set(last_json(stdout)["mapping"]["columns"]) == set(FEATURE_CANDIDATES)
     table = pq.read_table(frames)
     assert table.num_rows == summary["frames"]
-    assert table.schema.field("sim_state").type == pa.list_(pa.float64(), RecordedPrecisionTwin().physics.state_size)
+    assert table.schema.field("sim_state").type == pa.list_(pa.float64(), Twin().physics.state_size)
     success = table.group_by("episode_index").aggregate([("success", "all")]).sort_by("episode_index")
     assert success["success_all"].to_pylist() == [False, True]
 
@@ -105,7 +105,7 @@ def test_sim_state_is_exact(collected):
     """Recorded sim_state is the log's float64 bit for bit, and recorded actions replay it exactly."""
     out, _ = collected
     table = _data(out)
-    twin = RecordedPrecisionTwin()
+    twin = Twin()
     log = Runner(twin, NoisyExpertResidual()).run(SEED + 1, MODE, record=True).log.arrays()
     sim_state = _episode(table, 1, "sim_state")
     assert sim_state.dtype == np.float64 and np.array_equal(sim_state, log["sim_state"])
@@ -133,13 +133,15 @@ def test_deterministic_and_resumable(collected, tmp_path):
 
 
 @pytest.mark.slow
-def test_resume_finishes_an_interrupted_swap(collected, tmp_path):
+def test_resume_cleans_up_after_a_kill(collected, tmp_path):
     out, summary = collected
-    # A kill between the two renames of a commit leaves only the previous dataset, under `.NAME.old`.
+    # A kill between the two renames of a commit leaves only the previous dataset, under `.NAME.old`,
+    # and the killed batch's staging dir.
     shutil.copytree(out, tmp_path / ".ds.old")
+    (tmp_path / ".ds.k1ll3d.partial/dataset").mkdir(parents=True)
     resumed = _collect(tmp_path / "ds", "--resume")
     assert (resumed["episodes"], resumed["new_episodes"], resumed["frames"]) == (EPISODES, 0, summary["frames"])
-    assert not (tmp_path / ".ds.old").exists()
+    assert os.listdir(tmp_path) == ["ds"]
 
 
 @pytest.mark.parametrize("argv, problem", [

@@ -226,3 +226,8 @@ def test_real_robot_recording(tmp_path: Path):
     assert f["episode_progress"].null_count() == 0
     assert f["episode_progress"].max() == pytest.approx(frames["frame_index"].max() / 600)
     assert all(f[c].null_count() == f.height for c in ("dist_obj_eef", "dist_obj_goal", "h1_score", "residual_norm_mean_10"))
+
+
+def test_empty_frames_give_the_empty_schema():
+    f = compute_features(_table(synthetic()).head(0), FakeH1())
+    assert f.height == 0 and f.columns == [*KEYS, *FEATURE_NAMES]

@@ -18,7 +18,7 @@ import pytest
 from cerevla_data.cli import main
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
-from twin_frames import frames_from_runs
+from cerevla_data.sim.frames import frames_from_runs
 
 FIXTURE = Path(__file__).resolve().parents[1].parent / "shared/fixtures/lerobot/so101_orange_record_v30"
 

@@ -9,6 +9,7 @@ continues after its episodes without redoing them.
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -40,17 +41,6 @@ RESIDUAL_MODES = ("frr", "frr_mod")
 SPEC_KEYS = ("format", "task", "mode", "seed", "residual")
 
 
-class RecordedPrecisionTwin(Twin):
-    """Executes actions at the float32 precision LeRobot records them with.
-
-    Without this, stepping a recorded (float32) action from a recorded sim_state would not
-    reproduce the next recorded sim_state: the actuator targets would differ in the last bits.
-    """
-
-    def step(self, action: np.ndarray):
-        return super().step(np.asarray(action, dtype=np.float32))
-
-
 def _spec(task: str, mode: str, seed: int) -> dict[str, Any]:
     residual = None
     if mode in RESIDUAL_MODES:  # until FRR is trained, the residual is the noisy-expert stand-in
@@ -72,7 +62,9 @@ def _old(out: Path) -> Path:
 
 
 def _recover(out: Path) -> None:
-    """Finish a swap that a kill interrupted (see `_swap`)."""
+    """Clean up after a killed run: drop its staging dirs, finish an interrupted `_swap`."""
+    for stage in out.parent.glob(f"{glob.escape(f'.{out.name}.')}*.partial"):
+        shutil.rmtree(stage)
     old = _old(out)
     if old.exists():
         if out.exists():
@@ -169,7 +161,7 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     before = len(done)
     repo_id = meta["repo_id"] if meta else f"cerevla/{out.name}"
 
-    twin = RecordedPrecisionTwin(task)
+    twin = Twin(task)
     runner = Runner(twin, NoisyExpertResidual() if spec["residual"] else None)
     instruction = twin.task.instruction
     feats = features(twin.physics.state_size, CHUNK * 6)

@@ -29,11 +29,15 @@ def run_shard(job: dict[str, Any]) -> tuple[int, dict]:
 
 
 def run_local(jobs: list[dict], workers: int) -> Iterator[tuple[int, dict]]:
+    if not jobs:
+        return
     if workers <= 1:
         yield from map(run_shard, jobs)
         return
     # spawn, not fork: the parent runs polars' thread pool, and forking threads can deadlock.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    ctx = multiprocessing.get_context("spawn")
+    task = jobs[0]["cfg"].task
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_replayer, initargs=(task,)) as pool:
         # Keep a bounded number of shards in flight: episode arrays are not small.
         pending, todo = set(), iter(jobs)
         for job in todo:

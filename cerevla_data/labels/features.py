@@ -57,6 +57,8 @@ def compute_features(frames: pl.DataFrame, h1: H1Provider | None, time_limit: in
         raise InputError(None, f"frames lack key columns {', '.join(missing)}")
     if time_limit <= 0:
         raise InputError(None, f"time_limit must be positive, got {time_limit}")
+    if frames.height == 0:  # no row to size List columns by; the schema is all there is to return
+        return pl.DataFrame(schema={**{k: frames.schema[k] for k in KEYS}, **{c: pl.Float64 for c in FEATURE_NAMES}})
     frames = frames.sort(KEYS)
     has_stage = "stage" in frames.columns
     base = frames.select(

@@ -23,7 +23,7 @@ from cerevla_data.tables import STAGES
 
 # Columns r_t is built from (`relations`): grasp point, and orange xyz + goal xyz.
 RELATION_COLUMNS = ("eef_pos", "env_state")
-FK_CHUNK = 32_768
+FK_CHUNK = 8_192
 
 
 @runtime_checkable
@@ -99,75 +99,74 @@ def score_h1(
 def column_matrix(frames: pl.DataFrame, name: str) -> np.ndarray:
     """A fixed-size vector column as an (n, d) float64 array (Array or equal-length List dtype)."""
     col = frames.get_column(name)
-    if isinstance(col.dtype, pl.List):
-        lengths = col.list.len()
-        if lengths.n_unique() > 1:
+    if isinstance(col.dtype, pl.Array):
+        dim = int(col.dtype.size)
+    else:
+        lengths = col.list.len().unique()
+        if len(lengths) > 1:
             raise InputError(None, f"column {name!r} holds vectors of different lengths")
-        col = col.list.to_array(int(lengths[0]) if len(col) else 0)
-    return col.to_numpy().astype(np.float64, copy=False).reshape(len(frames), -1)
+        dim = int(lengths[0]) if len(lengths) else 0
+        col = col.list.to_array(dim)
+    return col.to_numpy().astype(np.float64, copy=False).reshape(len(frames), dim)
 
 
 class GraspPointFK:
     """Vectorized forward kinematics of the `grasp` site over the arm's hinge chain.
 
-    Equivalent to `Kinematics.grasp_point` (MuJoCo's mj_kinematics), but over a whole batch of
-    postures in numpy: about two orders of magnitude faster than one MuJoCo call per row.
+    Equivalent to `Kinematics.grasp_point` (MuJoCo's mj_kinematics) to ~1e-16, but over a whole
+    batch of postures in numpy. Each hinge link is one product of the stacked world rotations
+    with a fixed (3, 10) matrix [rot | rot K | rot K^2 | offset] (Rodrigues with the axis' cross
+    matrix K), so the per-row cost is a few dozen flops and numpy's per-call overhead is paid per
+    link, not per row.
     """
 
     def __init__(self, model: mujoco.MjModel, site: str = "grasp"):
         site_id = model.site(site).id
-        self.site_pos = model.site_pos[site_id].copy()
-        links = []
+        chain = []
         body = int(model.site_bodyid[site_id])
-        while body != 0:  # walk up to the world, then reverse to go root -> tip
-            if model.body_jntnum[body] > 1:
-                raise ValueError(f"body {model.body(body).name!r} has several joints; chain FK needs one hinge")
-            joint = int(model.body_jntadr[body]) if model.body_jntnum[body] else -1
-            if joint >= 0 and model.jnt_type[joint] != mujoco.mjtJoint.mjJNT_HINGE:
-                raise ValueError(f"joint {model.joint(joint).name!r} is not a hinge")
-            rot = np.zeros(9)
-            mujoco.mju_quat2Mat(rot, model.body_quat[body])
-            links.append((model.body_pos[body].copy(), rot.reshape(3, 3), joint))
+        while body != 0:  # walk up to the world, then go root -> tip
+            chain.append(body)
             body = int(model.body_parentid[body])
-        self.links = []
-        for pos, rot, joint in reversed(links):
-            if joint < 0:
-                self.links.append((pos, rot, -1, None, None, 0.0))
+        self.links: list[tuple[np.ndarray, int, float, np.ndarray | None]] = []
+        pos, rot = np.zeros(3), np.eye(3)  # fixed transform not yet folded into a hinge link
+        for body in reversed(chain):
+            body_rot = np.zeros(9)
+            mujoco.mju_quat2Mat(body_rot, model.body_quat[body])
+            pos, rot = pos + rot @ model.body_pos[body], rot @ body_rot.reshape(3, 3)
+            if model.body_jntnum[body] == 0:
                 continue
+            joint = int(model.body_jntadr[body])
+            if model.body_jntnum[body] > 1 or model.jnt_type[joint] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise ValueError(f"body {model.body(body).name!r}: chain FK needs exactly one hinge per moving body")
+            k = _skew(model.jnt_axis[joint] / np.linalg.norm(model.jnt_axis[joint]))
+            anchor = model.jnt_pos[joint].copy()
+            m = np.concatenate([rot, rot @ k, rot @ k @ k, (pos + rot @ anchor)[:, None]], axis=1)
             index = ARM_JOINTS.index(model.joint(joint).name)  # position in the 6-d posture vector
             qpos0 = float(model.qpos0[model.jnt_qposadr[joint]])  # MuJoCo rotates hinges by q - qpos0
-            self.links.append((pos, rot, index, model.jnt_axis[joint].copy(), model.jnt_pos[joint].copy(), qpos0))
+            self.links.append((m, index, qpos0, anchor if anchor.any() else None))
+            pos, rot = np.zeros(3), np.eye(3)
+        self.site_offset = pos + rot @ model.site_pos[site_id]
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """Grasp points (n, 3) in metres for postures `q` (n, 6) in radians."""
         q = np.asarray(q, dtype=np.float64).reshape(-1, len(ARM_JOINTS))
-        # Chunks keep the temporaries in cache (about 2x faster than one pass at 1M rows).
+        # Chunks keep the temporaries in cache (about 1.6x faster than one pass at 1M rows).
         return np.concatenate([self._chain(q[i : i + FK_CHUNK]) for i in range(0, len(q), FK_CHUNK)] or [np.zeros((0, 3))])
 
     def _chain(self, q: np.ndarray) -> np.ndarray:
         n = len(q)
         p = np.zeros((n, 3))
-        r = np.tile(np.eye(3), (n, 1, 1))
-        for pos, rot, index, axis, anchor, qpos0 in self.links:
-            p = p + _times(r, pos)
-            r = _times(r, rot)
-            if index < 0:
-                continue
-            p_anchor = p + _times(r, anchor)
-            # Rodrigues, R(theta) = I + sin K + (1 - cos) K^2, applied as products with the fixed
-            # K and K^2: one large matrix product each instead of n tiny ones.
-            k = _skew(axis / np.linalg.norm(axis))
+        r = np.broadcast_to(np.eye(3), (n, 3, 3))
+        for m, index, qpos0, anchor in self.links:
+            # Stacked (n, 3, 3) @ (3, 10); reshaping to one (3n, 3) BLAS product is ~15x slower here.
+            rm = r @ m
             angle = q[:, index] - qpos0
             s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-            r = r + s * _times(r, k) + (1.0 - c) * _times(r, k @ k)
-            p = p_anchor - _times(r, anchor)
-        return p + _times(r, self.site_pos)
-
-
-def _times(r: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """r @ m for a stack of rotations r (n, 3, 3) and one fixed matrix (3, 3) or vector (3,)."""
-    # einsum, not (3n, 3) @ (3, 3): BLAS is very slow on such tall, thin products.
-    return np.einsum("nij,jk->nik", r, m) if m.ndim == 2 else np.einsum("nij,j->ni", r, m)
+            r = rm[:, :, 0:3] + s * rm[:, :, 3:6] + (1.0 - c) * rm[:, :, 6:9]
+            p = p + rm[:, :, 9]
+            if anchor is not None:  # rotation about an axis off the body origin
+                p = p - r @ anchor
+        return p + r @ self.site_offset
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -187,7 +186,8 @@ class GeometricH1:
     """
 
     name = "geometric"
-    requires = ("state", "action_nominal", "action_native", "stage")
+    postures = ("state", "action_nominal", "action_native")  # follower units
+    requires = (*postures, "stage")
 
     def __init__(self, model: mujoco.MjModel | None = None):
         self._model = model
@@ -221,14 +221,14 @@ class GeometricH1:
         missing = [c for c in self.requires if c not in frames.columns]
         if missing:
             raise InputError(None, f"H1 provider {self.name!r} needs frames columns {', '.join(missing)}")
-        cols = [column_matrix(frames, c) for c in self.requires[:3]]
+        cols = [column_matrix(frames, c) for c in self.postures]
         return self.changes(*cols, frames.get_column("stage").to_numpy())
 
     def reset(self) -> None:
         """Stateless: nothing to reset."""
 
     def relation_change_tick(self, row: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        cols = [np.asarray(row[c], dtype=np.float64)[None] for c in self.requires[:3]]
+        cols = [np.asarray(row[c], dtype=np.float64)[None] for c in self.postures]
         d_nominal, d_native = self.changes(*cols, np.array([row["stage"]]))
         return d_nominal[0], d_native[0]
 

@@ -1,4 +1,8 @@
-"""Test helper: a frames table straight from twin rollouts (no LeRobot round trip)."""
+"""A frames table straight from twin rollouts, without the LeRobot round trip.
+
+Same columns and dtypes as `cerevla-data convert` gives for a `collect`ed dataset (minus
+`expert_chunk`); used by evaluation, benchmarks and tests.
+"""
 
 from __future__ import annotations
 
@@ -12,8 +16,9 @@ from cerevla_data.sim.twin import Twin
 VECTOR_COLUMNS = ("state", "action", "action_nominal", "action_native", "eef_pos", "env_state", "sim_state")
 
 
-def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None = None) -> pl.DataFrame:
-    runner = Runner(twin, NoisyExpertResidual())
+def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None = None, runner: Runner | None = None) -> pl.DataFrame:
+    """One episode per seed (episode_index 0, 1, ...), cut at `max_ticks` if given."""
+    runner = runner or Runner(twin, NoisyExpertResidual())
     parts = []
     for e, seed in enumerate(seeds):
         res = runner.run(seed, mode, record=True)
