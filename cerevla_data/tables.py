@@ -37,6 +37,7 @@ FEATURE_CANDIDATES: dict[str, tuple[str, ...]] = {
     "env_state": ("observation.environment_state", "environment_state"),
     "sim_state": ("sim_state",),
     "expert_chunk": ("expert_chunk",),
+    "nominal_chunk": ("nominal_chunk",),
     "seed": ("seed",),
     "success": ("next.success", "success"),
 }
@@ -58,6 +59,7 @@ FRAMES_VECTORS: dict[str, pa.DataType] = {
     "env_state": pa.float32(),  # twin: orange xyz, basket xyz
     "sim_state": pa.float64(),  # mjSTATE_INTEGRATION before the tick's action
     "expert_chunk": pa.float32(),  # flattened (chunk, action_dim)
+    "nominal_chunk": pa.float32(),  # the current plan shifted to this tick, zero-padded, flattened
 }
 
 # -- labels -------------------------------------------------------------------------------

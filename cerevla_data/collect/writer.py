@@ -45,6 +45,7 @@ def features(sim_state_size: int, expert_chunk_size: int) -> dict[str, dict[str,
         # float64 on purpose: the labeller restores this exact mjSTATE_INTEGRATION vector.
         "sim_state": f("float64", sim_state_size),
         "expert_chunk": f("float32", expert_chunk_size),
+        "nominal_chunk": f("float32", expert_chunk_size),
         "seed": f("int64", 1),
         "next.success": f("bool", 1),
     }
@@ -74,6 +75,7 @@ def episode_frames(result: EpisodeResult, instruction: str) -> Iterator[dict[str
         "observation.environment_state": vec("env_state", np.float32),
         "sim_state": vec("sim_state", np.float64),
         "expert_chunk": vec("expert_chunk", np.float32),
+        "nominal_chunk": vec("nominal_chunk", np.float32),
     }
     seed = np.array([result.seed], np.int64)
     for t in range(n):

@@ -1,7 +1,7 @@
 """A frames table straight from twin rollouts, without the LeRobot round trip.
 
-Same columns and dtypes as `cerevla-data convert` gives for a `collect`ed dataset (minus
-`expert_chunk`); used by evaluation, benchmarks and tests.
+Same columns and dtypes as `cerevla-data convert` gives for a `collect`ed dataset (with the
+two chunk columns only when `chunks=True`); used by evaluation, benchmarks and tests.
 """
 
 from __future__ import annotations
@@ -14,9 +14,11 @@ from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 
 VECTOR_COLUMNS = ("state", "action", "action_nominal", "action_native", "eef_pos", "env_state", "sim_state")
+CHUNK_COLUMNS = ("expert_chunk", "nominal_chunk")
 
 
-def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None = None, runner: Runner | None = None) -> pl.DataFrame:
+def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None = None,
+                     runner: Runner | None = None, chunks: bool = False) -> pl.DataFrame:
     """One episode per seed (episode_index 0, 1, ...), cut at `max_ticks` if given."""
     runner = runner or Runner(twin, NoisyExpertResidual())
     parts = []
@@ -37,7 +39,7 @@ def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None
             "seed": np.full(n, seed, np.int64),
             "success": np.full(n, res.success),
         }
-        for c in VECTOR_COLUMNS:
+        for c in VECTOR_COLUMNS + (CHUNK_COLUMNS if chunks else ()):
             dtype = pl.Float64 if c == "sim_state" else pl.Float32
             cols[c] = pl.Series(c, log[c][:n]).cast(pl.Array(dtype, log[c].shape[1])).cast(pl.List(dtype))
         parts.append(pl.DataFrame(cols))

@@ -26,6 +26,14 @@ def as_recorded(action: np.ndarray) -> np.ndarray:
     return np.asarray(action, dtype=np.float32).astype(np.float64)
 
 
+def shifted_plan(chunk: np.ndarray, age: int) -> np.ndarray:
+    """The nominal plan as seen at this tick: chunk[age:], zero-padded to the chunk length
+    (FRR's context, eq:frr_context)."""
+    out = np.zeros_like(chunk)
+    out[: len(chunk) - age] = chunk[age:]
+    return out
+
+
 # Chooses the executed action: (tick, a_nominal, a_native) -> a_exec. The governed mode of
 # cerevla_deploy plugs in here; the modes above are fixed choices.
 Executor = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -100,7 +108,7 @@ class Runner:
                     sim_state=twin.physics.get_state(), state=obs.joints, eef_pos=obs.eef_pos,
                     env_state=obs.env_state, stage=obs.stage, action=a_exec, action_nominal=a_nom,
                     action_native=a_nat, alpha=alpha, plan_age=age, chunk_id=chunk_id,
-                    expert_chunk=expert_chunk.reshape(-1),
+                    expert_chunk=expert_chunk.reshape(-1), nominal_chunk=shifted_plan(chunk, age).reshape(-1),
                 )
             obs = twin.step(a_exec)
             age += 1
