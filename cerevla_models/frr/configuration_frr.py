@@ -1,0 +1,73 @@
+"""FRR configuration (LeRobot style: a typed dataclass, stored as `config.json` next to the weights)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+# SO-101 follower action bounds: arm joints [-100, 100], gripper [0, 100].
+SO101_ACTION_LOW = (-100.0,) * 5 + (0.0,)
+SO101_ACTION_HIGH = (100.0,) * 6
+
+
+@dataclass
+class FRRConfig:
+    # -- shapes (set from the frames table at training time) -------------------------------
+    chunk_len: int = 50
+    action_dim: int = 6
+    state_dim: int = 9  # twin: joint positions (6) + EEF position (3); the paper's s_t is 8-d
+    history: int = 8  # s_{t-7:t}
+    n_tasks: int = 1
+    visual_dim: int = 0  # z_vis; 0 for the state-only twin
+    visual_column: str | None = None  # frames column / Observation field read as z_vis, if any
+    replan_every: int = 5  # R: plan age is divided by R - 1
+    action_low: tuple[float, ...] = SO101_ACTION_LOW
+    action_high: tuple[float, ...] = SO101_ACTION_HIGH
+    # -- network ---------------------------------------------------------------------------
+    hidden_dim: int = 256  # context embedding
+    flow_width: int = 256
+    flow_blocks: int = 3
+    time_embed_dim: int = 64
+    # -- targets ---------------------------------------------------------------------------
+    residual_percentile: float = 99.0  # s_Delta = this percentile of |A^E - Abar^N| on valid rows
+    correction_threshold: float = 0.25  # |R*| (units of s_Delta) that counts as "needs correcting"
+    gripper_phase_units: float = 25.0  # expert/nominal gripper disagreement that is a phase error
+    value_discount: float = 0.99
+    aux_weight: float = 0.1  # weight of each auxiliary head's loss (flow and reference: 1)
+    # -- inference -------------------------------------------------------------------------
+    n_candidates: int = 4
+    heun_steps: int = 4
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FRRConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown FRR config keys: {', '.join(sorted(unknown))}")
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**d)
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> "FRRConfig":
+        return cls.from_dict(json.loads(path.read_text()))
+
+
+@dataclass
+class FRRTrainConfig:
+    steps: int = 2000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    threads: int | None = 1  # torch intra-op threads while training (None: leave as is)
