@@ -77,7 +77,10 @@ class H5Classifier(ClassifierMixin, BaseEstimator):
         self.classes_, y_index = np.unique(y, return_inverse=True)
         target = np.where(y_index == 1, 1.0, -1.0)
         self.pipeline_ = Pipeline([("scaler", StandardScaler()), ("ridge", Ridge(alpha=self.alpha))])
-        self.pipeline_.fit(X, target, scaler__sample_weight=sample_weight, ridge__sample_weight=sample_weight)
+        # A constant feature (closure_error on a task without articulated objects) can get a
+        # weighted variance of -1e-17; sklearn marks it constant (scale 1) but numpy warns first.
+        with np.errstate(invalid="ignore"):
+            self.pipeline_.fit(X, target, scaler__sample_weight=sample_weight, ridge__sample_weight=sample_weight)
         scaler, ridge = self.pipeline_.named_steps["scaler"], self.pipeline_.named_steps["ridge"]
         self.mean_, self.scale_ = scaler.mean_, scaler.scale_
         self.coef_, self.intercept_ = ridge.coef_, float(ridge.intercept_)
@@ -97,9 +100,10 @@ class H5Classifier(ClassifierMixin, BaseEstimator):
 def h5_sample_weights(labels: pl.DataFrame, label: str = "label", group: str = "episode_index") -> np.ndarray:
     """Per-row weights of `eq:h5_ridge`: inverse per-episode count x balanced class frequency.
 
-    Counts are over non-neutral rows (the rows the classifier sees), so an episode with many
-    anchors counts as much as one with few, and each class carries half the total mass. The
-    result is normalized to unit mean over the non-neutral rows; neutral rows get 0.
+    Counts are over non-neutral rows (the rows the classifier sees): a row weighs
+    1 / (anchors in its episode x rows in its class), so an episode with many anchors counts no
+    more than one with few and the rarer class is up-weighted. The result is normalized to unit
+    mean over the non-neutral rows; neutral rows get 0.
     """
     active = pl.col(label) != 0
     raw = pl.when(active).then(1.0 / (active.sum().over(group) * pl.len().over(label))).otherwise(0.0)

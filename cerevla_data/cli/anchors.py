@@ -4,12 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import polars as pl
-
 from cerevla_data.atomic import write_parquet
 from cerevla_data.cli.runner import add_common
-from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import AnchorConfig, select_anchors
+from cerevla_data.tables_io import read_table
 
 
 def add_anchor_flags(p) -> None:
@@ -37,12 +35,7 @@ def register(sub) -> None:
 
 
 def run(args) -> dict:
-    try:
-        frames = pl.read_parquet(args.frames)
-    except FileNotFoundError:
-        raise InputError(args.frames, "no such file") from None
-    except Exception as err:
-        raise InputError(args.frames, f"cannot read as Parquet ({type(err).__name__})") from None
+    frames = read_table(args.frames)
     anchors = select_anchors(frames, anchor_config(args), str(args.frames))
     write_parquet(anchors.to_arrow(), args.out)
     per_stage = {str(s): int(n) for s, n in anchors.group_by("stage").len().sort("stage").iter_rows()}

@@ -29,6 +29,7 @@ from cerevla_data.labels.anchors import AnchorConfig, select_anchors
 from cerevla_data.labels.executors import run_local, run_ray
 from cerevla_data.labels.replay import LabelConfig, Replayer
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
+from cerevla_data.tables_io import read_table
 
 REPLAY_COLUMNS = ("sim_state", "action", "action_native", "action_nominal")
 
@@ -58,14 +59,9 @@ def load_frames(source: Path, work: Path) -> tuple[pl.DataFrame, Path]:
         frames_path = work / "frames.parquet"
         if not frames_path.exists():
             convert(source, frames_path)
-    elif source.exists():
-        frames_path = source
     else:
-        raise InputError(source, "no such file or directory")
-    try:
-        return pl.read_parquet(frames_path), frames_path
-    except Exception as err:  # a corrupt file or a Git LFS pointer
-        raise InputError(frames_path, f"cannot read as Parquet ({type(err).__name__})") from None
+        frames_path = source
+    return read_table(frames_path), frames_path
 
 
 def fingerprint(path: Path) -> str:

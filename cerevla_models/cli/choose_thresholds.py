@@ -48,6 +48,9 @@ def handle(args: argparse.Namespace) -> dict:
     if args.out:
         write_json(summary, args.out)
         summary["out"] = str(args.out)
+    if not args.json:
+        m = summary["metrics"]
+        print(f"thresholds {summary['governor']} -> BR {m['br']}, HR {m['hr']}, veto precision {m['veto_precision']}")
     return summary
 
 

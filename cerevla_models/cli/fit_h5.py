@@ -126,6 +126,12 @@ def handle(args: argparse.Namespace) -> dict:
         "sample_weights": "inverse per-episode count x balanced class frequency, unit mean",
     }
     out = save_h5(model, Path(args.out) / "h5.json", cv=cv, training=training)
+    if not args.json:
+        print(f"wrote {out}: fitted on {training['fitted_rows']} rows ({training['beneficial']} beneficial, "
+              f"{training['harmful']} harmful; {training['neutral']} neutral left out) from {training['episodes']} episodes")
+        if cv:
+            print(f"grouped {cv['folds']}-fold CV by episode at tau_K = {cv['tau_k']}: BR {cv['br']:.3f}, HR {cv['hr']:.3f}, "
+                  f"veto precision {cv['veto_precision']:.3f}, ROC AUC {cv['roc_auc']:.3f}")
     return {"out": str(out), "alpha": args.alpha, "cv": cv, **training}
 
 

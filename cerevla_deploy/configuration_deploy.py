@@ -1,0 +1,224 @@
+"""Typed configuration of `cerevla-deploy run`, parsed with draccus (LeRobot's flag style).
+
+    cerevla-deploy run --robot.type=so101_follower --robot.port=/dev/ttyACM0 --robot.id=my_arm \
+        --policy.path=DIR --residual.type=frr --residual.path=DIR --h5=DIR/h5.json --mode=cerevla
+    cerevla-deploy run --robot.type=sim --policy.type=scripted --residual.type=stand_in \
+        --h5=DIR/h5.json --mode=cerevla --realtime=false --max_ticks=600
+
+Dotted flags set nested fields, `--robot.type=` picks the robot, `null` sets None. Semantic
+checks (a stand-in residual needs the twin, cerevla needs an H5 artifact, ...) live in
+`DeployConfig.validate`, which raises `InputError` (one line, exit 2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+
+from cerevla_data.errors import InputError
+
+MODES = ("base", "frr", "frr_mod", "cerevla")
+
+
+# ----------------------------------------------------------------------------------------- robot
+@dataclass
+class RobotConfig(draccus.ChoiceRegistry):
+    """`--robot.type=sim | so101_follower`."""
+
+    @property
+    def type(self) -> str:
+        return self.get_choice_name(self.__class__)
+
+
+@RobotConfig.register_subclass("sim")
+@dataclass
+class SimRobotConfig(RobotConfig):
+    """The MuJoCo SO-101 twin (`cerevla_data.sim.twin.Twin`): one seeded episode per run."""
+
+    task: str = "so101_orange_basket"
+    seed: int = 0  # episode seed (initial orange position, nominal and residual noise)
+    stop_on_success: bool = True
+
+
+@RobotConfig.register_subclass("so101_follower")
+@dataclass
+class SO101RobotConfig(RobotConfig):
+    """LeRobot's own `SO101Follower` (`lerobot.robots.so_follower`); fields mirror `SO101FollowerConfig`."""
+
+    port: str = "/dev/ttyACM0"
+    id: str | None = None  # calibration file name (as `lerobot-calibrate --robot.id`)
+    calibration_dir: str | None = None
+    # False (the twin's units): arm [-100, 100]. True: arm in degrees (what LeRobot 0.6 defaults to).
+    use_degrees: bool = False
+    disable_torque_on_disconnect: bool = True
+    # LeRobot's own per-send clip (an extra bus read per tick); cerevla's safety layer clips anyway.
+    max_relative_target: float | None = None
+    num_read_retries: int = 2
+    # LeRobot camera configs, e.g. '{front: {type: opencv, index_or_path: 0, width: 640, height: 480, fps: 30}}'
+    cameras: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------- models
+@dataclass
+class PolicyConfig:
+    """Nominal chunk source: `--policy.type=scripted` (twin only) or `--policy.path=DIR` (LeRobot)."""
+
+    type: str = "scripted"  # scripted | lerobot (implied by --policy.path)
+    path: str | None = None  # a LeRobot `save_pretrained` / `lerobot-train` checkpoint folder
+    device: str = "cpu"
+    task: str | None = None  # language instruction for a VLA (default: the twin task's)
+    replan_every: int = 5  # R: ticks between chunk requests
+    imperfection: float = 1.0  # scripted nominal only: scales its perception error
+    use_amp: bool = False
+
+
+@dataclass
+class ResidualConfig:
+    """Residual proposal source: `stand_in` (twin's noisy expert), `frr` (trained FRR) or `none`."""
+
+    type: str = "stand_in"  # stand_in | frr | none
+    path: str | None = None  # FRR checkpoint folder (`cerevla-models train-frr`)
+    device: str = "cpu"
+    # stand_in only (cerevla_data.sim.residual.NoisyExpertResidual)
+    bias_std: float = 0.5
+    noise_std: float = 0.5
+    max_delta: float = 15.0
+    alpha: float = 0.7
+
+
+@dataclass
+class GovernorSection:
+    """`eq:veto` thresholds; `--governor.thresholds=FILE` reads a `choose-thresholds --out` file."""
+
+    tau1: float = 0.0
+    tauK: float = 0.0
+    delta: float = 0.0
+    d_min: float = 0.0
+    thresholds: str | None = None  # JSON with a "governor" section; explicit flags still win
+    h1: str = "geometric"  # H1 provider: geometric | rssm:DIR
+
+
+# ---------------------------------------------------------------------------------------- safety
+@dataclass
+class SafetyConfig:
+    """Applied to every command on every robot, after the governor (see `cerevla_deploy.safety`)."""
+
+    max_step: float = 10.0  # arm joints: |goal - present| per tick, follower units
+    gripper_max_step: float = 50.0  # the gripper squeezes an object: its goal lags present by ~35
+    # Per-joint overrides (6 values, follower units); must lie inside the follower's range.
+    low: list[float] | None = None
+    high: list[float] | None = None
+    policy_deadline_s: float = 0.5  # a chunk / residual call slower than this stops the arm
+    warmup_deadline_s: float = 60.0  # the first (warm-up) model call before the loop
+
+
+@dataclass
+class LogConfig:
+    dir: str = "runs"
+    name: str | None = None  # default: <robot>-<mode>-<UTC time>
+    queue_size: int = 4096  # ticks buffered for the background MCAP writer (full: drop and count)
+    enabled: bool = True
+
+
+@dataclass
+class DeployConfig:
+    robot: RobotConfig = field(default_factory=SimRobotConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    governor: GovernorSection = field(default_factory=GovernorSection)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    mode: str = "cerevla"  # base | frr | frr_mod | cerevla
+    h5: str | None = None  # H5 artifact (`cerevla-models fit-h5` -> DIR/h5.json)
+    fps: float = 30.0
+    max_ticks: int = 600
+    realtime: bool = True  # pace to fps with monotonic deadlines; false: as fast as possible (twin)
+    json: bool = False  # print a one-line JSON summary last
+
+    @property
+    def uses_residual(self) -> bool:
+        return self.mode != "base"
+
+    @property
+    def uses_evaluator(self) -> bool:
+        # cerevla decides with it; frr_mod runs it in shadow (evidence logged, never applied)
+        return self.mode in ("cerevla", "frr_mod")
+
+    @property
+    def is_sim(self) -> bool:
+        return isinstance(self.robot, SimRobotConfig)
+
+    def validate(self) -> "DeployConfig":
+        if self.mode not in MODES:
+            raise InputError(None, f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise InputError(None, f"--fps must be positive, got {self.fps}")
+        if self.max_ticks < 1:
+            raise InputError(None, f"--max_ticks must be at least 1, got {self.max_ticks}")
+        p = self.policy
+        if p.path is not None and p.type == "scripted":
+            p.type = "lerobot"
+        if p.type not in ("scripted", "lerobot"):
+            raise InputError(None, f"--policy.type must be scripted or lerobot, got {p.type!r}")
+        if p.type == "scripted" and not self.is_sim:
+            raise InputError(None, "--policy.type=scripted drives the twin only; give --policy.path=DIR on a real robot")
+        if p.type == "lerobot":
+            if not p.path:
+                raise InputError(None, "--policy.type=lerobot needs --policy.path=DIR")
+            if not Path(p.path).is_dir():
+                raise InputError(p.path, "policy folder not found")
+        if p.replan_every < 1:
+            raise InputError(None, f"--policy.replan_every must be at least 1, got {p.replan_every}")
+        r = self.residual
+        if r.type not in ("stand_in", "frr", "none"):
+            raise InputError(None, f"--residual.type must be stand_in, frr or none, got {r.type!r}")
+        if self.uses_residual:
+            if r.type == "none":
+                raise InputError(None, f"--mode={self.mode} needs a residual (--residual.type=stand_in|frr)")
+            if r.type == "stand_in" and not self.is_sim:
+                raise InputError(None, "--residual.type=stand_in needs the twin's privileged expert; use --residual.type=frr on a real robot")
+            if r.type == "frr":
+                if not r.path:
+                    raise InputError(None, "--residual.type=frr needs --residual.path=DIR")
+                if not Path(r.path).exists():
+                    raise InputError(r.path, "FRR checkpoint not found")
+        if self.uses_evaluator:
+            if not self.h5:
+                raise InputError(None, f"--mode={self.mode} needs an H5 artifact: --h5=DIR/h5.json")
+            if not Path(self.h5).is_file():
+                raise InputError(self.h5, "no such file")
+        s = self.safety
+        for name in ("max_step", "gripper_max_step", "policy_deadline_s", "warmup_deadline_s"):
+            v = getattr(s, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(None, f"--safety.{name} must be positive and finite, got {v}")
+        for name in ("low", "high"):
+            v = getattr(s, name)
+            if v is not None and (len(v) != 6 or not all(math.isfinite(x) for x in v)):
+                raise InputError(None, f"--safety.{name} must be 6 finite values, got {v}")
+        if self.log.queue_size < 1:
+            raise InputError(None, f"--log.queue_size must be at least 1, got {self.log.queue_size}")
+        return self
+
+
+def parse_config(args: list[str]) -> DeployConfig:
+    """draccus parse; argparse-style errors become one `InputError` line (exit 2)."""
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            cfg = draccus.parse(DeployConfig, args=args)
+    except SystemExit as exc:
+        if exc.code in (0, None):  # --help
+            raise
+        lines = [ln for ln in err.getvalue().strip().splitlines() if ln.strip()]
+        msg = lines[-1] if lines else "invalid arguments"
+        raise InputError(None, msg.split("error: ", 1)[-1]) from None
+    except Exception as exc:  # draccus DecodingError / ParsingError
+        raise InputError(None, " ".join(str(exc).split())) from None
+    return cfg.validate()

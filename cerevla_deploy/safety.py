@@ -1,0 +1,104 @@
+"""The safety layer: the last thing every command passes before `send_action`, on every robot.
+
+Rules, in the order `SafetyLayer.filter` applies them:
+
+1. Non-finite commands never reach a motor. A non-finite governed action executes the nominal
+   action; a non-finite nominal action holds the present position.
+2. Joint limits: arm joints [-100, 100], gripper [0, 100] in follower units (LeRobot's
+   `RANGE_M100_100` / `RANGE_0_100`), or tighter configured limits.
+3. Maximum step per tick relative to the present position (LeRobot's `max_relative_target`
+   idea, as `lerobot.robots.utils.ensure_safe_goal_position`): the goal is clipped to
+   present +- max_step per joint. Applied last, so the goal never jumps, even when the
+   present position sits outside the limits (then the arm moves toward them by max_step).
+
+With the present position inside the limits the result satisfies both 2 and 3.
+`hold(present)` is the safe-stop command: the present position itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cerevla_data.errors import InputError
+
+ARM_RANGE = (-100.0, 100.0)
+GRIPPER_RANGE = (0.0, 100.0)
+ARM_RANGE_DEGREES = (-180.0, 180.0)
+
+OK = "ok"
+NONFINITE_GOVERNED = "nonfinite_governed"  # executed the nominal action instead
+NONFINITE_NOMINAL = "nonfinite_nominal"  # held the present position
+
+
+def follower_range(use_degrees: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    arm = ARM_RANGE_DEGREES if use_degrees else ARM_RANGE
+    return np.array([arm[0]] * 5 + [GRIPPER_RANGE[0]]), np.array([arm[1]] * 5 + [GRIPPER_RANGE[1]])
+
+
+@dataclass(frozen=True)
+class SafetyResult:
+    action: np.ndarray  # (6,) the goal to send
+    source: str  # OK | NONFINITE_GOVERNED | NONFINITE_NOMINAL
+    limit_clipped: bool
+    step_clipped: bool
+
+
+class SafetyLayer:
+    __slots__ = ("low", "high", "max_step", "counts")
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, max_step: np.ndarray):
+        self.low = np.asarray(low, dtype=np.float64).copy()
+        self.high = np.asarray(high, dtype=np.float64).copy()
+        self.max_step = np.asarray(max_step, dtype=np.float64).copy()
+        if self.low.shape != (6,) or self.high.shape != (6,) or self.max_step.shape != (6,):
+            raise ValueError("low, high and max_step need 6 values each")
+        if not (np.all(self.low < self.high) and np.all(self.max_step > 0)):
+            raise ValueError("need low < high and max_step > 0 per joint")
+        self.counts = {"limit_clipped": 0, "step_clipped": 0, NONFINITE_GOVERNED: 0, NONFINITE_NOMINAL: 0}
+
+    @classmethod
+    def from_config(cls, cfg, use_degrees: bool = False) -> "SafetyLayer":
+        """From a `SafetyConfig`; configured limits may only tighten the follower's range."""
+        low, high = follower_range(use_degrees)
+        if cfg.low is not None:
+            want = np.asarray(cfg.low, dtype=np.float64)
+            if np.any(want < low):
+                raise InputError(None, f"--safety.low {cfg.low} lies outside the follower range {low.tolist()}")
+            low = want
+        if cfg.high is not None:
+            want = np.asarray(cfg.high, dtype=np.float64)
+            if np.any(want > high):
+                raise InputError(None, f"--safety.high {cfg.high} lies outside the follower range {high.tolist()}")
+            high = want
+        if np.any(low >= high):
+            raise InputError(None, f"--safety.low must lie below --safety.high per joint ({low.tolist()} vs {high.tolist()})")
+        step = np.array([cfg.max_step] * 5 + [cfg.gripper_max_step], dtype=np.float64)
+        return cls(low, high, step)
+
+    def clip(self, goal: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, bool, bool]:
+        """Limits, then present +- max_step. `goal` and `present` must be finite."""
+        limited = np.clip(goal, self.low, self.high)
+        out = np.clip(limited, present - self.max_step, present + self.max_step)
+        return out, bool(np.any(limited != goal)), bool(np.any(out != limited))
+
+    def filter(self, governed: np.ndarray, nominal: np.ndarray, present: np.ndarray) -> SafetyResult:
+        """The command to send this tick. `present` is the position read this tick (finite)."""
+        source = OK
+        goal = governed
+        if not np.all(np.isfinite(goal)):
+            goal, source = nominal, NONFINITE_GOVERNED
+            if not np.all(np.isfinite(goal)):
+                goal, source = present, NONFINITE_NOMINAL
+        if source != OK:
+            self.counts[source] += 1
+        out, lim, step = self.clip(np.asarray(goal, dtype=np.float64), present)
+        self.counts["limit_clipped"] += lim
+        self.counts["step_clipped"] += step
+        return SafetyResult(out, source, lim, step)
+
+    @staticmethod
+    def hold(present: np.ndarray) -> np.ndarray:
+        """Safe-stop command: keep the present position."""
+        return np.array(present, dtype=np.float64)

@@ -1,0 +1,171 @@
+"""frames table -> FRR training tensors (context c_t of eq:frr_context, targets, normalization stats).
+
+One row per tick. The state history is built inside each episode with the first frame repeated
+at the start; the next-state target exists only where the episode has a next frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import polars as pl
+import torch
+
+from cerevla_data.errors import InputError
+from cerevla_models.frr.configuration_frr import FRRConfig
+
+REQUIRED = ("episode_index", "frame_index", "state", "eef_pos", "plan_age", "expert_chunk", "nominal_chunk")
+
+
+class Context(NamedTuple):
+    """Raw (unnormalized) FRR context; the model normalizes with the stats in its checkpoint."""
+
+    history: torch.Tensor  # (B, H, state_dim) s_{t-H+1:t}, follower units and m
+    plan: torch.Tensor  # (B, chunk, action_dim) shifted, zero-padded nominal plan
+    valid: torch.Tensor  # (B, chunk) bool: rows of the plan that are not padding
+    task: torch.Tensor  # (B,) long
+    age: torch.Tensor  # (B,) plan age / (R - 1)
+    visual: torch.Tensor  # (B, visual_dim)
+
+    @property
+    def a_nominal(self) -> torch.Tensor:
+        return self.plan[:, 0]
+
+    def index(self, idx: torch.Tensor) -> "Context":
+        return Context(*(t[idx] for t in self))
+
+
+@dataclass
+class FRRData:
+    context: Context
+    expert: torch.Tensor  # (N, chunk, action_dim) A^E
+    next_delta: torch.Tensor  # (N, state_dim) s_{t+1} - s_t
+    has_next: torch.Tensor  # (N,) bool
+    progress: torch.Tensor  # (N,) t / (T - 1); a target on successful episodes only
+    value: torch.Tensor  # (N,) discounted success return
+    success: torch.Tensor  # (N,) bool: the episode succeeded
+    has_outcome: torch.Tensor  # (N,) bool: the table says whether the episode succeeded
+    episode: np.ndarray  # (N,) episode_index, to split by episode
+
+    def __len__(self) -> int:
+        return len(self.episode)
+
+    def index(self, idx: torch.Tensor) -> "FRRData":
+        rows = idx.numpy()
+        return FRRData(self.context.index(idx), self.expert[idx], self.next_delta[idx], self.has_next[idx],
+                       self.progress[idx], self.value[idx], self.success[idx], self.has_outcome[idx],
+                       self.episode[rows])
+
+
+def read_frames(path: str | Path) -> pl.DataFrame:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    with open(path, "rb") as f:
+        if f.read(64).startswith(b"version https://git-lfs"):
+            raise InputError(path, "is a Git LFS pointer, not Parquet (run `git lfs pull`)")
+    try:
+        return pl.read_parquet(path)
+    except (OSError, pl.exceptions.PolarsError) as err:
+        raise InputError(path, f"not a readable Parquet file ({err.__class__.__name__})") from None
+
+
+def _matrix(frames: pl.DataFrame, col: str, path: Path | None) -> np.ndarray:
+    """A list column as a dense (n, width) float32 array; ragged, null or non-finite -> InputError."""
+    s = frames.get_column(col)
+    if not isinstance(s.dtype, (pl.List, pl.Array)):
+        raise InputError(path, f"column {col!r} must be a list of floats, got {s.dtype}")
+    if s.null_count():
+        raise InputError(path, f"column {col!r} has {s.null_count()} null rows")
+    lengths = s.list.len() if isinstance(s.dtype, pl.List) else pl.Series([s.dtype.size] * len(s))
+    width = int(lengths.min())
+    if width != int(lengths.max()) or width == 0:
+        raise InputError(path, f"column {col!r} has rows of different or zero length")
+    values = s.explode().cast(pl.Float32).to_numpy()
+    if len(values) != len(s) * width or not np.all(np.isfinite(values)):
+        raise InputError(path, f"column {col!r} has non-finite or null values")
+    return values.reshape(len(s), width)
+
+
+def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = None) -> FRRData:
+    """Check a frames table and build the tensors; `cfg` supplies history, R and the chunk shape."""
+    missing = [c for c in REQUIRED + ((cfg.visual_column,) if cfg.visual_column else ()) if c not in frames.columns]
+    if missing:
+        raise InputError(path, f"missing column(s): {', '.join(missing)}")
+    if frames.height == 0:
+        raise InputError(path, "no rows")
+    frames = frames.sort("episode_index", "frame_index")
+    state = np.concatenate([_matrix(frames, "state", path), _matrix(frames, "eef_pos", path)], axis=1)
+    if state.shape[1] != cfg.state_dim:
+        raise InputError(path, f"state + eef_pos have {state.shape[1]} values, config expects {cfg.state_dim}")
+    shape = (frames.height, cfg.chunk_len, cfg.action_dim)
+    chunks = {}
+    for col in ("expert_chunk", "nominal_chunk"):
+        m = _matrix(frames, col, path)
+        if m.shape[1] != cfg.chunk_len * cfg.action_dim:
+            raise InputError(path, f"column {col!r} has {m.shape[1]} values per row, expected "
+                                   f"{cfg.chunk_len} x {cfg.action_dim}")
+        chunks[col] = m.reshape(shape)
+    age = frames.get_column("plan_age").to_numpy().astype(np.int64)
+    if age.min() < 0 or age.max() >= cfg.replan_every:
+        raise InputError(path, f"plan_age outside 0..{cfg.replan_every - 1} (R = {cfg.replan_every})")
+    task = frames.get_column("task_index").to_numpy() if "task_index" in frames.columns else np.zeros(frames.height, np.int64)
+    if task.min() < 0 or task.max() >= cfg.n_tasks:
+        raise InputError(path, f"task_index outside 0..{cfg.n_tasks - 1}")
+    visual = _matrix(frames, cfg.visual_column, path) if cfg.visual_column else np.zeros((frames.height, 0), np.float32)
+    if visual.shape[1] != cfg.visual_dim:
+        raise InputError(path, f"visual context has {visual.shape[1]} values, config expects {cfg.visual_dim}")
+
+    episode = frames.get_column("episode_index").to_numpy()
+    frame = frames.get_column("frame_index").to_numpy()
+    start = np.r_[0, np.flatnonzero(np.diff(episode)) + 1]  # first row of each episode
+    first = np.repeat(start, np.diff(np.r_[start, len(episode)]))
+    rows = np.arange(len(episode))
+    hist_idx = np.maximum(rows[:, None] - np.arange(cfg.history - 1, -1, -1)[None, :], first[:, None])
+    nxt = np.minimum(rows + 1, len(episode) - 1)
+    has_next = (episode[nxt] == episode) & (frame[nxt] == frame + 1)
+    length = np.repeat(np.diff(np.r_[start, len(episode)]), np.diff(np.r_[start, len(episode)]))
+    t = rows - first
+    if "success" in frames.columns and frames.get_column("success").null_count() == 0:
+        success = frames.get_column("success").to_numpy().astype(bool)
+        has_outcome = np.ones(len(rows), bool)
+    else:  # no outcome recorded: progress and value stay unsupervised
+        success, has_outcome = np.zeros(len(rows), bool), np.zeros(len(rows), bool)
+    progress = np.where(success, t / np.maximum(length - 1, 1), 0.0)
+    value = success * cfg.value_discount ** (length - 1 - t)
+
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+    ctx = Context(
+        history=f32(state[hist_idx]),
+        plan=f32(chunks["nominal_chunk"]),
+        valid=torch.from_numpy(np.arange(cfg.chunk_len)[None, :] < (cfg.chunk_len - age)[:, None]),
+        task=torch.from_numpy(task.astype(np.int64)),
+        age=f32(age / max(cfg.replan_every - 1, 1)),
+        visual=f32(visual),
+    )
+    return FRRData(ctx, f32(chunks["expert_chunk"]), f32(state[nxt] - state), torch.from_numpy(has_next),
+                   f32(progress), f32(value), torch.from_numpy(success), torch.from_numpy(has_outcome), episode)
+
+
+def compute_stats(data: FRRData, cfg: FRRConfig) -> dict[str, torch.Tensor]:
+    """Normalization statistics and the residual scales s_Delta, from the training rows only."""
+    ctx = data.context
+    state = ctx.history[:, -1]
+    valid = ctx.valid
+    plan = ctx.plan[valid]  # (n_valid, action_dim)
+    rel = (ctx.plan - state[:, None, : cfg.action_dim])[valid]
+    residual = (data.expert - ctx.plan)[valid].abs().numpy()
+    delta = data.next_delta[data.has_next] if data.has_next.any() else torch.zeros(1, cfg.state_dim)
+    std = lambda x, floor: x.std(0, unbiased=False).clamp_min(floor) if len(x) > 1 else torch.ones(x.shape[1])  # noqa: E731
+    return {
+        "state_mean": state.mean(0), "state_std": std(state, 1e-3),
+        "delta_std": std(delta, 1e-4),
+        "action_mean": plan.mean(0), "action_std": std(plan, 1e-3),
+        "plan_rel_std": std(rel, 1e-3),
+        "visual_mean": ctx.visual.mean(0), "visual_std": std(ctx.visual, 1e-3),
+        # numpy: torch.quantile refuses inputs over 2^24 values
+        "residual_scale": torch.from_numpy(np.percentile(residual, cfg.residual_percentile, axis=0)).float().clamp_min(0.1),
+    }

@@ -1,0 +1,217 @@
+"""FRR network: context encoder, conditional flow-matching velocity field, auxiliary heads.
+
+eq:flow_loss: R* = clip((A^E - Abar^N) / s_Delta, -1, 1), R_u = (1-u) eps + u R*,
+L = MSE_M(v(R_u, u, c, m), R* - eps). The normalization stats and s_Delta are buffers, so
+they travel inside `model.safetensors`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from cerevla_data.atomic import atomic_path
+from cerevla_models.frr.configuration_frr import FRRConfig
+from cerevla_models.frr.dataset import Context, FRRData
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+STATS = ("state_mean", "state_std", "delta_std", "action_mean", "action_std", "plan_rel_std",
+         "visual_mean", "visual_std", "residual_scale")
+
+
+def _mlp(d_in: int, d_hidden: int, d_out: int, zero_out: bool = False) -> nn.Sequential:
+    out = nn.Linear(d_hidden, d_out)
+    if zero_out:  # start at the "no change" output (zero velocity, a_ref = a_N)
+        nn.init.zeros_(out.weight)
+        nn.init.zeros_(out.bias)
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), out)
+
+
+class FiLMBlock(nn.Module):
+    """Pre-norm residual MLP whose normalized input is scaled and shifted by the condition."""
+
+    def __init__(self, width: int, cond_dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.film = nn.Linear(cond_dim, 2 * width)
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+        self.mlp = _mlp(width, 2 * width, width)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, shift = self.film(cond).chunk(2, dim=-1)
+        return x + self.mlp(self.norm(x) * (1 + scale) + shift)
+
+
+class FRRModel(nn.Module):
+    HEADS = ("ref", "alpha", "dynamics", "risk", "recovery", "progress", "value")
+
+    def __init__(self, cfg: FRRConfig):
+        super().__init__()
+        self.cfg = cfg
+        A, S, V = cfg.action_dim, cfg.state_dim, cfg.visual_dim
+        for name, dim in zip(STATS, (S, S, S, A, A, A, V, V, A)):
+            init = torch.ones(dim) if name.endswith(("std", "scale")) else torch.zeros(dim)
+            self.register_buffer(name, init)
+        low, high = torch.tensor(cfg.action_low), torch.tensor(cfg.action_high)
+        self.register_buffer("action_low", low, persistent=False)
+        self.register_buffer("action_high", high, persistent=False)
+        flat = cfg.chunk_len * A
+        d_ctx = S * cfg.history + 2 * flat + A + cfg.n_tasks + 1 + V
+        H, W = cfg.hidden_dim, cfg.flow_width
+        self.encoder = nn.Sequential(nn.Linear(d_ctx, H), nn.GELU(), nn.Linear(H, H), nn.GELU(), nn.Linear(H, H), nn.LayerNorm(H))
+        self.time_mlp = _mlp(cfg.time_embed_dim, H, H)
+        self.mode_embed = nn.Embedding(2, H)
+        self.flow_in = nn.Linear(flat, W)
+        self.blocks = nn.ModuleList(FiLMBlock(W, H) for _ in range(cfg.flow_blocks))
+        self.flow_out = nn.Sequential(nn.LayerNorm(W), nn.Linear(W, flat))
+        nn.init.zeros_(self.flow_out[1].weight)
+        nn.init.zeros_(self.flow_out[1].bias)
+        dims = {"ref": A, "dynamics": S}
+        self.heads = nn.ModuleDict({h: _mlp(H, H, dims.get(h, 1), zero_out=h == "ref") for h in self.HEADS})
+
+    # -- units -----------------------------------------------------------------------------
+    def set_stats(self, stats: dict[str, torch.Tensor]) -> None:
+        for name in STATS:
+            getattr(self, name).copy_(stats[name])
+
+    def to_unit(self, a: torch.Tensor) -> torch.Tensor:
+        """Follower units -> normalized action units [-1, 1] (the reference head's range)."""
+        return 2 * (a - self.action_low) / (self.action_high - self.action_low) - 1
+
+    @property
+    def unit_scale(self) -> torch.Tensor:
+        """s_Delta in normalized action units."""
+        return 2 * self.residual_scale / (self.action_high - self.action_low)
+
+    # -- context ---------------------------------------------------------------------------
+    def encode(self, ctx: Context) -> torch.Tensor:
+        A = self.cfg.action_dim
+        s_t = ctx.history[:, -1]
+        # Past states relative to now, in units of a typical one-tick change: the motion since
+        # the replan is what makes the shifted plan stale.
+        past = (ctx.history[:, :-1] - s_t[:, None]) / self.delta_std
+        valid = ctx.valid[..., None].to(ctx.plan.dtype)
+        plan = (ctx.plan - self.action_mean) / self.action_std * valid
+        plan_rel = (ctx.plan - s_t[:, None, :A]) / self.plan_rel_std * valid
+        parts = [
+            (s_t - self.state_mean) / self.state_std, past.flatten(1), plan.flatten(1), plan_rel.flatten(1),
+            (ctx.a_nominal - self.action_mean) / self.action_std,
+            F.one_hot(ctx.task, self.cfg.n_tasks).to(s_t.dtype), ctx.age[:, None],
+            (ctx.visual - self.visual_mean) / self.visual_std,
+        ]
+        return self.encoder(torch.cat(parts, dim=1))
+
+    def head_outputs(self, c: torch.Tensor, ctx: Context) -> dict[str, torch.Tensor]:
+        """Raw head outputs (logits) plus `a_ref` = tanh(f_ref(c)), with f_ref = atanh(a_N) + g(c)
+        so an untrained head refers to the nominal action."""
+        out = {h: self.heads[h](c) for h in self.HEADS}
+        a_n = self.to_unit(ctx.a_nominal).clamp(-0.999, 0.999)
+        out["a_ref"] = torch.tanh(torch.atanh(a_n) + out["ref"])
+        return out
+
+    def generation_mode(self, heads: dict[str, torch.Tensor]) -> torch.Tensor:
+        """m_t at inference: correct when the risk or the recovery head says so."""
+        return ((heads["risk"][:, 0] > 0) | (heads["recovery"][:, 0] > 0)).long()
+
+    # -- flow ------------------------------------------------------------------------------
+    def _time_embedding(self, u: torch.Tensor) -> torch.Tensor:
+        half = self.cfg.time_embed_dim // 2
+        freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=u.dtype, device=u.device) / half)
+        ang = u[:, None] * 1000.0 * freqs[None]
+        return torch.cat([ang.sin(), ang.cos()], dim=1)
+
+    def velocity(self, r_u: torch.Tensor, u: torch.Tensor, c: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        cond = F.gelu(c + self.time_mlp(self._time_embedding(u)) + self.mode_embed(m))
+        x = self.flow_in(r_u.flatten(1))
+        for block in self.blocks:
+            x = block(x, cond)
+        return self.flow_out(x).view_as(r_u)
+
+    @torch.no_grad()
+    def sample(self, c: torch.Tensor, m: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """(B, n_candidates, chunk, A) normalized residuals by Heun's method from u = 0 to 1; the
+        candidates of a tick share one batched forward per velocity evaluation."""
+        cfg = self.cfg
+        n, steps = cfg.n_candidates, cfg.heun_steps
+        c, m = c.repeat_interleave(n, 0), m.repeat_interleave(n, 0)
+        x = torch.randn(len(c), cfg.chunk_len, cfg.action_dim, generator=generator, device=c.device, dtype=c.dtype)
+        h = 1.0 / steps
+        for k in range(steps):
+            u0 = torch.full((len(c),), k * h, dtype=c.dtype, device=c.device)
+            v0 = self.velocity(x, u0, c, m)
+            v1 = self.velocity(x + h * v0, u0 + h, c, m)
+            x = x + 0.5 * h * (v0 + v1)
+        return x.view(-1, n, cfg.chunk_len, cfg.action_dim)
+
+    # -- training --------------------------------------------------------------------------
+    def targets(self, batch: FRRData) -> dict[str, torch.Tensor]:
+        """R*, its mask, and the labels the heads learn (all functions of the recorded data)."""
+        cfg, ctx = self.cfg, batch.context
+        valid = ctx.valid[..., None]
+        r_star = ((batch.expert - ctx.plan) / self.residual_scale).clamp(-1, 1) * valid
+        interval = ctx.valid[:, : cfg.replan_every]
+        # risk: executing the cached plan as is drifts off the expert within this replan interval
+        drift = r_star[:, : cfg.replan_every].abs().amax(-1)
+        risk = ((drift > cfg.correction_threshold) & interval).any(1)
+        # recovery: expert and plan disagree on the gripper phase (grasp / release / regrasp)
+        grip = (batch.expert - ctx.plan)[:, : cfg.replan_every, -1].abs()
+        recovery = ((grip > cfg.gripper_phase_units) & interval).any(1)
+        return {
+            "r_star": r_star, "mask": valid.expand_as(r_star).to(r_star.dtype),
+            "risk": risk.to(r_star.dtype), "recovery": recovery.to(r_star.dtype),
+            "mode": (risk | recovery).long(),
+            # alpha: full strength once the needed first-action correction reaches the
+            # threshold; below it the residual is mostly sampling noise and is damped
+            "alpha": (r_star[:, 0].abs().amax(-1) / cfg.correction_threshold).clamp(max=1.0),
+            "a_ref": self.to_unit(batch.expert[:, 0]),
+        }
+
+    def loss(self, batch: FRRData, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        t = self.targets(batch)
+        c = self.encode(batch.context)
+        r_star, mask = t["r_star"], t["mask"]
+        eps = torch.randn(r_star.shape, generator=generator, dtype=r_star.dtype, device=r_star.device)
+        u = torch.rand(len(r_star), generator=generator, dtype=r_star.dtype, device=r_star.device)
+        r_u = (1 - u[:, None, None]) * eps + u[:, None, None] * r_star
+        v = self.velocity(r_u, u, c, t["mode"])
+        flow = (mask * (v - (r_star - eps)) ** 2).sum() / mask.sum().clamp_min(1)
+        heads = self.head_outputs(c, batch.context)
+        ref = (((heads["a_ref"] - t["a_ref"]) / self.unit_scale) ** 2).mean()  # error in units of s_Delta
+        bce = lambda logit, y, w=None: F.binary_cross_entropy_with_logits(logit[:, 0], y, weight=w)  # noqa: E731
+        has_next = batch.has_next.to(v.dtype)
+        dyn = (((heads["dynamics"] - batch.next_delta / self.delta_std) ** 2).mean(1) * has_next).sum() / has_next.sum().clamp_min(1)
+        success, outcome = batch.success.to(v.dtype), batch.has_outcome.to(v.dtype)
+        parts = {
+            "flow": flow, "ref": ref,
+            "alpha": bce(heads["alpha"], t["alpha"]),
+            "dynamics": dyn,
+            "risk": bce(heads["risk"], t["risk"]),
+            "recovery": bce(heads["recovery"], t["recovery"]),
+            # sum / count of supervised rows, so a batch without any contributes zero
+            "progress": bce(heads["progress"], batch.progress, success) * len(success) / success.sum().clamp_min(1),
+            "value": bce(heads["value"], batch.value, outcome) * len(outcome) / outcome.sum().clamp_min(1),
+        }
+        total = flow + ref + self.cfg.aux_weight * sum(v for k, v in parts.items() if k not in ("flow", "ref"))
+        return total, {k: float(v) for k, v in parts.items()}
+
+    # -- checkpoint ------------------------------------------------------------------------
+    def save_pretrained(self, out: Path) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        with atomic_path(out / WEIGHTS_NAME) as tmp:
+            save_file(state, str(tmp), metadata={"format": "cerevla.frr"})
+        with atomic_path(out / CONFIG_NAME) as tmp:
+            self.cfg.save(tmp)
+
+    @classmethod
+    def from_pretrained(cls, path: Path, device: str = "cpu") -> "FRRModel":
+        model = cls(FRRConfig.load(path / CONFIG_NAME))
+        model.load_state_dict(load_file(str(path / WEIGHTS_NAME), device=device))
+        return model.to(device).eval()
