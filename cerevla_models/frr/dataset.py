@@ -37,6 +37,9 @@ class Context(NamedTuple):
     def index(self, idx: torch.Tensor) -> "Context":
         return Context(*(t[idx] for t in self))
 
+    def to(self, device: torch.device | str) -> "Context":
+        return Context(*(t.to(device) for t in self))
+
 
 @dataclass
 class FRRData:
@@ -53,11 +56,19 @@ class FRRData:
     def __len__(self) -> int:
         return len(self.episode)
 
+    def _map(self, fn) -> "FRRData":
+        return FRRData(fn(self.context), *(fn(getattr(self, f)) for f in _TENSOR_FIELDS), self.episode)
+
     def index(self, idx: torch.Tensor) -> "FRRData":
-        rows = idx.numpy()
-        return FRRData(self.context.index(idx), self.expert[idx], self.next_delta[idx], self.has_next[idx],
-                       self.progress[idx], self.value[idx], self.success[idx], self.has_outcome[idx],
-                       self.episode[rows])
+        out = self._map(lambda t: t.index(idx) if isinstance(t, Context) else t[idx])
+        out.episode = self.episode[idx.cpu().numpy()]
+        return out
+
+    def to(self, device: torch.device | str) -> "FRRData":
+        return self._map(lambda t: t.to(device))
+
+
+_TENSOR_FIELDS = ("expert", "next_delta", "has_next", "progress", "value", "success", "has_outcome")
 
 
 def read_frames(path: str | Path) -> pl.DataFrame:
@@ -76,11 +87,11 @@ def read_frames(path: str | Path) -> pl.DataFrame:
 def _matrix(frames: pl.DataFrame, col: str, path: Path | None) -> np.ndarray:
     """A list column as a dense (n, width) float32 array; ragged, null or non-finite -> InputError."""
     s = frames.get_column(col)
-    if not isinstance(s.dtype, (pl.List, pl.Array)):
+    if not isinstance(s.dtype, pl.List):
         raise InputError(path, f"column {col!r} must be a list of floats, got {s.dtype}")
     if s.null_count():
         raise InputError(path, f"column {col!r} has {s.null_count()} null rows")
-    lengths = s.list.len() if isinstance(s.dtype, pl.List) else pl.Series([s.dtype.size] * len(s))
+    lengths = s.list.len()
     width = int(lengths.min())
     if width != int(lengths.max()) or width == 0:
         raise InputError(path, f"column {col!r} has rows of different or zero length")
@@ -88,6 +99,32 @@ def _matrix(frames: pl.DataFrame, col: str, path: Path | None) -> np.ndarray:
     if len(values) != len(s) * width or not np.all(np.isfinite(values)):
         raise InputError(path, f"column {col!r} has non-finite or null values")
     return values.reshape(len(s), width)
+
+
+def config_for_frames(frames: pl.DataFrame, path: Path | None = None, **overrides) -> FRRConfig:
+    """An FRRConfig whose shapes match the table: action = joint-position targets (the width of
+    `state`), chunk length from `expert_chunk`, tasks from `task_index`."""
+    missing = [c for c in REQUIRED if c not in frames.columns]
+    if missing:
+        raise InputError(path, f"missing column(s): {', '.join(missing)}")
+    if frames.height == 0:
+        raise InputError(path, "no rows")
+    def width(col: str) -> int:
+        s = frames.get_column(col)
+        if not isinstance(s.dtype, pl.List):
+            raise InputError(path, f"column {col!r} must be a list of floats, got {s.dtype}")
+        return int(s.list.len().max() or 0)
+
+    action_dim = width("state")
+    chunk_values = width("expert_chunk")
+    if chunk_values % action_dim:
+        raise InputError(path, f"expert_chunk has {chunk_values} values, not a multiple of the action size {action_dim}")
+    cfg = dict(action_dim=action_dim, state_dim=action_dim + width("eef_pos"), chunk_len=chunk_values // action_dim)
+    if "task_index" in frames.columns:
+        cfg["n_tasks"] = int(frames.get_column("task_index").max()) + 1
+    if overrides.get("visual_column"):
+        cfg["visual_dim"] = width(overrides["visual_column"]) if overrides["visual_column"] in frames.columns else 0
+    return FRRConfig(**{**cfg, **overrides})
 
 
 def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = None) -> FRRData:

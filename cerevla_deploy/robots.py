@@ -1,0 +1,170 @@
+"""A small robot interface for the deploy loop, over the twin or LeRobot's own SO-101 follower.
+
+    robot.connect(); obs = robot.get_observation(); sent = robot.send_action(goal); robot.disconnect()
+
+Goals and states are (6,) arrays in the follower's order and units (`shoulder_pan.pos` ...
+`gripper.pos`; arm [-100, 100], gripper [0, 100] with `use_degrees=False`). Any exception
+from `get_observation` / `send_action` means the bus is gone: the loop stops safely.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cerevla_data.errors import InputError
+from cerevla_data.sim.units import ACTION_NAMES
+
+MOTORS = tuple(name.removesuffix(".pos") for name in ACTION_NAMES)
+
+
+@dataclass
+class RobotObs:
+    state: np.ndarray  # (6,) present joint positions, follower units
+    raw: dict[str, Any]  # LeRobot-style observation (`<motor>.pos` floats, camera frames)
+    eef_pos: np.ndarray | None = None  # (3,) m, when the robot knows it (the twin)
+    env_state: np.ndarray | None = None  # (6,) orange xyz + goal xyz, m (the twin)
+    stage: int | None = None
+    sim: Any = field(default=None, repr=False)  # the twin's own Observation (twin policies)
+
+
+class Robot(abc.ABC):
+    name: str = "robot"
+    is_sim: bool = False
+    use_degrees: bool = False
+
+    @abc.abstractmethod
+    def connect(self) -> None: ...
+
+    @abc.abstractmethod
+    def get_observation(self) -> RobotObs: ...
+
+    @abc.abstractmethod
+    def send_action(self, goal: np.ndarray) -> np.ndarray:
+        """Send goal positions; returns what was actually sent."""
+
+    @abc.abstractmethod
+    def disconnect(self) -> None: ...
+
+    def is_success(self) -> bool | None:
+        return None
+
+    def time_up(self) -> bool:
+        return False
+
+
+class SimRobot(Robot):
+    """The MuJoCo twin as a robot: `send_action` steps it one control tick (1/30 s)."""
+
+    name = "sim"
+    is_sim = True
+
+    def __init__(self, twin=None, seed: int = 0, task: str = "so101_orange_basket"):
+        from cerevla_data.sim.twin import Twin
+
+        self.twin = twin if twin is not None else Twin(task)
+        self.seed = seed
+        self._obs = None
+        self.connected = False
+
+    def connect(self) -> None:
+        self._obs = self.twin.reset(self.seed)
+        self.connected = True
+
+    def get_observation(self) -> RobotObs:
+        o = self._obs
+        return RobotObs(o.joints.copy(), o.as_dict(), o.eef_pos.copy(), o.env_state.copy(), int(o.stage), o)
+
+    def send_action(self, goal: np.ndarray) -> np.ndarray:
+        goal = np.asarray(goal, dtype=np.float64)
+        self._obs = self.twin.step(goal)
+        return goal
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+    def is_success(self) -> bool:
+        return bool(self.twin.is_success())
+
+    def time_up(self) -> bool:
+        return bool(self.twin.time_up())
+
+
+class LeRobotFollower(Robot):
+    """LeRobot's `SO101Follower` (or any LeRobot robot with the six `<motor>.pos` features).
+
+    `connect()` never runs LeRobot's interactive calibration: an arm without a matching
+    calibration file is an error (run `lerobot-calibrate` first). `disconnect()` is LeRobot's,
+    which disables torque when `disable_torque_on_disconnect` (the default) is set.
+    """
+
+    name = "so101_follower"
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.use_degrees = bool(getattr(getattr(robot, "config", None), "use_degrees", False))
+        missing = [k for k in ACTION_NAMES if k not in robot.action_features]
+        if missing:
+            raise InputError(None, f"robot {robot} lacks action feature(s) {', '.join(missing)}")
+
+    @classmethod
+    def from_config(cls, cfg) -> "LeRobotFollower":
+        """From a `SO101RobotConfig`; builds LeRobot's own config and robot."""
+        from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
+
+        cameras = {}
+        if cfg.cameras:
+            import draccus
+            from lerobot.cameras import CameraConfig
+
+            try:
+                cameras = {k: draccus.decode(CameraConfig, v) for k, v in dict(cfg.cameras).items()}
+            except Exception as err:
+                raise InputError(None, f"--robot.cameras: {' '.join(str(err).split())}") from None
+        kwargs = dict(
+            port=cfg.port, id=cfg.id, use_degrees=cfg.use_degrees, cameras=cameras,
+            disable_torque_on_disconnect=cfg.disable_torque_on_disconnect,
+            max_relative_target=cfg.max_relative_target, num_read_retries=cfg.num_read_retries,
+        )
+        if cfg.calibration_dir:
+            from pathlib import Path
+
+            kwargs["calibration_dir"] = Path(cfg.calibration_dir)
+        return cls(SO101Follower(SO101FollowerConfig(**kwargs)))
+
+    def connect(self) -> None:
+        self.robot.connect(calibrate=False)
+        if not self.robot.is_calibrated:
+            self.disconnect()
+            raise InputError(getattr(self.robot, "calibration_fpath", None),
+                             "arm not calibrated for this id: run `lerobot-calibrate --robot.type=so101_follower "
+                             "--robot.port=... --robot.id=...` first")
+
+    def get_observation(self) -> RobotObs:
+        raw = self.robot.get_observation()
+        state = np.array([raw[k] for k in ACTION_NAMES], dtype=np.float64)
+        return RobotObs(state, raw)
+
+    def send_action(self, goal: np.ndarray) -> np.ndarray:
+        sent = self.robot.send_action({k: float(v) for k, v in zip(ACTION_NAMES, goal)})
+        return np.array([sent.get(k, np.nan) for k in ACTION_NAMES], dtype=np.float64)
+
+    def disconnect(self) -> None:
+        if self.robot.is_connected:
+            self.robot.disconnect()
+
+
+def make_robot(cfg) -> Robot:
+    from cerevla_deploy.configuration_deploy import SimRobotConfig, SO101RobotConfig
+
+    if isinstance(cfg, SimRobotConfig):
+        try:
+            return SimRobot(seed=cfg.seed, task=cfg.task)
+        except (KeyError, ValueError) as err:
+            raise InputError(None, f"--robot.task: {err}") from None
+    if isinstance(cfg, SO101RobotConfig):
+        return LeRobotFollower.from_config(cfg)
+    raise InputError(None, f"unknown robot config {type(cfg).__name__}")
