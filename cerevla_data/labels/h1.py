@@ -9,6 +9,7 @@ so the geometric predictor here and the learned RSSM (cerevla_models) are interc
 from __future__ import annotations
 
 from functools import cached_property
+from importlib.metadata import entry_points
 from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 import mujoco
@@ -254,11 +255,18 @@ def _geometric(arg: str) -> H1Provider:
 register_h1("geometric", _geometric)
 
 
+def _plugin(kind: str) -> Callable[[str], H1Provider] | None:
+    """Providers of other packages, declared as entry points (group `cerevla.h1_providers`):
+    cerevla_models declares "rssm" there, so this package never imports it by name."""
+    for ep in entry_points(group="cerevla.h1_providers", name=kind):
+        return ep.load()
+    return None
+
+
 def make_h1(spec: str) -> H1Provider:
-    """A provider from a spec: "geometric", or "rssm:DIR" once cerevla_models has registered it."""
+    """A provider from a spec: "geometric", or "rssm:DIR" (a checkpoint of `cerevla-models train-rssm`)."""
     kind, _, arg = spec.partition(":")
-    factory = _FACTORIES.get(kind)
+    factory = _FACTORIES.get(kind) or _plugin(kind)
     if factory is None:
-        hint = " (rssm:DIR needs cerevla_models: import cerevla_models to register it)" if kind == "rssm" else ""
-        raise InputError(None, f"unknown H1 provider {spec!r}; known: {', '.join(sorted(_FACTORIES))}{hint}")
+        raise InputError(None, f"unknown H1 provider {spec!r}; known: {', '.join(sorted(_FACTORIES))}, rssm:DIR")
     return factory(arg)

@@ -1,0 +1,72 @@
+"""`cerevla-models train-rssm frames.parquet --out DIR`: train the RSSM behind H1 (eq:belief).
+
+Writes DIR/model.safetensors, DIR/config.json and DIR/normalization.json (no pickle); the
+folder is then an H1 provider: `cerevla-data label ... --h1 rssm:DIR`. Same input and seed ->
+identical weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import polars as pl
+
+from cerevla_data.cli.runner import add_common
+from cerevla_data.errors import InputError
+from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
+from cerevla_models.rssm.training import count_params, prepare, train
+
+
+def read_frames(path: Path) -> pl.DataFrame:
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    with open(path, "rb") as f:
+        if f.read(64).startswith(b"version https://git-lfs"):
+            raise InputError(path, "is a Git LFS pointer, not Parquet (run `git lfs pull`)")
+    try:
+        return pl.read_parquet(path)
+    except (OSError, pl.exceptions.PolarsError) as err:
+        raise InputError(path, f"not a readable Parquet file ({err.__class__.__name__})") from None
+
+
+def handle(args: argparse.Namespace) -> dict:
+    for name in ("steps", "batch_size", "window"):
+        if getattr(args, name) < 1:
+            raise InputError(None, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    t0 = time.perf_counter()
+    frames = read_frames(args.frames)
+    n_tasks = int(frames.get_column("task_index").max()) + 1 if "task_index" in frames.columns and frames.height else 1
+    cfg = RSSMConfig(n_tasks=max(n_tasks, 1), hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
+    data = prepare(frames, cfg, str(args.frames))
+    tcfg = RSSMTrainConfig(steps=args.steps, batch_size=args.batch_size, window=args.window, lr=args.lr, seed=args.seed)
+    result = train(data, cfg, tcfg, progress=not args.json)
+    result.model.save_pretrained(args.out)
+    summary = {
+        "out": str(args.out), "rows": len(data), "episodes": int(len(data.starts)), "steps": tcfg.steps, "seed": tcfg.seed,
+        "params": count_params(result.model), "initial_loss": round(result.initial_loss, 4),
+        "final_loss": round(result.final_loss, 4), "final_parts": {k: round(v, 4) for k, v in result.parts.items()},
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+    (Path(args.out) / "training.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    if not args.json:
+        print(f"wrote {args.out}: {summary['params']} parameters, loss {summary['initial_loss']:.3f} -> "
+              f"{summary['final_loss']:.3f} over {tcfg.steps} steps on {len(data)} ticks")
+    return summary
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-rssm", help="train the RSSM H1 provider on a frames table", description=__doc__)
+    p.add_argument("frames", type=Path, help="frames.parquet (state, eef_pos, env_state, action, action_nominal, stage, ...)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint folder (model.safetensors, config.json, normalization.json)")
+    p.add_argument("--steps", type=int, default=RSSMTrainConfig.steps)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=RSSMTrainConfig.batch_size, help="windows per step")
+    p.add_argument("--window", type=int, default=RSSMTrainConfig.window, help="ticks per training window")
+    p.add_argument("--lr", type=float, default=RSSMTrainConfig.lr)
+    p.add_argument("--hidden-dim", type=int, default=RSSMConfig.hidden_dim)
+    p.add_argument("--latent-dim", type=int, default=RSSMConfig.latent_dim)
+    add_common(p)
+    p.set_defaults(func=handle)

@@ -1,0 +1,84 @@
+"""RSSM configuration (a typed dataclass stored as `config.json` next to the weights)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class RSSMConfig:
+    # -- shapes (set from the frames table at training time) -------------------------------
+    action_dim: int = 6  # SO-101: 5 arm joints + gripper, follower units
+    robot_dim: int = 9  # robot state: joint positions (6) + grasp point (3, m)
+    relation_dim: int = 7  # r_t (eq:h1_score), metres
+    plan_window: int = 5  # nominal-plan window (nominal_chunk[:5], else a_N repeated)
+    replan_every: int = 5  # R: plan phase = plan_age mod R (one-hot), age = plan_age / (R - 1)
+    n_tasks: int = 1
+    visual_dim: int = 0  # visual context: 0 for the state-only twin
+    # -- network ---------------------------------------------------------------------------
+    embed_dim: int = 64  # e_t = E(x_t)
+    hidden_dim: int = 128  # GRU belief h_t
+    latent_dim: int = 16  # z_t, diagonal Gaussian
+    mlp_dim: int = 128
+    min_std: float = 0.1
+    # -- losses ----------------------------------------------------------------------------
+    free_nats: float = 1.0  # KL per tick is clamped from below at this value
+    kl_beta: float = 1.0
+    recon_weight: float = 1.0
+    robot_change_weight: float = 1.0
+    relation_change_weight: float = 2.0
+    predicate_weight: float = 0.1  # stage (3-way CE) and grasp (BCE)
+    grasp_distance: float = 0.03  # m: grasp := stage == place and |obj - eef| < this
+    # -- inference -------------------------------------------------------------------------
+    n_samples: int = 4  # shared prior-noise samples per tick, both branches
+    noise_seed: int = 0  # the fixed prior-noise draws stored in the checkpoint
+
+    @property
+    def phase_dim(self) -> int:
+        return self.replan_every
+
+    @property
+    def continuous_dim(self) -> int:
+        """Normalized part of x_t: robot state, r_t, a_prev, a_N, plan window, visual."""
+        return self.robot_dim + self.relation_dim + self.action_dim * (2 + self.plan_window) + self.visual_dim
+
+    @property
+    def obs_dim(self) -> int:
+        return self.continuous_dim + 1 + self.phase_dim + self.n_tasks
+
+    @property
+    def action_feat_dim(self) -> int:
+        return 2 * self.action_dim  # normalized target and normalized increment (a - q)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RSSMConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown RSSM config keys: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> "RSSMConfig":
+        return cls.from_dict(json.loads(path.read_text()))
+
+
+@dataclass
+class RSSMTrainConfig:
+    steps: int = 1500
+    batch_size: int = 32  # windows per step
+    window: int = 32  # ticks per window (truncated BPTT; the belief starts at 0 in each window)
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    grad_clip: float = 10.0
+    seed: int = 0
+    threads: int | None = 1  # torch intra-op threads while training (None: leave as is)

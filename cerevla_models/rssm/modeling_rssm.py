@@ -1,0 +1,179 @@
+"""The RSSM behind H1 (paper, "Task Relations and One-Step Consequences").
+
+x_t = [robot state (joints, grasp point), r_t, previous executed action, nominal action a_N,
+nominal-plan window, plan age, plan phase (one-hot), task code (one-hot), visual (dim 0)].
+e_t = E(x_t); posterior q(z | h, e) and prior p(z | h) are diagonal Gaussians; the belief
+advances as h_{t+1} = GRU([e_t, z_t, a_t], h_t) (eq:belief; filtering uses z_t = mu_q).
+For a candidate action a the one-step consequence is decoded from the imagined next belief:
+h' = GRU([e_t, z_t, a], h_t), z' ~ p(z | h'), heads(h', z') -> (robot-state change, relation
+change). H1 evaluates a_N and a_S from the same h_t, e_t, z_t with the same fixed prior-noise
+draws, and averages the relation changes in metres.
+
+Normalization statistics travel in `normalization.json`, weights (and the fixed noise draws)
+in `model.safetensors`, the config in `config.json`: no pickle.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+from torch.nn import functional as F
+
+from cerevla_data.errors import InputError
+from cerevla_data.labels.h1 import relations
+from cerevla_models.rssm.configuration_rssm import RSSMConfig
+
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "config.json"
+STATS_NAME = "normalization.json"
+STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std", "inc_mean", "inc_std",
+             "drobot_mean", "drobot_std", "drel_mean", "drel_std")
+
+
+# ---------------------------------------------------------------------------------------------
+# x_t in numpy (shared by training, the batch provider and the per-tick provider)
+
+def plan_window(a_nominal: np.ndarray, chunk: np.ndarray | None, cfg: RSSMConfig) -> np.ndarray:
+    """(n, W * action_dim): nominal_chunk[:W] if given (shorter rows padded with their last action), else a_N repeated."""
+    n, d = a_nominal.shape
+    if chunk is None:
+        return np.tile(a_nominal, (1, cfg.plan_window))
+    chunk = np.asarray(chunk, np.float64).reshape(n, -1, d)
+    if chunk.shape[1] >= cfg.plan_window:
+        return chunk[:, : cfg.plan_window].reshape(n, -1)
+    pad = np.repeat(chunk[:, -1:], cfg.plan_window - chunk.shape[1], axis=1)
+    return np.concatenate([chunk, pad], axis=1).reshape(n, -1)
+
+
+def observation(cfg: RSSMConfig, state, eef_pos, env_state, a_prev, a_nominal, plan, plan_age, task_index,
+                visual=None) -> np.ndarray:
+    """Raw x_t (n, obs_dim) float64: continuous block (normalized later) + age + phase + task."""
+    n = len(state)
+    r = relations(eef_pos, env_state)
+    parts = [state, eef_pos, r, a_prev, a_nominal, plan]
+    if cfg.visual_dim:
+        parts.append(np.zeros((n, cfg.visual_dim)) if visual is None else visual)
+    age = np.asarray(plan_age, np.float64).reshape(n, 1)
+    phase = np.zeros((n, cfg.phase_dim))
+    phase[np.arange(n), np.mod(age[:, 0].astype(np.int64), cfg.phase_dim)] = 1.0
+    task = np.zeros((n, cfg.n_tasks))
+    task[np.arange(n), np.clip(np.asarray(task_index, np.int64), 0, cfg.n_tasks - 1)] = 1.0
+    return np.concatenate([*[np.asarray(p, np.float64) for p in parts], age / max(cfg.replan_every - 1, 1), phase, task], axis=1)
+
+
+# ---------------------------------------------------------------------------------------------
+
+def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_out))
+
+
+class RSSMModel(nn.Module):
+    def __init__(self, cfg: RSSMConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg
+        self.encoder = _mlp(c.obs_dim, c.mlp_dim, c.embed_dim)
+        self.gru = nn.GRUCell(c.embed_dim + c.latent_dim + c.action_feat_dim, c.hidden_dim)
+        self.posterior = _mlp(c.hidden_dim + c.embed_dim, c.mlp_dim, 2 * c.latent_dim)
+        self.prior = _mlp(c.hidden_dim, c.mlp_dim, 2 * c.latent_dim)
+        self.decoder = _mlp(c.hidden_dim + c.latent_dim, c.mlp_dim, c.continuous_dim)
+        self.change = _mlp(c.hidden_dim + c.latent_dim, c.mlp_dim, c.robot_dim + c.relation_dim)
+        self.predicates = _mlp(c.hidden_dim + c.latent_dim, c.mlp_dim // 2, 3 + 1)  # stage logits, grasp logit
+        g = torch.Generator().manual_seed(c.noise_seed)
+        self.register_buffer("noise", torch.randn(c.n_samples, c.latent_dim, generator=g))
+        self.stats: dict[str, torch.Tensor] = {}
+
+    # -- normalization ------------------------------------------------------------------------
+    def set_stats(self, stats: Mapping[str, np.ndarray]) -> None:
+        self.stats = {k: torch.as_tensor(np.asarray(stats[k], np.float32)) for k in STAT_KEYS}
+
+    def norm_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        k = self.cfg.continuous_dim
+        s = self.stats
+        return torch.cat([(obs[..., :k] - s["obs_mean"]) / s["obs_std"], obs[..., k:]], dim=-1)
+
+    def action_features(self, action: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+        s = self.stats
+        return torch.cat([(action - s["act_mean"]) / s["act_std"], (action - joints - s["inc_mean"]) / s["inc_std"]], dim=-1)
+
+    # -- pieces ---------------------------------------------------------------------------------
+    def _gauss(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, raw = out.chunk(2, dim=-1)
+        return mu, F.softplus(raw) + self.cfg.min_std
+
+    def post(self, h: torch.Tensor, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._gauss(self.posterior(torch.cat([h, e], dim=-1)))
+
+    def prior_dist(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._gauss(self.prior(h))
+
+    def step(self, h: torch.Tensor, e: torch.Tensor, z: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.gru(torch.cat([e, z, act], dim=-1), h)
+
+    def initial(self, batch: int) -> torch.Tensor:
+        return torch.zeros(batch, self.cfg.hidden_dim)
+
+    # -- inference ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def filter_and_predict(self, h: torch.Tensor, e: torch.Tensor, act_n: torch.Tensor, act_s: torch.Tensor):
+        """One tick for a batch of beliefs: (z_bar, d_r^N, d_r^S) with d_r in metres (float32 tensors).
+
+        Both branches share h, e, z_bar and the fixed noise draws; the prediction is the mean of
+        the denormalized relation changes over the draws.
+        """
+        b, k = h.shape[0], self.cfg.n_samples
+        z_bar, _ = self.post(h, e)
+        h2 = self.step(torch.cat([h, h]), torch.cat([e, e]), torch.cat([z_bar, z_bar]), torch.cat([act_n, act_s]))
+        mu, std = self.prior_dist(h2)  # (2b, Z)
+        z2 = mu[:, None] + std[:, None] * self.noise[None]  # (2b, k, Z)
+        out = self.change(torch.cat([h2[:, None].expand(-1, k, -1), z2], dim=-1))
+        rel = out[..., self.cfg.robot_dim :] * self.stats["drel_std"] + self.stats["drel_mean"]
+        rel = rel.mean(dim=1)
+        return z_bar, rel[:b], rel[b:]
+
+    # -- persistence ----------------------------------------------------------------------------
+    def save_pretrained(self, out: Path) -> None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = out / (WEIGHTS_NAME + ".tmp")
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
+        tmp.replace(out / WEIGHTS_NAME)
+        tmp = out / (CONFIG_NAME + ".tmp")
+        self.cfg.save(tmp)
+        tmp.replace(out / CONFIG_NAME)
+        stats = {k: [float(x) for x in v.numpy().ravel()] for k, v in self.stats.items()}
+        tmp = out / (STATS_NAME + ".tmp")
+        tmp.write_text(json.dumps(stats, indent=1, sort_keys=True) + "\n")
+        tmp.replace(out / STATS_NAME)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path) -> "RSSMModel":
+        path = Path(path)
+        for name in (WEIGHTS_NAME, CONFIG_NAME, STATS_NAME):
+            if not (path / name).is_file():
+                raise InputError(path, f"not an RSSM checkpoint: missing {name}")
+        try:
+            cfg = RSSMConfig.load(path / CONFIG_NAME)
+            stats = json.loads((path / STATS_NAME).read_text())
+            model = cls(cfg)
+            model.load_state_dict(load_file(str(path / WEIGHTS_NAME)))
+            model.set_stats(stats)
+        except (ValueError, KeyError, RuntimeError, TypeError, json.JSONDecodeError) as err:
+            raise InputError(path, f"unreadable RSSM checkpoint ({err.__class__.__name__}: {str(err)[:120]})") from None
+        return model.eval()
+
+
+def row_observation(cfg: RSSMConfig, row: Mapping[str, Any], a_prev: np.ndarray | None) -> np.ndarray:
+    """x_t (1, obs_dim) for one tick of the deploy loop (`row` as in H1Provider.relation_change_tick)."""
+    vec = lambda name: np.asarray(row[name], np.float64).reshape(1, -1)  # noqa: E731
+    state = vec("state")
+    a_nom = vec("action_nominal")
+    chunk = vec("nominal_chunk") if row.get("nominal_chunk") is not None else None
+    return observation(cfg, state, vec("eef_pos"), vec("env_state"), state if a_prev is None else a_prev.reshape(1, -1),
+                       a_nom, plan_window(a_nom, chunk, cfg), [row.get("plan_age", 0) or 0], [row.get("task_index", 0) or 0])

@@ -1,0 +1,162 @@
+"""RSSM H1 provider: training, checkpoints, batch == per-tick filtering, determinism, ranking."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from cerevla_data.errors import InputError
+from cerevla_data.labels.features import compute_features
+from cerevla_data.labels.h1 import GeometricH1, H1Provider, column_matrix, make_h1, relations, score_h1
+from cerevla_data.sim.frames import frames_from_runs
+from cerevla_data.sim.twin import Twin
+
+import cerevla_models.rssm as rssm
+from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMModel, RSSMTrainConfig
+from cerevla_models.rssm.training import prepare, train
+
+SMALL = RSSMConfig(hidden_dim=32, latent_dim=8, embed_dim=32, mlp_dim=64)
+TINY_TRAIN = RSSMTrainConfig(steps=40, batch_size=8, window=12, seed=3)
+
+
+@pytest.fixture(scope="module")
+def frames() -> pl.DataFrame:
+    return frames_from_runs(Twin(), [11, 12], mode="frr", max_ticks=90, chunks=True)
+
+
+@pytest.fixture(scope="module")
+def trained(frames):
+    return train(prepare(frames, SMALL), SMALL, TINY_TRAIN, progress=False)
+
+
+def test_training_loss_falls(frames):
+    res = train(prepare(frames, SMALL), SMALL, RSSMTrainConfig(steps=120, batch_size=8, window=12, seed=0), progress=False)
+    assert np.isfinite(res.losses).all()
+    assert res.final_loss < 0.9 * res.initial_loss, (res.initial_loss, res.final_loss)  # KL floor: free nats
+
+
+def test_same_seed_same_weights(frames, trained):
+    again = train(prepare(frames, SMALL), SMALL, TINY_TRAIN, progress=False)
+    for k, v in trained.model.state_dict().items():
+        assert torch.equal(v, again.model.state_dict()[k]), k
+    other = train(prepare(frames, SMALL), SMALL, RSSMTrainConfig(steps=40, batch_size=8, window=12, seed=4), progress=False)
+    assert any(not torch.equal(v, other.model.state_dict()[k]) for k, v in trained.model.state_dict().items())
+
+
+def test_checkpoint_reload_is_bit_exact(frames, trained, tmp_path):
+    trained.model.save_pretrained(tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} >= {"model.safetensors", "config.json", "normalization.json"}
+    loaded = RSSMModel.from_pretrained(tmp_path)
+    for k, v in trained.model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+    for k, v in trained.model.stats.items():
+        assert torch.equal(v, loaded.stats[k]), k
+    a = RSSMH1(trained.model).relation_change(frames)
+    b = RSSMH1(loaded).relation_change(frames)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_batch_equals_per_tick(frames, trained):
+    provider = RSSMH1(trained.model)
+    assert isinstance(provider, H1Provider)
+    d_n, d_s = provider.relation_change(frames)
+    assert d_n.shape == d_s.shape == (frames.height, 7) and d_n.dtype == np.float64
+    assert np.isfinite(d_n).all() and not np.allclose(d_n, d_s)
+    for e in (0, 1):  # per-tick filtering over each episode, advancing on the executed actions
+        rows = np.flatnonzero(frames["episode_index"].to_numpy() == e)
+        provider.reset()
+        tick = []
+        for row in frames[rows].iter_rows(named=True):
+            row_in = {k: v for k, v in row.items() if k != "action"}  # the executed action is not known yet
+            tick.append(np.concatenate(provider.relation_change_tick(row_in)))
+            provider.record_executed(np.asarray(row["action"]))
+        np.testing.assert_allclose(np.array(tick), np.c_[d_n[rows], d_s[rows]], atol=1e-5, rtol=0)
+
+
+def test_belief_uses_history(frames, trained):
+    """Filtering matters: the same tick scored after a different history gives a different prediction."""
+    provider = RSSMH1(trained.model)
+    row = frames.row(40, named=True)
+    provider.reset()
+    fresh = provider.relation_change_tick(row)[0]
+    d_n, _ = provider.relation_change(frames)
+    assert not np.allclose(fresh, d_n[40])
+
+
+def test_registered_kind_and_features(frames, trained, tmp_path):
+    trained.model.save_pretrained(tmp_path)
+    rssm.register()
+    provider = make_h1(f"rssm:{tmp_path}")
+    assert provider.name == "rssm"
+    feats = compute_features(frames, provider)
+    assert feats["h1_score"].is_not_null().all() and np.isfinite(feats["h1_score"].to_numpy()).all()
+    with pytest.raises(InputError):
+        make_h1("rssm:")
+    with pytest.raises(InputError):
+        make_h1(f"rssm:{tmp_path / 'missing'}")
+
+
+def test_bad_input(frames, trained):
+    with pytest.raises(InputError, match="stage"):
+        prepare(frames.drop("stage"), SMALL)
+    bad = frames.with_columns(pl.when(pl.col("frame_index") == 3).then(pl.lit([float("nan")] * 3)).otherwise(pl.col("eef_pos")).alias("eef_pos"))
+    with pytest.raises(InputError, match="NaN"):
+        prepare(bad, SMALL)
+    with pytest.raises(InputError):
+        RSSMH1(trained.model).relation_change(frames.drop("action_native"))
+    with pytest.raises(InputError, match="sorted"):
+        RSSMH1(trained.model).relation_change(frames.reverse())
+
+
+def test_cli_train_rssm(frames, tmp_path, capsys):
+    from cerevla_models.cli import main
+
+    path = tmp_path / "frames.parquet"
+    frames.write_parquet(path)
+    out = tmp_path / "ck"
+    assert main(["train-rssm", str(path), "--out", str(out), "--steps", "3", "--hidden-dim", "16", "--latent-dim", "4", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 3 and summary["params"] > 0 and (out / "model.safetensors").is_file()
+    assert main(["train-rssm", str(tmp_path / "nope.parquet"), "--out", str(out)]) == 2
+    frames.drop("env_state").write_parquet(path)
+    assert main(["train-rssm", str(path), "--out", str(out)]) == 2
+    assert "env_state" in capsys.readouterr().err
+
+
+def _sign_agreement(provider, frames, labels) -> tuple[float, int]:
+    d_n, d_s = provider.relation_change(frames)
+    r = relations(column_matrix(frames, "eef_pos"), column_matrix(frames, "env_state"))
+    q, _ = score_h1(r, frames["stage"].to_numpy(), d_n, d_s)
+    scored = frames.select("episode_index", "frame_index").with_columns(pl.Series("q", q))
+    j = labels.join(scored, on=["episode_index", "frame_index"]).filter(pl.col("label") != 0)
+    return float((np.sign(j["q"].to_numpy()) == j["label"].to_numpy()).mean()), j.height
+
+
+@pytest.mark.slow
+def test_rssm_ranks_actions_on_held_out_replays():
+    from cerevla_data.labels.anchors import select_anchors
+    from cerevla_data.labels.replay import LabelConfig, Replayer, label_episode
+
+    twin = Twin()
+    base = frames_from_runs(twin, range(200, 204), mode="base", chunks=True).with_columns(pl.col("episode_index") + 100)
+    train_frames = pl.concat([frames_from_runs(twin, range(100, 110), mode="frr", chunks=True), base])
+    test_frames = frames_from_runs(twin, range(300, 305), mode="frr", chunks=True)
+    cfg = RSSMConfig()
+    res = train(prepare(train_frames, cfg), cfg, RSSMTrainConfig(steps=400, seed=0), progress=False)
+    anchors = select_anchors(test_frames)
+    rep, parts = Replayer("so101_orange_basket"), []
+    for (e,), a in anchors.group_by("episode_index", maintain_order=True):
+        ep = test_frames.filter(pl.col("episode_index") == e).sort("frame_index")
+        arrays = {c: np.array(ep[c].to_list(), dtype=np.float64) for c in ("action_native", "action_nominal", "sim_state")}
+        out = label_episode(rep, arrays, a["frame_index"].to_numpy(), a["stage"].to_numpy(), LabelConfig())
+        parts.append(a.with_columns(pl.Series("label", out["label"])))
+    labels = pl.concat(parts)
+    rate, n = _sign_agreement(RSSMH1(res.model), test_frames, labels)
+    geo, _ = _sign_agreement(GeometricH1(), test_frames, labels)
+    print(f"\nsign(q_H1) == sign(delta_u) on {n} non-neutral held-out anchors: RSSM {rate:.3f}, geometric {geo:.3f}")
+    assert n > 50
+    assert rate > 0.5
