@@ -134,8 +134,9 @@ def test_missing_columns_are_a_clear_error(twin):
 
 def test_registry():
     assert make_h1("geometric").name == "geometric"
-    with pytest.raises(InputError, match="cerevla_models"):
-        make_h1("rssm:/tmp/ckpt")
+    # "rssm" comes from cerevla_models through an entry point; a missing checkpoint is one line.
+    with pytest.raises(InputError, match="/tmp/no-such-rssm"):
+        make_h1("rssm:/tmp/no-such-rssm")
     with pytest.raises(InputError, match="unknown H1 provider 'nope'"):
         make_h1("nope")
     with pytest.raises(InputError, match="no argument"):
