@@ -57,6 +57,8 @@ class SO101RobotConfig(RobotConfig):
     # LeRobot's own per-send clip (an extra bus read per tick); cerevla's safety layer clips anyway.
     max_relative_target: float | None = None
     num_read_retries: int = 2
+    # eef_pos from the twin's MJCF forward kinematics (use_degrees=False only): FRR reads it
+    forward_kinematics: bool = True
     # LeRobot camera configs, e.g. '{front: {type: opencv, index_or_path: 0, width: 640, height: 480, fps: 30}}'
     cameras: dict = field(default_factory=dict)
 
@@ -112,7 +114,8 @@ class SafetyConfig:
     low: list[float] | None = None
     high: list[float] | None = None
     policy_deadline_s: float = 0.5  # a chunk / residual call slower than this stops the arm
-    warmup_deadline_s: float = 60.0  # the first (warm-up) model call before the loop
+    warmup_deadline_s: float = 60.0  # each warm-up model call before tick 0
+    warmup_calls: int = 2  # model calls on the initial observation before tick 0 (the arm holds)
 
 
 @dataclass
@@ -137,6 +140,10 @@ class DeployConfig:
     max_ticks: int = 600
     realtime: bool = True  # pace to fps with monotonic deadlines; false: as fast as possible (twin)
     json: bool = False  # print a one-line JSON summary last
+    # CPU threads of numpy's BLAS (threadpoolctl) and torch's intra-op pool for the run. 1 keeps
+    # small per-tick models from oversubscribing the cores (measured on a loaded 2-core box: FRR
+    # calls 2-9 ms with 1 thread, up to 500 ms with 2). Raise it for a big policy on CPU; 0: leave.
+    threads: int = 1
 
     @property
     def uses_residual(self) -> bool:
@@ -195,10 +202,14 @@ class DeployConfig:
             v = getattr(s, name)
             if not (math.isfinite(v) and v > 0):
                 raise InputError(None, f"--safety.{name} must be positive and finite, got {v}")
+        if s.warmup_calls < 0:
+            raise InputError(None, f"--safety.warmup_calls must be 0 or more, got {s.warmup_calls}")
         for name in ("low", "high"):
             v = getattr(s, name)
             if v is not None and (len(v) != 6 or not all(math.isfinite(x) for x in v)):
                 raise InputError(None, f"--safety.{name} must be 6 finite values, got {v}")
+        if self.threads < 0:
+            raise InputError(None, f"--threads must be 0 (leave) or positive, got {self.threads}")
         if self.log.queue_size < 1:
             raise InputError(None, f"--log.queue_size must be at least 1, got {self.log.queue_size}")
         return self

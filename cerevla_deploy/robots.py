@@ -103,12 +103,15 @@ class LeRobotFollower(Robot):
 
     name = "so101_follower"
 
-    def __init__(self, robot):
+    def __init__(self, robot, forward_kinematics: bool = False):
         self.robot = robot
         self.use_degrees = bool(getattr(getattr(robot, "config", None), "use_degrees", False))
         missing = [k for k in ACTION_NAMES if k not in robot.action_features]
         if missing:
             raise InputError(None, f"robot {robot} lacks action feature(s) {', '.join(missing)}")
+        self._fk = None
+        if forward_kinematics and not self.use_degrees:
+            self._fk = _TwinKinematics()
 
     @classmethod
     def from_config(cls, cfg) -> "LeRobotFollower":
@@ -117,8 +120,16 @@ class LeRobotFollower(Robot):
 
         cameras = {}
         if cfg.cameras:
+            import importlib
+
             import draccus
             from lerobot.cameras import CameraConfig
+
+            for kind in ("opencv", "realsense", "reachy2_camera", "zmq"):  # register the camera types
+                try:
+                    importlib.import_module(f"lerobot.cameras.{kind}.configuration_{kind}")
+                except ImportError:
+                    pass
 
             try:
                 cameras = {k: draccus.decode(CameraConfig, v) for k, v in dict(cfg.cameras).items()}
@@ -133,7 +144,7 @@ class LeRobotFollower(Robot):
             from pathlib import Path
 
             kwargs["calibration_dir"] = Path(cfg.calibration_dir)
-        return cls(SO101Follower(SO101FollowerConfig(**kwargs)))
+        return cls(SO101Follower(SO101FollowerConfig(**kwargs)), forward_kinematics=cfg.forward_kinematics)
 
     def connect(self) -> None:
         self.robot.connect(calibrate=False)
@@ -146,7 +157,8 @@ class LeRobotFollower(Robot):
     def get_observation(self) -> RobotObs:
         raw = self.robot.get_observation()
         state = np.array([raw[k] for k in ACTION_NAMES], dtype=np.float64)
-        return RobotObs(state, raw)
+        eef = self._fk(state) if self._fk is not None and np.all(np.isfinite(state)) else None
+        return RobotObs(state, raw, eef_pos=eef)
 
     def send_action(self, goal: np.ndarray) -> np.ndarray:
         sent = self.robot.send_action({k: float(v) for k, v in zip(ACTION_NAMES, goal)})
@@ -155,6 +167,23 @@ class LeRobotFollower(Robot):
     def disconnect(self) -> None:
         if self.robot.is_connected:
             self.robot.disconnect()
+
+
+class _TwinKinematics:
+    """Grasp point (m) of a follower-units joint reading, from the twin's MJCF (same calibration
+    ranges as LeRobot's `RANGE_M100_100`); ~10 us per call on a scratch MjData."""
+
+    def __init__(self, task: str = "so101_orange_basket"):
+        from cerevla_data.sim.kinematics import Kinematics
+        from cerevla_data.sim.scene import build_model
+        from cerevla_data.sim.tasks import make_task
+        from cerevla_data.sim.units import JointUnits
+
+        model = build_model(make_task(task).scene)
+        self.kin, self.units = Kinematics(model), JointUnits.from_model(model)
+
+    def __call__(self, state: np.ndarray) -> np.ndarray:
+        return self.kin.grasp_point(self.units.to_radians(state))
 
 
 def make_robot(cfg) -> Robot:

@@ -266,7 +266,10 @@ def _plugin(kind: str) -> Callable[[str], H1Provider] | None:
 def make_h1(spec: str) -> H1Provider:
     """A provider from a spec: "geometric", or "rssm:DIR" (a checkpoint of `cerevla-models train-rssm`)."""
     kind, _, arg = spec.partition(":")
-    factory = _FACTORIES.get(kind) or _plugin(kind)
+    try:
+        factory = _FACTORIES.get(kind) or _plugin(kind)
+    except ImportError as err:  # e.g. "rssm" on a core install without torch
+        raise InputError(None, f"H1 provider {spec!r} needs the models extra (pip install -e .[models]): {err}") from None
     if factory is None:
         raise InputError(None, f"unknown H1 provider {spec!r}; known: {', '.join(sorted(_FACTORIES))}, rssm:DIR")
     return factory(arg)

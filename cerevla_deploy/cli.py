@@ -1,0 +1,256 @@
+"""`cerevla-deploy run ...`: the governed control loop on the SO-101 (LeRobot) or the MuJoCo twin.
+
+    cerevla-deploy run --robot.type=sim --mode=cerevla --h5=DIR/h5.json --realtime=false --max_ticks=600 --json
+    cerevla-deploy run --robot.type=so101_follower --robot.port=/dev/ttyACM0 --robot.id=my_arm \
+        --policy.path=CKPT --residual.type=frr --residual.path=FRR --h5=DIR/h5.json --mode=cerevla
+
+Flags are draccus (LeRobot style): see `cerevla-deploy run --help` and
+`cerevla_deploy.configuration_deploy`. Exit codes: 0 normal stop, 1 fault (policy stall, lost
+bus, ...), 2 bad configuration (one line), 130 Ctrl-C. `--json` prints the summary as one JSON
+line last; the summary is also written next to the MCAP log as NAME.summary.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from cerevla_data.errors import InputError
+
+PROG = "cerevla-deploy"
+USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=base|frr|frr_mod|cerevla] [--json]
+
+The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run logs.
+`{PROG} run --help` lists every flag."""
+
+_BARE_BOOLS = ("--json", "--realtime")
+
+
+def _normalize(argv: list[str]) -> list[str]:
+    """Bare boolean switches (`--json`) become `--json=true` for draccus; `--robot.x=...` without
+    `--robot.type` means the default robot (the twin), as draccus needs the type spelled out."""
+    out = [f"{a}=true" if a in _BARE_BOOLS else a for a in argv]
+    has_type = any(a.split("=", 1)[0] == "--robot.type" for a in out)
+    if not has_type and any(a.startswith("--robot.") for a in out):
+        out.insert(0, "--robot.type=sim")
+    return out
+
+
+def _explicit(argv: list[str]) -> set[str]:
+    return {a[2:].split("=", 1)[0] for a in argv if a.startswith("--")}
+
+
+def governor_config(section, explicit: set[str]):
+    """GovernorConfig from the flags; `--governor.thresholds=FILE` fills what no flag gave."""
+    from cerevla_models.governor import GovernorConfig
+
+    values = {k: getattr(section, k) for k in ("tau1", "tauK", "delta", "d_min")}
+    if section.thresholds:
+        path = Path(section.thresholds)
+        try:
+            doc = json.loads(path.read_text())
+            chosen = doc.get("governor", doc)
+            from_file = {k: float(chosen[k]) for k in values if k in chosen}
+        except (OSError, ValueError, AttributeError, TypeError) as err:
+            raise InputError(path, f"not a readable thresholds file ({type(err).__name__})") from None
+        if not from_file:
+            raise InputError(path, "no governor thresholds (tau1, tauK, delta, d_min) in it")
+        for k, v in from_file.items():
+            if f"governor.{k}" not in explicit:
+                values[k] = v
+    return GovernorConfig(**values)
+
+
+def _governor_dict(gov) -> dict[str, float]:
+    return {k: getattr(gov, k) for k in ("tau1", "tauK", "delta", "d_min")}
+
+
+def _run_name(cfg) -> str:
+    if cfg.log.name:
+        return cfg.log.name
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+    return f"{cfg.robot.type}-{cfg.mode}-{stamp}"
+
+
+def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
+    """Every part of a run from a validated `DeployConfig` (InputError for bad inputs)."""
+    import draccus
+
+    from cerevla_deploy.loop import ControlLoop, LoopSettings
+    from cerevla_deploy.policies import make_nominal, make_residual
+    from cerevla_deploy.robots import make_robot
+    from cerevla_deploy.runlog import RunLog
+    from cerevla_deploy.safety import SafetyLayer
+
+    gov = governor_config(cfg.governor, explicit)
+    robot = make_robot(cfg.robot)
+    safety = SafetyLayer.from_config(cfg.safety, use_degrees=robot.use_degrees)
+    evaluator = None
+    if cfg.uses_evaluator:
+        import cerevla_models  # noqa: F401  (registers learned H1 providers such as rssm:DIR)
+        from cerevla_deploy.governed import GovernedEvaluator
+
+        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=gov)
+    nominal = make_nominal(cfg, robot)
+    residual = make_residual(cfg, robot)
+    sim = cfg.is_sim
+    settings = LoopSettings(
+        mode=cfg.mode, fps=cfg.fps, max_ticks=cfg.max_ticks, realtime=cfg.realtime,
+        replan_every=cfg.policy.replan_every, policy_deadline_s=cfg.safety.policy_deadline_s,
+        warmup_deadline_s=cfg.safety.warmup_deadline_s, warmup=cfg.safety.warmup_calls,
+        seed=cfg.robot.seed if sim else 0,
+        stop_on_success=cfg.robot.stop_on_success if sim else False,
+    )
+    log = summary_path = None
+    name = _run_name(cfg)
+    if cfg.log.enabled:
+        folder = Path(cfg.log.dir)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(folder, f"cannot create the log folder ({err.strerror})") from None
+        base = name
+        for i in range(1, 1000):
+            if not (folder / f"{name}.mcap").exists() and not (folder / f"{name}.mcap.part").exists():
+                break
+            name = f"{base}-{i}"
+        encoded = draccus.encode(cfg)
+        try:
+            log = RunLog(folder / f"{name}.mcap", cfg.log.queue_size,
+                         metadata={"mode": cfg.mode, "robot": cfg.robot.type, "fps": str(cfg.fps)})
+        except OSError as err:
+            raise InputError(folder / f"{name}.mcap", f"cannot write the run log ({err.strerror})") from None
+        log.run_message("config", {"config": encoded, "governor": _governor_dict(gov)})
+        summary_path = folder / f"{name}.summary.json"
+    extra = {"robot": cfg.robot.type, "run": name, "policy": nominal.name,
+             "residual": None if residual is None else residual.name,
+             "governor": _governor_dict(gov) if cfg.uses_evaluator else None}
+    if sim:
+        extra["seed"] = cfg.robot.seed
+    return ControlLoop(robot, nominal, residual, evaluator, safety, log, settings,
+                       summary_path=summary_path, extra_summary=extra, progress=progress)
+
+
+def _report(s: dict[str, Any]) -> list[str]:
+    hz = "n/a" if s["effective_hz"] is None else f"{s['effective_hz']:.1f}"
+    lines = [f"{s['robot']} {s['mode']}: {s['ticks']} ticks, {hz} Hz effective "
+             f"({'real time' if s['realtime'] else 'as fast as possible'} at {s['fps']:g} fps), "
+             f"{s['overruns']} overruns, {s['vetoes']} vetoes; stop: {s['stop_reason']}"
+             + (f" ({s['stop_detail']})" if s.get("stop_detail") else "")]
+    if s.get("success") is not None:
+        lines.append(f"success: {s['success']}")
+    t = s["tick_ms"]
+    if t["mean"] is not None:
+        lines.append(f"tick work: mean {t['mean']:.2f} ms, p99 {t['p99']:.2f} ms, max {t['max']:.2f} ms")
+    if s.get("log"):
+        lines.append(f"log: {s['log']['path']} ({s['log']['ticks_written']} ticks, {s['log']['dropped']} dropped)"
+                     + ("" if s["log"]["closed"] else f" NOT CLOSED: {s['log']['error']}"))
+    return lines
+
+
+def _threads(n: int):
+    """numpy BLAS threads for the run (restored after it)."""
+    if n <= 0:
+        from contextlib import nullcontext
+
+        return nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=n, user_api="blas")
+
+
+def _torch_threads(n: int) -> int | None:
+    """Set torch's intra-op threads when a model brought torch in; returns the previous count."""
+    if n > 0 and "torch" in sys.modules:
+        import torch
+
+        previous = torch.get_num_threads()
+        torch.set_num_threads(n)
+        return previous
+    return None
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (docker stop, systemd) stops like Ctrl-C: safe stop, log closed, exit 130."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_command(argv: list[str], hard_exit: bool = False) -> int:
+    from cerevla_deploy.configuration_deploy import parse_config
+
+    argv = _normalize(argv)
+    cfg = parse_config(argv)
+    bar = None
+    if not cfg.json:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.max_ticks, desc=f"{PROG} {cfg.mode}", unit="tick", disable=None, leave=False)
+    try:
+        with _threads(cfg.threads), _sigterm_as_interrupt():
+            loop = build_loop(cfg, _explicit(argv), progress=None if bar is None else bar.update)
+            previous = _torch_threads(cfg.threads)
+            try:
+                summary = loop.run()
+            finally:
+                if previous is not None:
+                    sys.modules["torch"].set_num_threads(previous)
+    finally:
+        if bar is not None:
+            bar.close()
+    if cfg.json:
+        print(json.dumps(summary, sort_keys=True, default=str))
+    else:
+        for line in _report(summary):
+            print(line)
+    if summary["exit_code"]:
+        print(f"{PROG}: stopped: {summary['stop_reason']}" + (f": {summary['stop_detail']}" if summary.get("stop_detail") else ""),
+              file=sys.stderr)
+    if hard_exit and summary["shutdown"].get("worker_abandoned"):
+        # A stalled model call still runs on a daemon thread; interpreter shutdown under it can
+        # abort (torch: "terminate called ...", exit 134). Robot and log are closed: leave now.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(summary["exit_code"])
+    return summary["exit_code"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    console = argv is None  # the console script: may leave with os._exit after a policy stall
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command != "run":
+        print(f"{PROG}: error: unknown command {command!r} (expected: run)", file=sys.stderr)
+        return 2
+    try:
+        return run_command(rest, hard_exit=console)
+    except InputError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
