@@ -4,6 +4,7 @@ Robot-agnostic: a deploy loop (real SO-101 or the twin) builds a `TickInput` eac
 `step()` before sending the action, sends `decision.action`, then calls `record_executed()`.
 
     ev = GovernedEvaluator.load("h5.json", h1="geometric", config=GovernorConfig(...))
+    ev.warm_up()                                 # once, before the first control tick
     ev.reset()                                   # every episode
     d = ev.step(TickInput(frame_index=t, state=q, action_nominal=a_n, action_native=a_s,
                           alpha=alpha, plan_age=age, eef_pos=p, env_state=env, stage=s))
@@ -15,10 +16,11 @@ what the labeller computes from the recorded episode (the features H5 was fitted
 Missing evidence. Without `eef_pos`, `env_state` or `stage` (a real arm without object
 perception) there is no relation r_t: q1, ||dr_CF||, the distance/stage features and hence the
 H5 margin are NaN. The Governor reads non-finite evidence as the worst case for the residual, so
-EVERY tick with a nontrivial correction is vetoed (reason `veto_nonfinite_evidence`) and the arm
-executes the nominal action: governed execution degrades to nominal execution, never to an
-unscored residual. A non-finite native action is never executed (reason `native_nonfinite`);
-the features then read the nominal action in its place, as the rollout records it.
+with any finite tau1, tauK, delta EVERY tick with a nontrivial correction is vetoed (reason
+`veto_nonfinite_evidence`) and the arm executes the nominal action: governed execution degrades
+to nominal execution, never to an unscored residual (only tau = -inf, "never veto", keeps it).
+A non-finite native action is never executed (reason `native_nonfinite`); the features then
+read the nominal action in its place, as the rollout records it.
 """
 
 from __future__ import annotations
@@ -100,6 +102,15 @@ class GovernedEvaluator:
     def reset(self) -> None:
         self.features.reset()
         self.h1.reset()
+
+    def warm_up(self, tick: TickInput | None = None) -> None:
+        """Step one tick, then reset. The first step builds lazy state (the geometric H1's
+        kinematics model: ~100 ms) that would otherwise land on the first real control tick.
+        Pass a representative tick for a provider that reads `extra` columns."""
+        z = np.zeros(6)
+        self.step(tick or TickInput(frame_index=0, state=z, action_nominal=z, action_native=z + 1.0, alpha=1.0,
+                                    plan_age=0, eef_pos=z[:3], env_state=z, stage=0))
+        self.reset()
 
     def step(self, tick: TickInput) -> GovernedDecision:
         t0 = time.perf_counter()
