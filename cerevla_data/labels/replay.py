@@ -43,25 +43,24 @@ class Replayer:
         """Follower units -> radian targets, exactly as `Twin.step` converts them."""
         return self.twin.units.to_radians(clip_units(np.asarray(actions, dtype=np.float64)))
 
-    def branch(self, state: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
-        """Relation r after applying the radian targets `ctrl` (K, 6) from `state`."""
+    def _apply(self, state: np.ndarray, ctrl: np.ndarray) -> None:
         m, d = self.model, self.data
         mujoco.mj_setState(m, d, state, STATE_SPEC)
         for c in ctrl:
             d.ctrl[self.ids] = c
             mujoco.mj_step(m, d, self.substeps)
-        mujoco.mj_forward(m, d)
+
+    def branch(self, state: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+        """Relation r after applying the radian targets `ctrl` (K, 6) from `state`."""
+        self._apply(state, ctrl)
+        mujoco.mj_forward(self.model, self.data)
         return self.twin.relation()
 
     def replay_from(self, state: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
         """Full state after applying `ctrl` from `state` (used by the audit)."""
-        m, d = self.model, self.data
-        mujoco.mj_setState(m, d, state, STATE_SPEC)
-        for c in ctrl:
-            d.ctrl[self.ids] = c
-            mujoco.mj_step(m, d, self.substeps)
+        self._apply(state, ctrl)
         out = np.empty(self.state_size)
-        mujoco.mj_getState(m, d, out, STATE_SPEC)
+        mujoco.mj_getState(self.model, self.data, out, STATE_SPEC)
         return out
 
 
