@@ -1,0 +1,230 @@
+"""`cerevla-eval`: paired evaluation of execution modes on the twin (paper, Tables I and II).
+
+Every mode runs the same seeds S..S+N-1, so episode pairs share initial conditions. `cerevla`
+is `frr` execution governed per tick by `GovernedEvaluator` through the Runner's executor hook.
+Episodes are independent and seeded, so the table is the same for any `--workers` (only the
+measured overhead columns vary). Outputs in --out: episodes.parquet, report.md, success.png,
+recovery_harm.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, fields, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+from tqdm import tqdm
+
+from cerevla_data.atomic import write_parquet
+from cerevla_data.cli.runner import add_common, build_parser, run
+from cerevla_data.errors import InputError
+from cerevla_data.labels.features import CF_LOG_EPS
+from cerevla_data.sim.residual import NoisyExpertResidual, ResidualSource
+from cerevla_data.sim.rollout import MODES, Runner
+from cerevla_data.sim.tasks import TASKS
+from cerevla_data.sim.twin import Twin
+from cerevla_data.tables import FEATURE_NAMES
+from cerevla_deploy.governed import GovernedEvaluator, TickInput
+from cerevla_deploy.report import GOVERNED, write_report
+from cerevla_models.governor import GovernorConfig, veto_mask
+from cerevla_models.h5_artifact import H5Scorer
+from cerevla_models.metrics import LocalMetrics, action_d3_rms, eef_jerk_rms, local_decision_metrics
+
+EVAL_MODES = (*MODES, GOVERNED)
+# Residual sources by --residual name; the trained FRR (cerevla_models.frr.inference) goes here.
+RESIDUALS: dict[str, type[ResidualSource]] = {"noisy_expert": NoisyExpertResidual}
+EPISODE_SCHEMA = {
+    "mode": pl.String, "seed": pl.Int64, "success": pl.Boolean, "ticks": pl.Int64, "vetoes": pl.Int64,
+    "action_d3": pl.Float64, "eef_jerk": pl.Float64,
+    "overhead_ms": pl.Float64, "overhead_p50_ms": pl.Float64,  # evaluator wall time per tick: mean, median
+}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    task: str
+    residual: str
+    h5: str | None
+    h1: str
+    governor: GovernorConfig
+
+
+class _GovernedExecutor:
+    """Runner executor hook -> GovernedEvaluator. The hook passes (tick, a_N, a_S); the rest of
+    the TickInput is read off the twin (its observation is a pure function of the state)."""
+
+    def __init__(self, twin: Twin, evaluator: GovernedEvaluator, replan_every: int):
+        self.twin, self.evaluator, self.replan_every = twin, evaluator, replan_every
+        self.vetoes, self.overhead_ms = 0, []
+
+    def __call__(self, tick: int, a_nominal: np.ndarray, a_native: np.ndarray) -> np.ndarray:
+        obs = self.twin.observe()
+        d = self.evaluator.step(TickInput(
+            frame_index=tick, state=obs.joints, action_nominal=a_nominal, action_native=a_native,
+            alpha=1.0, plan_age=tick % self.replan_every,  # frr: alpha fixed to 1, replans every R from tick 0
+            eef_pos=obs.eef_pos, env_state=obs.env_state, stage=obs.stage,
+        ))
+        self.evaluator.record_executed(d.action)
+        self.vetoes += d.veto
+        self.overhead_ms.append(d.timings.total_ms)
+        return d.action
+
+
+class _Worker:
+    """One twin, runner and evaluator per process."""
+
+    def __init__(self, cfg: EvalConfig):
+        self.twin = Twin(cfg.task)
+        self.runner = Runner(self.twin, RESIDUALS[cfg.residual]())
+        self.evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
+        if self.evaluator is not None:
+            self.evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
+
+    def run(self, mode: str, seed: int) -> dict:
+        executor = None
+        if mode == GOVERNED:
+            self.evaluator.reset()
+            executor = _GovernedExecutor(self.twin, self.evaluator, self.runner.nominal.replan_every)
+        res = self.runner.run(seed, "frr" if executor else mode, record=True, executor=executor)
+        log = res.log.arrays()
+        return {
+            "mode": mode, "seed": seed, "success": res.success, "ticks": res.ticks,
+            "vetoes": executor.vetoes if executor else 0,
+            "action_d3": action_d3_rms(log["action"]),
+            "eef_jerk": eef_jerk_rms(log["eef_pos"], self.twin.control_dt),
+            "overhead_ms": float(np.mean(executor.overhead_ms)) if executor else None,
+            "overhead_p50_ms": float(np.median(executor.overhead_ms)) if executor else None,
+        }
+
+
+_worker: _Worker | None = None
+
+
+def _init_worker(cfg: EvalConfig) -> None:
+    global _worker
+    _worker = _Worker(cfg)
+
+
+def _run_job(job: tuple[str, int]) -> dict:
+    return _worker.run(*job)
+
+
+def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1) -> pl.DataFrame:
+    """Per-episode outcomes of every (mode, seed), sorted by mode and seed."""
+    jobs = [(m, s) for s in seeds for m in modes]  # seed-major, so progress covers the modes evenly
+    bar = dict(total=len(jobs), desc="cerevla-eval", unit="ep", disable=None)
+    if workers == 1:
+        local = _Worker(cfg)
+        rows = [local.run(*job) for job in tqdm(jobs, **bar)]
+    else:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg,)) as pool:
+            rows = list(tqdm(pool.map(_run_job, jobs), **bar))
+    return pl.DataFrame(rows, schema=EPISODE_SCHEMA).sort("mode", "seed")
+
+
+def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig) -> LocalMetrics:
+    """BR / HR / veto precision of eq:veto on labelled anchors (d = 1 there: native != nominal)."""
+    from cerevla_models.cli.fit_h5 import read_labels  # validates the table; pulls in sklearn only here
+
+    labels = read_labels(labels_path)
+    x = labels.features
+    q1, lc = x[:, FEATURE_NAMES.index("h1_score")], x[:, FEATURE_NAMES.index("log_cf_relation_norm")]
+    veto = veto_mask(config, q1, H5Scorer.load(h5).score(x), np.exp(lc) - CF_LOG_EPS)
+    return local_decision_metrics(labels.label, veto)
+
+
+def _governor_config(args: argparse.Namespace) -> GovernorConfig:
+    config = GovernorConfig()
+    if args.thresholds:
+        try:
+            section = json.loads(Path(args.thresholds).read_text())["governor"]
+            config = GovernorConfig(**{f.name: float(section[f.name]) for f in fields(GovernorConfig)})
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise InputError(args.thresholds, f"not a choose-thresholds JSON with a 'governor' section ({err!r})") from None
+    flags = {"tau1": args.tau1, "tauK": args.tau_k, "delta": args.delta, "d_min": args.d_min}
+    return replace(config, **{k: v for k, v in flags.items() if v is not None})
+
+
+def _modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in EVAL_MODES]
+    if unknown or not modes:
+        raise InputError(None, f"--modes: unknown mode(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(EVAL_MODES)}")
+    if len(set(modes)) != len(modes):
+        raise InputError(None, f"--modes: a mode is repeated in {text!r}")
+    return modes
+
+
+def handle(args: argparse.Namespace) -> dict:
+    modes = _modes(args.modes)
+    if args.task not in TASKS:
+        raise InputError(None, f"--task: unknown task {args.task!r}; known: {', '.join(sorted(TASKS))}")
+    if args.episodes < 1 or args.workers < 1:
+        raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
+    h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
+    if GOVERNED in modes and h5 is None:
+        raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
+    if args.labels is not None and GOVERNED not in modes:
+        raise InputError(args.labels, "--labels scores the cerevla mode's veto rule; add cerevla to --modes")
+    config = _governor_config(args)
+    if any(math.isnan(v) for v in asdict(config).values()):
+        raise InputError(None, f"governor thresholds must not be NaN: {config}")
+    cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config)
+    if cfg.h5:
+        GovernedEvaluator.load(cfg.h5, cfg.h1, config)  # bad artifact / H1 spec: one line here, not in a worker
+    local = anchor_metrics(args.labels, cfg.h5, config) if args.labels is not None else None
+
+    seeds = range(args.seed, args.seed + args.episodes)
+    episodes = evaluate(cfg, modes, seeds, args.workers)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
+    setup = [
+        f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
+        f"residual `{args.residual}`" + (" (the stand-in until FRR is trained)" if args.residual == "noisy_expert" else ""),
+    ]
+    if cfg.h5:
+        setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}")
+    summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5")
+    summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
+                   governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict())
+    if not args.json:
+        print((args.out / "report.md").read_text())
+    return summary
+
+
+def build() -> argparse.ArgumentParser:
+    p = build_parser("cerevla-eval", __doc__.splitlines()[0].split(": ", 1)[1])
+    p.add_argument("--task", default="so101_orange_basket")
+    p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla", help=f"comma-separated from {', '.join(EVAL_MODES)}")
+    p.add_argument("--episodes", type=int, default=20, help="paired episodes per mode")
+    p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seeds S..S+N-1")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--h5", type=Path, help="h5.json (or its folder) from `cerevla-models fit-h5`; needed by cerevla")
+    p.add_argument("--h1", default="geometric", help="H1 provider spec: geometric | rssm:DIR")
+    p.add_argument("--residual", choices=sorted(RESIDUALS), default="noisy_expert", help="residual source of frr modes")
+    p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")
+    d = GovernorConfig()
+    p.add_argument("--governor.tau1", dest="tau1", type=float, help=f"H1 threshold (default {d.tau1})")
+    p.add_argument("--governor.tau_k", dest="tau_k", type=float, help=f"H5 margin threshold (default {d.tauK})")
+    p.add_argument("--governor.delta", dest="delta", type=float, help=f"min ||dr_CF|| for a veto, m (default {d.delta})")
+    p.add_argument("--governor.d_min", dest="d_min", type=float, help=f"min ||a_S - a_N|| that counts as a difference (default {d.d_min})")
+    p.add_argument("--labels", type=Path, help="labels.parquet (held out from H5 fitting) for BR / HR / veto precision")
+    p.add_argument("--workers", type=int, default=1, help="processes (spawn; one twin each)")
+    add_common(p)
+    p.set_defaults(func=handle)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

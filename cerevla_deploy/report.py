@@ -1,0 +1,174 @@
+"""Tables and plots of `cerevla-eval`, in the layout of the paper's Tables I and II.
+
+Table I: success with a Wilson 95 % interval and paired R/H/Net against Base (same seeds).
+Table II (the governed mode): local BR/HR/veto precision on labelled anchors when given, and
+steps, action D3, EEF jerk relative to native FRR, plus the evaluator's overhead per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import polars as pl
+
+from cerevla_data.atomic import atomic_path
+from cerevla_models.metrics import LocalMetrics, paired_recovery_harm, success_rate
+
+MODE_NAMES = {
+    "base": "Base",
+    "frequent": "Frequent replanning",
+    "frr": "FRR",
+    "frr_mod": "FRR (modulation variant)",
+    "cerevla": "CereVLA",
+    "expert": "Expert (privileged reference)",
+}
+REFERENCE, NATIVE, GOVERNED = "base", "frr", "cerevla"
+
+
+def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
+    """One row per mode: n, success % and its Wilson interval, R/H/Net vs base (null without base)."""
+    ref = episodes.filter(pl.col("mode") == REFERENCE) if REFERENCE in modes else None
+    rows = []
+    for mode in modes:
+        ep = episodes.filter(pl.col("mode") == mode)
+        s = success_rate(ep.get_column("success").to_numpy())
+        row = {"mode": mode, "n": s.n, "successes": s.successes,
+               "success": 100 * s.rate, "low": 100 * s.low, "high": 100 * s.high,
+               "n01": None, "n10": None, "recovery": None, "harm": None, "net": None}
+        if ref is not None and mode != REFERENCE:
+            p = paired_recovery_harm(ref, ep)
+            row.update(n01=p.n01, n10=p.n10, recovery=p.recovery, harm=p.harm, net=p.net)
+        rows.append(row)
+    return pl.DataFrame(rows, schema_overrides={k: pl.Int64 for k in ("n01", "n10")} | {k: pl.Float64 for k in ("recovery", "harm", "net")})
+
+
+def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | None:
+    """Table II for the governed mode: percentages; motion deltas relative to frr (null without frr)."""
+    gov = episodes.filter(pl.col("mode") == GOVERNED)
+    if gov.height == 0:
+        return None
+    native = episodes.filter(pl.col("mode") == NATIVE)
+
+    def delta(column: str) -> float | None:
+        if native.height == 0:
+            return None
+        return 100 * (gov.get_column(column).mean() / native.get_column(column).mean() - 1)
+
+    ticks = gov.get_column("ticks").sum()
+    return {
+        "br": None if local is None else 100 * local.br,
+        "hr": None if local is None else 100 * local.hr,
+        "veto_precision": None if local is None else 100 * local.veto_precision,
+        "steps_delta": delta("ticks"),
+        "action_d3_delta": delta("action_d3"),
+        "eef_jerk_delta": delta("eef_jerk"),
+        "overhead_ms": float((gov["overhead_ms"] * gov["ticks"]).sum() / ticks),  # per tick, over all ticks
+        "overhead_p50_ms": float(gov.get_column("overhead_p50_ms").median()),  # robust to preemption on a busy host
+        "veto_rate": 100 * gov.get_column("vetoes").sum() / ticks,
+    }
+
+
+def _fmt(value: float | None, digits: int = 2, sign: bool = False) -> str:
+    if value is None or not math.isfinite(value):
+        return "--"
+    return f"{value:+.{digits}f}" if sign else f"{value:.{digits}f}"
+
+
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    align = ["---"] + ["---:"] * (len(header) - 1)
+    return "\n".join("| " + " | ".join(r) + " |" for r in [header, align, *rows])
+
+
+def table1_markdown(table: pl.DataFrame, task: str) -> str:
+    rows = []
+    for r in table.iter_rows(named=True):
+        rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
+        success = f"{_fmt(r['success'])} [{_fmt(r['low'], 1)}, {_fmt(r['high'], 1)}]"
+        rows.append([MODE_NAMES.get(r["mode"], r["mode"]), success, rhn, str(r["n"])])
+    return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "n"], rows)
+
+
+def table2_markdown(row: dict, evaluator: str) -> str:
+    cells = [_fmt(row[k]) for k in ("br", "hr", "veto_precision")]
+    cells += [_fmt(row[k], sign=True) for k in ("steps_delta", "action_d3_delta", "eef_jerk_delta")]
+    header = ["Evaluator", "BR (%)", "HR (%)", "Veto Prec. (%)", "Steps Δ (%)", "Action D3 Δ (%)",
+              "EEF Pos. Jerk Δ (%)", "Eval. Overhead (ms)"]
+    return _markdown(header, [[evaluator, *cells, _fmt(row["overhead_ms"], 3)]])
+
+
+def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
+    """success.png and recovery_harm.png; [] when matplotlib is not installed."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    names = [MODE_NAMES.get(m, m) for m in table["mode"]]
+    written = []
+    fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
+    s, lo, hi = (table[c].to_numpy() for c in ("success", "low", "high"))
+    ax.bar(names, s, yerr=[s - lo, hi - s], capsize=4, color="tab:blue")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title("Success with Wilson 95 % interval")
+    ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
+    written.append(_save(fig, out / "success.png"))
+    paired = table.filter(pl.col("net").is_not_null())
+    if paired.height:
+        fig, ax = plt.subplots(figsize=(1.4 * paired.height + 2, 3.5))
+        x = range(paired.height)
+        ax.bar([i - 0.2 for i in x], paired["recovery"], 0.4, label="Recovery R", color="tab:green")
+        ax.bar([i + 0.2 for i in x], paired["harm"], 0.4, label="Harm H", color="tab:red")
+        for i, r in enumerate(paired.iter_rows(named=True)):
+            top = max(r["recovery"], r["harm"])
+            ax.annotate(f"Net {r['net']:+.1f}", (i, top), xytext=(0, 3), textcoords="offset points", ha="center", fontsize=8)
+        ax.set_xticks(list(x), [MODE_NAMES.get(m, m) for m in paired["mode"]], rotation=20, ha="right")
+        ax.margins(y=0.15)
+        ax.set_ylabel("% of paired episodes")
+        ax.set_title("Recovery / Harm vs Base (same seeds)")
+        ax.legend()
+        written.append(_save(fig, out / "recovery_harm.png"))
+    return written
+
+
+def _save(fig, target: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(target) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return target
+
+
+def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str], setup: list[str],
+                 local: LocalMetrics | None, evaluator: str) -> dict:
+    """report.md (+ plots) in `out`; returns the JSON-able summary."""
+    table = paired_table(episodes, modes)
+    gov = governed_row(episodes, local)
+    plots = write_plots(table, out)
+    lines = ["# cerevla-eval report", "", *[f"- {s}" for s in setup], "",
+             "## Table I: success and paired recovery-harm", "", table1_markdown(table, task), "",
+             "Success in %, Wilson 95 % interval in brackets; R, H in % of paired episodes, Net in points."]
+    if REFERENCE not in modes:
+        lines.append("No `base` mode ran, so there is no paired R/H/Net.")
+    if gov is not None:
+        lines += ["", "## Table II: evaluator", "", table2_markdown(gov, evaluator), "",
+                  f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR; overhead: ms per "
+                  f"tick of the evaluator (H1 + features + H5 + governor; mean, median episode median "
+                  f"{_fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {_fmt(gov['veto_rate'])} % of ticks."]
+        if local is None:
+            lines.append("BR / HR / veto precision omitted: they need labelled anchors (`--labels labels.parquet`).")
+        else:
+            lines.append(f"BR / HR / veto precision on {local.n_beneficial} beneficial and {local.n_harmful} harmful "
+                         "labelled anchors (neutral excluded); in-sample if H5 or the thresholds were fitted on them.")
+        if NATIVE not in modes:
+            lines.append("No `frr` mode ran, so the relative columns are empty.")
+    lines += ["", "Plots: " + (", ".join(p.name for p in plots) if plots else "skipped (matplotlib is not installed)"), ""]
+    with atomic_path(out / "report.md") as tmp:
+        tmp.write_text("\n".join(lines))
+    return {"report": str(out / "report.md"), "plots": [str(p) for p in plots],
+            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov}
