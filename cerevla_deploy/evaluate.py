@@ -27,7 +27,7 @@ from cerevla_data.cli.runner import add_common, build_parser, run
 from cerevla_data.errors import InputError
 from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.residual import NoisyExpertResidual, ResidualSource
-from cerevla_data.sim.rollout import MODES, Runner
+from cerevla_data.sim.rollout import MODES, Runner, TickContext
 from cerevla_data.sim.tasks import TASKS
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES
@@ -56,21 +56,24 @@ class EvalConfig:
     governor: GovernorConfig
 
 
-class _GovernedExecutor:
-    """Runner executor hook -> GovernedEvaluator. The hook passes (tick, a_N, a_S); the rest of
-    the TickInput is read off the twin (its observation is a pure function of the state)."""
+def tick_input(ctx: TickContext) -> TickInput:
+    """The evaluator's input for a twin tick (the Runner's executor context)."""
+    o = ctx.obs
+    return TickInput(
+        frame_index=ctx.tick, state=o.joints, action_nominal=ctx.action_nominal, action_native=ctx.action_native,
+        alpha=ctx.alpha, plan_age=ctx.plan_age, eef_pos=o.eef_pos, env_state=o.env_state, stage=o.stage,
+    )
 
-    def __init__(self, twin: Twin, evaluator: GovernedEvaluator, replan_every: int):
-        self.twin, self.evaluator, self.replan_every = twin, evaluator, replan_every
+
+class _GovernedExecutor:
+    """Runner executor hook -> GovernedEvaluator."""
+
+    def __init__(self, evaluator: GovernedEvaluator):
+        self.evaluator = evaluator
         self.vetoes, self.overhead_ms = 0, []
 
-    def __call__(self, tick: int, a_nominal: np.ndarray, a_native: np.ndarray) -> np.ndarray:
-        obs = self.twin.observe()
-        d = self.evaluator.step(TickInput(
-            frame_index=tick, state=obs.joints, action_nominal=a_nominal, action_native=a_native,
-            alpha=1.0, plan_age=tick % self.replan_every,  # frr: alpha fixed to 1, replans every R from tick 0
-            eef_pos=obs.eef_pos, env_state=obs.env_state, stage=obs.stage,
-        ))
+    def __call__(self, ctx: TickContext) -> np.ndarray:
+        d = self.evaluator.step(tick_input(ctx))
         self.evaluator.record_executed(d.action)
         self.vetoes += d.veto
         self.overhead_ms.append(d.timings.total_ms)
@@ -91,7 +94,7 @@ class _Worker:
         executor = None
         if mode == GOVERNED:
             self.evaluator.reset()
-            executor = _GovernedExecutor(self.twin, self.evaluator, self.runner.nominal.replan_every)
+            executor = _GovernedExecutor(self.evaluator)
         res = self.runner.run(seed, "frr" if executor else mode, record=True, executor=executor)
         log = res.log.arrays()
         return {

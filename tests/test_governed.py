@@ -13,9 +13,10 @@ from cerevla_data.labels.features import compute_features
 from cerevla_data.labels.h1 import GeometricH1
 from cerevla_data.sim.frames import frames_from_runs
 from cerevla_data.sim.residual import NoisyExpertResidual
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.sim.rollout import Runner, TickContext
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES
+from cerevla_deploy.evaluate import tick_input
 from cerevla_deploy.governed import GovernedEvaluator, TickInput
 from cerevla_deploy.online_features import OnlineFeatures
 from cerevla_models import governor as g
@@ -107,10 +108,8 @@ def test_governed_twin_run_records_what_the_evaluator_saw(twin, h5_path):
     ev = GovernedEvaluator.load(h5_path, "geometric", GovernorConfig(tau1=0.0, tauK=0.0, delta=1e-3))
     seen: list = []
 
-    def executor(tick: int, a_nom: np.ndarray, a_nat: np.ndarray) -> np.ndarray:
-        obs = twin.observe()
-        d = ev.step(TickInput(frame_index=tick, state=obs.joints, action_nominal=a_nom, action_native=a_nat,
-                              alpha=1.0, plan_age=0, eef_pos=obs.eef_pos, env_state=obs.env_state, stage=obs.stage))
+    def executor(ctx: TickContext) -> np.ndarray:
+        d = ev.step(tick_input(ctx))
         ev.record_executed(d.action)
         seen.append(d)
         return d.action

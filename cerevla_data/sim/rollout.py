@@ -15,7 +15,7 @@ import numpy as np
 
 from cerevla_data.sim.policies import Expert, ScriptedNominal
 from cerevla_data.sim.residual import ResidualSource
-from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.twin import Observation, Twin
 from cerevla_data.sim.units import clip_units
 
 MODES = ("expert", "base", "frequent", "frr", "frr_mod")
@@ -34,9 +34,21 @@ def shifted_plan(chunk: np.ndarray, age: int) -> np.ndarray:
     return out
 
 
-# Chooses the executed action: (tick, a_nominal, a_native) -> a_exec. The governed mode of
-# cerevla_deploy plugs in here; the modes above are fixed choices.
-Executor = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+@dataclass(frozen=True)
+class TickContext:
+    """What an executor sees at a tick, before the action is sent."""
+
+    tick: int
+    obs: Observation
+    action_nominal: np.ndarray
+    action_native: np.ndarray
+    alpha: float
+    plan_age: int
+
+
+# Chooses the executed action from the tick's context. The governed mode of cerevla_deploy
+# plugs in here; the modes above are fixed choices.
+Executor = Callable[[TickContext], np.ndarray]
 
 
 @dataclass
@@ -100,7 +112,7 @@ class Runner:
             else:
                 a_nat, alpha = a_nom, 0.0
             if executor is not None:
-                a_exec = as_recorded(executor(twin.tick, a_nom, a_nat))
+                a_exec = as_recorded(executor(TickContext(twin.tick, obs, a_nom, a_nat, alpha, age)))
             else:
                 a_exec = {"expert": as_recorded(expert_chunk[0]), "base": a_nom, "frequent": a_nom}.get(mode, a_nat)
             if log is not None:
