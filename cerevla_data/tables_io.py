@@ -13,11 +13,14 @@ def read_table(path: str | Path) -> pl.DataFrame:
     """A frames/anchors/labels table; fixed-size vectors come back as polars List columns
     (convert writes them as Arrow fixed-size lists, polars' Array), so `.list` works on all."""
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise InputError(path, "no such file")
+    with open(path, "rb") as f:
+        if f.read(64).startswith(b"version https://git-lfs"):
+            raise InputError(path, "is a Git LFS pointer, not Parquet (run `git lfs pull`)")
     try:
         df = pl.read_parquet(path)
-    except Exception as err:  # a corrupt file or a Git LFS pointer
+    except (OSError, pl.exceptions.PolarsError) as err:
         raise InputError(path, f"cannot read as Parquet ({type(err).__name__})") from None
     arrays = {c: t for c, t in df.schema.items() if isinstance(t, pl.Array)}
     return df.with_columns(pl.col(c).cast(pl.List(t.inner)) for c, t in arrays.items()) if arrays else df

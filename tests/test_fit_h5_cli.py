@@ -106,7 +106,7 @@ def test_refuses_bad_tables(tmp_path, table, capsys, case):
     ("content", "problem"),
     [
         (b"version https://git-lfs.github.com/spec/v1\noid sha256:00\n", "Git LFS pointer"),
-        (b"PAR1 not really", "not a readable Parquet"),
+        (b"PAR1 not really", "cannot read as Parquet"),
     ],
 )
 def test_refuses_non_parquet(tmp_path, capsys, content, problem):

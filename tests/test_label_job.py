@@ -119,7 +119,7 @@ def test_bad_inputs_are_one_line(tmp_path, capsys, frames_path):
     lfs = tmp_path / "lfs.parquet"
     lfs.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:abc\nsize 12\n")
     assert main(["label", str(lfs), "--out", str(tmp_path / "o.parquet")]) == 2
-    assert "cannot read as Parquet" in capsys.readouterr().err
+    assert "Git LFS pointer" in capsys.readouterr().err
     assert main(["label", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "o.parquet")]) == 2
     assert "no such file" in capsys.readouterr().err
     bad = tmp_path / "short_state.parquet"

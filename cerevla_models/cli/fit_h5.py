@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_data.tables_io import read_table
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_models.h5 import H5Classifier, h5_sample_weights
 from cerevla_models.h5_artifact import save_h5
@@ -52,15 +53,7 @@ def _check_feature_columns(columns: list[str], path: Path) -> None:
 def read_labels(path: str | Path) -> Labels:
     """Read and validate a labels table; every problem is an InputError naming the file."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    with open(path, "rb") as f:
-        if f.read(64).startswith(b"version https://git-lfs"):
-            raise InputError(path, "is a Git LFS pointer, not Parquet (run `git lfs pull`)")
-    try:
-        table = pl.read_parquet(path)
-    except (OSError, pl.exceptions.PolarsError) as err:
-        raise InputError(path, f"not a readable Parquet file ({err.__class__.__name__})") from None
+    table = read_table(path)
     missing = [c for c in ("episode_index", "label") if c not in table.columns]
     if missing:
         raise InputError(path, f"missing column(s): {', '.join(missing)}")

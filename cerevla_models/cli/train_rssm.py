@@ -12,24 +12,12 @@ import json
 import time
 from pathlib import Path
 
-import polars as pl
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_data.tables_io import read_table
 from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
 from cerevla_models.rssm.training import count_params, prepare, train
-
-
-def read_frames(path: Path) -> pl.DataFrame:
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    with open(path, "rb") as f:
-        if f.read(64).startswith(b"version https://git-lfs"):
-            raise InputError(path, "is a Git LFS pointer, not Parquet (run `git lfs pull`)")
-    try:
-        return pl.read_parquet(path)
-    except (OSError, pl.exceptions.PolarsError) as err:
-        raise InputError(path, f"not a readable Parquet file ({err.__class__.__name__})") from None
 
 
 def handle(args: argparse.Namespace) -> dict:
@@ -37,7 +25,7 @@ def handle(args: argparse.Namespace) -> dict:
         if getattr(args, name) < 1:
             raise InputError(None, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     t0 = time.perf_counter()
-    frames = read_frames(args.frames)
+    frames = read_table(args.frames)
     n_tasks = int(frames.get_column("task_index").max()) + 1 if "task_index" in frames.columns and frames.height else 1
     cfg = RSSMConfig(n_tasks=max(n_tasks, 1), hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
     data = prepare(frames, cfg, str(args.frames))
