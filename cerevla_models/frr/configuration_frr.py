@@ -27,11 +27,12 @@ class FRRConfig:
     action_high: tuple[float, ...] = SO101_ACTION_HIGH
     # -- network ---------------------------------------------------------------------------
     hidden_dim: int = 256  # context embedding
-    flow_width: int = 256
+    flow_width: int = 128  # channels per token
     flow_blocks: int = 3
+    rows_per_token: int = 5  # chunk rows per flow token (one replan interval)
     time_embed_dim: int = 64
     # -- targets ---------------------------------------------------------------------------
-    residual_percentile: float = 99.0  # s_Delta = this percentile of |A^E - Abar^N| on valid rows
+    residual_percentile: float = 99.0  # s_Delta: this percentile of |A^E - Abar^N|, first R rows
     correction_threshold: float = 0.25  # |R*| (units of s_Delta) that counts as "needs correcting"
     gripper_phase_units: float = 25.0  # expert/nominal gripper disagreement that is a phase error
     value_discount: float = 0.99

@@ -84,11 +84,19 @@ def read_frames(path: str | Path) -> pl.DataFrame:
         raise InputError(path, f"not a readable Parquet file ({err.__class__.__name__})") from None
 
 
-def _matrix(frames: pl.DataFrame, col: str, path: Path | None) -> np.ndarray:
-    """A list column as a dense (n, width) float32 array; ragged, null or non-finite -> InputError."""
+def _list_column(frames: pl.DataFrame, col: str, path: Path | None) -> pl.Series:
+    """A vector column as a List series (tables store fixed-size Arrays; plain lists are fine too)."""
     s = frames.get_column(col)
-    if not isinstance(s.dtype, pl.List):
-        raise InputError(path, f"column {col!r} must be a list of floats, got {s.dtype}")
+    if isinstance(s.dtype, pl.Array):
+        s = s.cast(pl.List(s.dtype.inner))
+    if not isinstance(s.dtype, pl.List) or not s.dtype.inner.is_numeric():
+        raise InputError(path, f"column {col!r} must be a list of numbers, got {s.dtype}")
+    return s
+
+
+def _matrix(frames: pl.DataFrame, col: str, path: Path | None) -> np.ndarray:
+    """A vector column as a dense (n, width) float32 array; ragged, null or non-finite -> InputError."""
+    s = _list_column(frames, col, path)
     if s.null_count():
         raise InputError(path, f"column {col!r} has {s.null_count()} null rows")
     lengths = s.list.len()
@@ -101,19 +109,24 @@ def _matrix(frames: pl.DataFrame, col: str, path: Path | None) -> np.ndarray:
     return values.reshape(len(s), width)
 
 
-def config_for_frames(frames: pl.DataFrame, path: Path | None = None, **overrides) -> FRRConfig:
-    """An FRRConfig whose shapes match the table: action = joint-position targets (the width of
-    `state`), chunk length from `expert_chunk`, tasks from `task_index`."""
-    missing = [c for c in REQUIRED if c not in frames.columns]
+def _require(frames: pl.DataFrame, columns: tuple[str, ...], path: Path | None) -> None:
+    missing = [c for c in columns if c not in frames.columns]
     if missing:
         raise InputError(path, f"missing column(s): {', '.join(missing)}")
     if frames.height == 0:
         raise InputError(path, "no rows")
+    nulls = [c for c in ("episode_index", "frame_index", "plan_age") if frames.get_column(c).null_count()]
+    if nulls:
+        raise InputError(path, f"null values in column(s): {', '.join(nulls)}")
+
+
+def config_for_frames(frames: pl.DataFrame, path: Path | None = None, **overrides) -> FRRConfig:
+    """An FRRConfig whose shapes match the table: action = joint-position targets (the width of
+    `state`), chunk length from `expert_chunk`, tasks from `task_index`."""
+    _require(frames, REQUIRED, path)
+
     def width(col: str) -> int:
-        s = frames.get_column(col)
-        if not isinstance(s.dtype, pl.List):
-            raise InputError(path, f"column {col!r} must be a list of floats, got {s.dtype}")
-        return int(s.list.len().max() or 0)
+        return int(_list_column(frames, col, path).list.len().max() or 0)
 
     action_dim = width("state")
     chunk_values = width("expert_chunk")
@@ -129,11 +142,7 @@ def config_for_frames(frames: pl.DataFrame, path: Path | None = None, **override
 
 def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = None) -> FRRData:
     """Check a frames table and build the tensors; `cfg` supplies history, R and the chunk shape."""
-    missing = [c for c in REQUIRED + ((cfg.visual_column,) if cfg.visual_column else ()) if c not in frames.columns]
-    if missing:
-        raise InputError(path, f"missing column(s): {', '.join(missing)}")
-    if frames.height == 0:
-        raise InputError(path, "no rows")
+    _require(frames, REQUIRED + ((cfg.visual_column,) if cfg.visual_column else ()), path)
     frames = frames.sort("episode_index", "frame_index")
     state = np.concatenate([_matrix(frames, "state", path), _matrix(frames, "eef_pos", path)], axis=1)
     if state.shape[1] != cfg.state_dim:
@@ -174,7 +183,7 @@ def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = Non
     progress = np.where(success, t / np.maximum(length - 1, 1), 0.0)
     value = success * cfg.value_discount ** (length - 1 - t)
 
-    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+    f32 = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     ctx = Context(
         history=f32(state[hist_idx]),
         plan=f32(chunks["nominal_chunk"]),
@@ -187,6 +196,12 @@ def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = Non
                    f32(progress), f32(value), torch.from_numpy(success), torch.from_numpy(has_outcome), episode)
 
 
+def _std(x: torch.Tensor, floor: float) -> torch.Tensor:
+    if len(x) < 2 or x.shape[1] == 0:
+        return torch.ones(x.shape[1])
+    return x.std(0, unbiased=False).clamp_min(floor)
+
+
 def compute_stats(data: FRRData, cfg: FRRConfig) -> dict[str, torch.Tensor]:
     """Normalization statistics and the residual scales s_Delta, from the training rows only."""
     ctx = data.context
@@ -194,15 +209,18 @@ def compute_stats(data: FRRData, cfg: FRRConfig) -> dict[str, torch.Tensor]:
     valid = ctx.valid
     plan = ctx.plan[valid]  # (n_valid, action_dim)
     rel = (ctx.plan - state[:, None, : cfg.action_dim])[valid]
-    residual = (data.expert - ctx.plan)[valid].abs().numpy()
+    # s_Delta from the replan interval's rows: only row 0 ever executes, and the far rows, where
+    # expert and plan trajectories drift apart, would inflate the scale and drown the near-term
+    # residual in it.
+    near = valid[:, : cfg.replan_every]
+    residual = (data.expert - ctx.plan)[:, : cfg.replan_every][near].abs().numpy()
     delta = data.next_delta[data.has_next] if data.has_next.any() else torch.zeros(1, cfg.state_dim)
-    std = lambda x, floor: x.std(0, unbiased=False).clamp_min(floor) if len(x) > 1 else torch.ones(x.shape[1])  # noqa: E731
     return {
-        "state_mean": state.mean(0), "state_std": std(state, 1e-3),
-        "delta_std": std(delta, 1e-4),
-        "action_mean": plan.mean(0), "action_std": std(plan, 1e-3),
-        "plan_rel_std": std(rel, 1e-3),
-        "visual_mean": ctx.visual.mean(0), "visual_std": std(ctx.visual, 1e-3),
+        "state_mean": state.mean(0), "state_std": _std(state, 1e-3),
+        "delta_std": _std(delta, 1e-4),
+        "action_mean": plan.mean(0), "action_std": _std(plan, 1e-3),
+        "plan_rel_std": _std(rel, 1e-3),
+        "visual_mean": ctx.visual.mean(0), "visual_std": _std(ctx.visual, 1e-3),
         # numpy: torch.quantile refuses inputs over 2^24 values
         "residual_scale": torch.from_numpy(np.percentile(residual, cfg.residual_percentile, axis=0)).float().clamp_min(0.1),
     }

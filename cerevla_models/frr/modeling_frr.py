@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -33,20 +34,31 @@ def _mlp(d_in: int, d_hidden: int, d_out: int, zero_out: bool = False) -> nn.Seq
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), out)
 
 
-class FiLMBlock(nn.Module):
-    """Pre-norm residual MLP whose normalized input is scaled and shifted by the condition."""
+class Encoded(NamedTuple):
+    c: torch.Tensor  # (B, hidden) context embedding c_t
+    rows: torch.Tensor  # (B, chunk, A + 1) per-row plan features (plan - s_t, validity) for the tokens
 
-    def __init__(self, width: int, cond_dim: int):
+
+class MixerBlock(nn.Module):
+    """MLP-Mixer block over tokens (groups of chunk rows) and channels, each half FiLM-conditioned.
+    Tokens wider than their rows keep every residual value addressable: a flat MLP narrower than
+    chunk x A cannot even pass its noise input through, which the velocity field needs."""
+
+    def __init__(self, width: int, n_tokens: int, cond_dim: int):
         super().__init__()
-        self.norm = nn.LayerNorm(width, elementwise_affine=False)
-        self.film = nn.Linear(cond_dim, 2 * width)
+        self.norm_t = nn.LayerNorm(width, elementwise_affine=False)
+        self.norm_c = nn.LayerNorm(width, elementwise_affine=False)
+        self.film = nn.Linear(cond_dim, 4 * width)
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
-        self.mlp = _mlp(width, 2 * width, width)
+        self.token_mix = _mlp(n_tokens, n_tokens, n_tokens)
+        self.channel_mix = _mlp(width, 2 * width, width)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.film(cond).chunk(2, dim=-1)
-        return x + self.mlp(self.norm(x) * (1 + scale) + shift)
+        s_t, b_t, s_c, b_c = self.film(cond).chunk(4, dim=-1)
+        h = self.norm_t(x) * (1 + s_t) + b_t
+        x = x + self.token_mix(h.transpose(-1, -2)).transpose(-1, -2)
+        return x + self.channel_mix(self.norm_c(x) * (1 + s_c) + b_c)
 
 
 class FRRModel(nn.Module):
@@ -68,9 +80,14 @@ class FRRModel(nn.Module):
         self.encoder = nn.Sequential(nn.Linear(d_ctx, H), nn.GELU(), nn.Linear(H, H), nn.GELU(), nn.Linear(H, H), nn.LayerNorm(H))
         self.time_mlp = _mlp(cfg.time_embed_dim, H, H)
         self.mode_embed = nn.Embedding(2, H)
-        self.flow_in = nn.Linear(flat, W)
-        self.blocks = nn.ModuleList(FiLMBlock(W, H) for _ in range(cfg.flow_blocks))
-        self.flow_out = nn.Sequential(nn.LayerNorm(W), nn.Linear(W, flat))
+        g = cfg.rows_per_token
+        if cfg.chunk_len % g:
+            raise ValueError(f"chunk_len {cfg.chunk_len} is not a multiple of rows_per_token {g}")
+        self.n_tokens = cfg.chunk_len // g
+        self.flow_in = nn.Linear(g * (2 * A + 1), W)  # a token = g rows of (R_u, plan row features)
+        self.token_embed = nn.Parameter(torch.randn(self.n_tokens, W) * 0.02)
+        self.blocks = nn.ModuleList(MixerBlock(W, self.n_tokens, H) for _ in range(cfg.flow_blocks))
+        self.flow_out = nn.Sequential(nn.LayerNorm(W), nn.Linear(W, g * A))
         nn.init.zeros_(self.flow_out[1].weight)
         nn.init.zeros_(self.flow_out[1].bias)
         dims = {"ref": A, "dynamics": S}
@@ -91,7 +108,7 @@ class FRRModel(nn.Module):
         return 2 * self.residual_scale / (self.action_high - self.action_low)
 
     # -- context ---------------------------------------------------------------------------
-    def encode(self, ctx: Context) -> torch.Tensor:
+    def encode(self, ctx: Context) -> Encoded:
         A = self.cfg.action_dim
         s_t = ctx.history[:, -1]
         # Past states relative to now, in units of a typical one-tick change: the motion since
@@ -106,7 +123,8 @@ class FRRModel(nn.Module):
             F.one_hot(ctx.task, self.cfg.n_tasks).to(s_t.dtype), ctx.age[:, None],
             (ctx.visual - self.visual_mean) / self.visual_std,
         ]
-        return self.encoder(torch.cat(parts, dim=1))
+        rows = torch.cat([plan_rel, valid], dim=-1)
+        return Encoded(self.encoder(torch.cat(parts, dim=1)), rows)
 
     def head_outputs(self, c: torch.Tensor, ctx: Context) -> dict[str, torch.Tensor]:
         """Raw head outputs (logits) plus `a_ref` = tanh(f_ref(c)), with f_ref = atanh(a_N) + g(c)
@@ -127,28 +145,31 @@ class FRRModel(nn.Module):
         ang = u[:, None] * 1000.0 * freqs[None]
         return torch.cat([ang.sin(), ang.cos()], dim=1)
 
-    def velocity(self, r_u: torch.Tensor, u: torch.Tensor, c: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        cond = F.gelu(c + self.time_mlp(self._time_embedding(u)) + self.mode_embed(m))
-        x = self.flow_in(r_u.flatten(1))
+    def velocity(self, r_u: torch.Tensor, u: torch.Tensor, enc: Encoded, m: torch.Tensor) -> torch.Tensor:
+        """v(R_u, u, c, m) for r_u of shape (B, n, chunk, A): n samples per context. The condition
+        (and each block's FiLM) is computed once per context and broadcast over its samples."""
+        cond = F.gelu(enc.c + self.time_mlp(self._time_embedding(u)) + self.mode_embed(m))[:, None, None]
+        rows = enc.rows[:, None].expand(*r_u.shape[:3], -1)
+        tokens = torch.cat([r_u, rows], dim=-1).reshape(*r_u.shape[:2], self.n_tokens, -1)
+        x = self.flow_in(tokens) + self.token_embed
         for block in self.blocks:
             x = block(x, cond)
         return self.flow_out(x).view_as(r_u)
 
     @torch.no_grad()
-    def sample(self, c: torch.Tensor, m: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """(B, n_candidates, chunk, A) normalized residuals by Heun's method from u = 0 to 1; the
-        candidates of a tick share one batched forward per velocity evaluation."""
-        cfg = self.cfg
-        n, steps = cfg.n_candidates, cfg.heun_steps
-        c, m = c.repeat_interleave(n, 0), m.repeat_interleave(n, 0)
-        x = torch.randn(len(c), cfg.chunk_len, cfg.action_dim, generator=generator, device=c.device, dtype=c.dtype)
-        h = 1.0 / steps
-        for k in range(steps):
+    def sample(self, enc: Encoded, m: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """(B, n_candidates, chunk, A) normalized residuals by Heun's method from u = 0 to 1; all
+        candidates of a tick go through one forward per velocity evaluation."""
+        cfg, c = self.cfg, enc.c
+        shape = (len(c), cfg.n_candidates, cfg.chunk_len, cfg.action_dim)
+        x = torch.randn(shape, generator=generator, device=c.device, dtype=c.dtype)
+        h = 1.0 / cfg.heun_steps
+        for k in range(cfg.heun_steps):
             u0 = torch.full((len(c),), k * h, dtype=c.dtype, device=c.device)
-            v0 = self.velocity(x, u0, c, m)
-            v1 = self.velocity(x + h * v0, u0 + h, c, m)
+            v0 = self.velocity(x, u0, enc, m)
+            v1 = self.velocity(x + h * v0, u0 + h, enc, m)
             x = x + 0.5 * h * (v0 + v1)
-        return x.view(-1, n, cfg.chunk_len, cfg.action_dim)
+        return x
 
     # -- training --------------------------------------------------------------------------
     def targets(self, batch: FRRData) -> dict[str, torch.Tensor]:
@@ -175,18 +196,19 @@ class FRRModel(nn.Module):
 
     def loss(self, batch: FRRData, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         t = self.targets(batch)
-        c = self.encode(batch.context)
+        enc = self.encode(batch.context)
         r_star, mask = t["r_star"], t["mask"]
         eps = torch.randn(r_star.shape, generator=generator, dtype=r_star.dtype, device=r_star.device)
         u = torch.rand(len(r_star), generator=generator, dtype=r_star.dtype, device=r_star.device)
         r_u = (1 - u[:, None, None]) * eps + u[:, None, None] * r_star
-        v = self.velocity(r_u, u, c, t["mode"])
+        v = self.velocity(r_u[:, None], u, enc, t["mode"])[:, 0]
         flow = (mask * (v - (r_star - eps)) ** 2).sum() / mask.sum().clamp_min(1)
-        heads = self.head_outputs(c, batch.context)
+        heads = self.head_outputs(enc.c, batch.context)
         ref = (((heads["a_ref"] - t["a_ref"]) / self.unit_scale) ** 2).mean()  # error in units of s_Delta
         bce = lambda logit, y, w=None: F.binary_cross_entropy_with_logits(logit[:, 0], y, weight=w)  # noqa: E731
         has_next = batch.has_next.to(v.dtype)
-        dyn = (((heads["dynamics"] - batch.next_delta / self.delta_std) ** 2).mean(1) * has_next).sum() / has_next.sum().clamp_min(1)
+        dyn_err = ((heads["dynamics"] - batch.next_delta / self.delta_std) ** 2).mean(1)
+        dyn = (dyn_err * has_next).sum() / has_next.sum().clamp_min(1)
         success, outcome = batch.success.to(v.dtype), batch.has_outcome.to(v.dtype)
         parts = {
             "flow": flow, "ref": ref,
@@ -199,7 +221,7 @@ class FRRModel(nn.Module):
             "value": bce(heads["value"], batch.value, outcome) * len(outcome) / outcome.sum().clamp_min(1),
         }
         total = flow + ref + self.cfg.aux_weight * sum(v for k, v in parts.items() if k not in ("flow", "ref"))
-        return total, {k: float(v) for k, v in parts.items()}
+        return total, {k: float(v.detach()) for k, v in parts.items()}
 
     # -- checkpoint ------------------------------------------------------------------------
     def save_pretrained(self, out: Path) -> None:

@@ -87,7 +87,7 @@ def train(data: FRRData, cfg: FRRConfig, tcfg: FRRTrainConfig, progress: bool = 
             torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
             opt.step()
             sched.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             if step >= tcfg.steps - max(1, tcfg.steps // 10):
                 tail.append(parts)
             if step % 25 == 0:

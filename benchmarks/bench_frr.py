@@ -1,0 +1,89 @@
+"""FRR on this machine: per-tick latency of `propose`, and (optionally) closed-loop twin success.
+
+    .venv/bin/python benchmarks/bench_frr.py [--checkpoint DIR] [--ticks 500] [--threads 1]
+    .venv/bin/python benchmarks/bench_frr.py --checkpoint DIR --closed-loop 20 --seed 1000
+
+Latency: batch 1, encode + 4 candidates x 4 Heun steps + selection, timed after warm-up on the
+ticks of a twin episode. Without --checkpoint it times an untrained twin-sized model (same shapes
+and cost). Closed loop: `base`, `frr` (alpha = 1) and `frr_mod` on the same seeds S..S+N-1, with
+paired Recovery / Harm against `base`. Use seeds the checkpoint was not trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import polars as pl
+import torch
+
+from cerevla_data.sim.policies import Expert, ScriptedNominal
+from cerevla_data.sim.rollout import Runner
+from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.units import clip_units
+from cerevla_models.frr import FRRConfig, FRRModel, FRRResidual, PAPER_PARAMS, count_params
+from cerevla_models.metrics import paired_recovery_harm, success_rate
+
+
+def latency(source: FRRResidual, ticks: int, warmup: int, threads: int) -> None:
+    twin = Twin()
+    nominal, expert = ScriptedNominal(twin), Expert(twin)
+    obs = twin.reset(0)
+    nominal.reset(0)
+    source.reset(0)
+    chunk, expert_chunk = None, expert.plan(obs)  # the protocol passes an expert chunk; FRR never reads it
+    times = []
+    for tick in range(warmup + ticks):
+        age = tick % nominal.replan_every
+        if age == 0:
+            chunk = nominal.plan(obs)
+        t0 = time.perf_counter()
+        delta, alpha = source.propose(obs, chunk, age, expert_chunk)
+        times.append(time.perf_counter() - t0)
+        obs = twin.step(clip_units(chunk[age] + alpha * delta))
+    ms = np.array(times[warmup:]) * 1e3
+    n = count_params(source.model)
+    print(f"FRR parameters: {n:,} ({n / 1e6:.2f} M; paper's CereVLA layer {PAPER_PARAMS / 1e6:.2f} M)")
+    print(f"propose, batch 1, {source.cfg.n_candidates} candidates x {source.cfg.heun_steps} Heun steps + selection, "
+          f"{threads} thread(s), {len(ms)} ticks after {warmup} warm-up:")
+    print(f"  median {statistics.median(ms):.2f} ms | p90 {np.percentile(ms, 90):.2f} ms | max {ms.max():.2f} ms")
+
+
+def closed_loop(checkpoint: str, episodes: int, seed: int) -> None:
+    twin = Twin()
+    seeds = list(range(seed, seed + episodes))
+    results = {}
+    for mode in ("base", "frr", "frr_mod"):
+        runner = Runner(twin, FRRResidual.load(checkpoint, variant="frr" if mode == "frr" else "frr_mod"))
+        t0 = time.perf_counter()
+        results[mode] = pl.DataFrame({"seed": seeds, "success": [runner.run(s, mode).success for s in seeds]})
+        sr = success_rate(results[mode].get_column("success").to_numpy())
+        line = f"{mode:8s} success {sr.successes}/{sr.n} (Wilson 95 %: {100 * sr.low:.0f}-{100 * sr.high:.0f} %)"
+        if mode != "base":
+            p = paired_recovery_harm(results["base"], results[mode])
+            line += f" | vs base: Recovery {p.recovery:.0f}, Harm {p.harm:.0f}, Net {p.net:+.0f}"
+        print(f"{line} | {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default=None, help="a train-frr output folder")
+    ap.add_argument("--ticks", type=int, default=500)
+    ap.add_argument("--warmup", type=int, default=50)
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--closed-loop", type=int, default=0, metavar="N", help="also run N paired episodes per mode")
+    ap.add_argument("--seed", type=int, default=1000, help="first closed-loop seed")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    source = FRRResidual.load(args.checkpoint) if args.checkpoint else FRRResidual(FRRModel(FRRConfig()))
+    latency(source, args.ticks, args.warmup, args.threads)
+    if args.closed_loop:
+        if not args.checkpoint:
+            ap.error("--closed-loop needs --checkpoint")
+        closed_loop(args.checkpoint, args.closed_loop, args.seed)
+
+
+if __name__ == "__main__":
+    main()

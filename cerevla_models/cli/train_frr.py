@@ -1,0 +1,70 @@
+"""`cerevla-models train-frr frames.parquet --out DIR`: train FRR -> DIR/model.safetensors + config.json.
+
+The frames table needs the `expert_chunk` and `nominal_chunk` columns (`cerevla-data collect`
+writes them). Seeded: the same table, seed, device and threads give identical weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from cerevla_data.cli.runner import add_common
+from cerevla_data.errors import InputError
+
+
+def handle(args: argparse.Namespace) -> dict:
+    # torch loads here, not at import, so the other cerevla-models commands start fast
+    import torch
+
+    from cerevla_data.atomic import write_json
+    from cerevla_models.frr import FRRTrainConfig, PAPER_PARAMS, config_for_frames, frames_to_data, read_frames, train
+
+    for name in ("steps", "batch", "threads"):
+        if getattr(args, name) < 1:
+            raise InputError(None, f"--{name} must be at least 1, got {getattr(args, name)}")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(None, f"--device {args.device}: no CUDA device here")
+    frames = read_frames(args.frames)
+    overrides = {"visual_column": args.visual_column} if args.visual_column else {}
+    cfg = config_for_frames(frames, args.frames, **overrides)
+    data = frames_to_data(frames, cfg, args.frames)
+    tcfg = FRRTrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                          device=args.device, threads=args.threads)
+    result = train(data, cfg, tcfg, progress=not args.quiet)
+    result.model.save_pretrained(args.out)
+    summary = {
+        "out": str(args.out),
+        "source": str(args.frames),
+        "rows": len(data),
+        "episodes": int(len(set(data.episode.tolist()))),
+        "params": result.params,
+        "paper_params": PAPER_PARAMS,
+        "final_loss": result.final_loss,
+        "loss_parts": result.parts,
+        "seconds": round(result.seconds, 2),
+        "train": dataclasses.asdict(tcfg),
+    }
+    write_json(summary, Path(args.out) / "training.json")
+    if not args.quiet:
+        print(f"FRR: {result.params / 1e6:.2f} M parameters (paper's CereVLA layer: {PAPER_PARAMS / 1e6:.2f} M); "
+              f"final loss {result.final_loss:.4f}; {result.seconds:.0f} s; wrote {args.out}")
+    return summary
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-frr", help="train the FRR residual model on a frames table", description=__doc__)
+    p.add_argument("frames", type=Path, help="frames.parquet from `cerevla-data convert` (with chunk columns)")
+    p.add_argument("--out", type=Path, required=True, help="output folder: model.safetensors, config.json, training.json")
+    p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
+    p.add_argument("--batch", type=int, default=256, help="ticks per batch")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak AdamW learning rate")
+    p.add_argument("--seed", type=int, default=0, help="weight init, batch order and flow noise")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads; bit-exact reruns need the same number")
+    p.add_argument("--visual-column", default=None,
+                   help="frames column used as the visual context z_vis (default: none, as for the state-only twin)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or closing line")
+    add_common(p)
+    p.set_defaults(func=handle)
