@@ -38,8 +38,19 @@ from cerevla_models.h5_artifact import H5Scorer
 from cerevla_models.metrics import LocalMetrics, action_d3_rms, eef_jerk_rms, local_decision_metrics
 
 EVAL_MODES = (*MODES, GOVERNED)
-# Residual sources by --residual name; the trained FRR (cerevla_models.frr.inference) goes here.
-RESIDUALS: dict[str, type[ResidualSource]] = {"noisy_expert": NoisyExpertResidual}
+def make_residual(spec: str) -> ResidualSource:
+    """`noisy_expert` (the stand-in) or `frr:DIR` (a `cerevla-models train-frr` checkpoint)."""
+    if spec == "noisy_expert":
+        return NoisyExpertResidual()
+    kind, _, path = spec.partition(":")
+    if kind == "frr" and path:
+        from cerevla_models.frr.inference import FRRResidual  # torch: only when asked for
+
+        try:
+            return FRRResidual.load(path)
+        except (OSError, RuntimeError, KeyError, ValueError) as err:  # missing files, other architecture
+            raise InputError(path, f"not a loadable FRR checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:120]})") from None
+    raise InputError(None, f"unknown --residual {spec!r}: use noisy_expert or frr:DIR")
 EPISODE_SCHEMA = {
     "mode": pl.String, "seed": pl.Int64, "success": pl.Boolean, "ticks": pl.Int64, "vetoes": pl.Int64,
     "action_d3": pl.Float64, "eef_jerk": pl.Float64,
@@ -85,7 +96,7 @@ class _Worker:
 
     def __init__(self, cfg: EvalConfig):
         self.twin = Twin(cfg.task)
-        self.runner = Runner(self.twin, RESIDUALS[cfg.residual]())
+        self.runner = Runner(self.twin, make_residual(cfg.residual))
         self.evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
         if self.evaluator is not None:
             self.evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
@@ -171,6 +182,11 @@ def handle(args: argparse.Namespace) -> dict:
         raise InputError(None, f"--task: unknown task {args.task!r}; known: {', '.join(sorted(TASKS))}")
     if args.episodes < 1 or args.workers < 1:
         raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
+    if args.residual != "noisy_expert":
+        kind, _, path = args.residual.partition(":")
+        if kind != "frr" or not Path(path).is_dir():
+            raise InputError(path or None, f"--residual {args.residual!r}: use noisy_expert or frr:DIR with a train-frr checkpoint folder")
+        make_residual(args.residual)  # fail here, in one line, rather than in every worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     if GOVERNED in modes and h5 is None:
         raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
@@ -211,7 +227,7 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--h5", type=Path, help="h5.json (or its folder) from `cerevla-models fit-h5`; needed by cerevla")
     p.add_argument("--h1", default="geometric", help="H1 provider spec: geometric | rssm:DIR")
-    p.add_argument("--residual", choices=sorted(RESIDUALS), default="noisy_expert", help="residual source of frr modes")
+    p.add_argument("--residual", default="noisy_expert", help="residual source of the frr modes: noisy_expert | frr:DIR")
     p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")
     d = GovernorConfig()
     p.add_argument("--governor.tau1", dest="tau1", type=float, help=f"H1 threshold (default {d.tau1})")

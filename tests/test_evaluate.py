@@ -99,6 +99,8 @@ def test_results_do_not_depend_on_worker_count(artifacts, run, tmp_path, capsys)
     (["--modes", "base", "--episodes", "0"], "must be >= 1"),
     (["--modes", "base", "--task", "nope"], "unknown task"),
     (["--modes", "base", "--labels", "x.parquet"], "add cerevla"),
+    (["--modes", "base,frr", "--residual", "frr:/no/such/ckpt"], "train-frr checkpoint"),
+    (["--modes", "base,frr", "--residual", "magic"], "noisy_expert or frr:DIR"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
