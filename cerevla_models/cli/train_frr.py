@@ -19,14 +19,15 @@ def handle(args: argparse.Namespace) -> dict:
     import torch
 
     from cerevla_data.atomic import write_json
-    from cerevla_models.frr import FRRTrainConfig, PAPER_PARAMS, config_for_frames, frames_to_data, read_frames, train
+    from cerevla_models.frr import FRRTrainConfig, PAPER_PARAMS, config_for_frames, frames_to_data, train
+    from cerevla_data.tables_io import read_table
 
     for name in ("steps", "batch", "threads"):
         if getattr(args, name) < 1:
             raise InputError(None, f"--{name} must be at least 1, got {getattr(args, name)}")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(None, f"--device {args.device}: no CUDA device here")
-    frames = read_frames(args.frames)
+    frames = read_table(args.frames)
     overrides = {"visual_column": args.visual_column} if args.visual_column else {}
     cfg = config_for_frames(frames, args.frames, **overrides)
     data = frames_to_data(frames, cfg, args.frames)

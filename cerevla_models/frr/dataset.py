@@ -71,19 +71,6 @@ class FRRData:
 _TENSOR_FIELDS = ("expert", "next_delta", "has_next", "progress", "value", "success", "has_outcome")
 
 
-def read_frames(path: str | Path) -> pl.DataFrame:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    with open(path, "rb") as f:
-        if f.read(64).startswith(b"version https://git-lfs"):
-            raise InputError(path, "is a Git LFS pointer, not Parquet (run `git lfs pull`)")
-    try:
-        return pl.read_parquet(path)
-    except (OSError, pl.exceptions.PolarsError) as err:
-        raise InputError(path, f"not a readable Parquet file ({err.__class__.__name__})") from None
-
-
 def _list_column(frames: pl.DataFrame, col: str, path: Path | None) -> pl.Series:
     """A vector column as a List series (tables store fixed-size Arrays; plain lists are fine too)."""
     s = frames.get_column(col)
