@@ -8,11 +8,11 @@ identical weights.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 
+from cerevla_data.atomic import write_json
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
 from cerevla_data.tables_io import read_table
@@ -38,7 +38,7 @@ def handle(args: argparse.Namespace) -> dict:
         "final_loss": round(result.final_loss, 4), "final_parts": {k: round(v, 4) for k, v in result.parts.items()},
         "seconds": round(time.perf_counter() - t0, 2),
     }
-    (Path(args.out) / "training.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    write_json(summary, Path(args.out) / "training.json")
     if not args.json:
         print(f"wrote {args.out}: {summary['params']} parameters, loss {summary['initial_loss']:.3f} -> "
               f"{summary['final_loss']:.3f} over {tcfg.steps} steps on {len(data)} ticks")

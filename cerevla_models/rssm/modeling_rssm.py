@@ -25,6 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn import functional as F
 
+from cerevla_data.atomic import atomic_path, write_json
 from cerevla_data.errors import InputError
 from cerevla_data.labels.h1 import relations
 from cerevla_models.rssm.configuration_rssm import RSSMConfig
@@ -141,16 +142,11 @@ class RSSMModel(nn.Module):
     def save_pretrained(self, out: Path) -> None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / (WEIGHTS_NAME + ".tmp")
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
-        tmp.replace(out / WEIGHTS_NAME)
-        tmp = out / (CONFIG_NAME + ".tmp")
-        self.cfg.save(tmp)
-        tmp.replace(out / CONFIG_NAME)
-        stats = {k: [float(x) for x in v.numpy().ravel()] for k, v in self.stats.items()}
-        tmp = out / (STATS_NAME + ".tmp")
-        tmp.write_text(json.dumps(stats, indent=1, sort_keys=True) + "\n")
-        tmp.replace(out / STATS_NAME)
+        with atomic_path(out / WEIGHTS_NAME) as tmp:
+            save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
+        with atomic_path(out / CONFIG_NAME) as tmp:
+            self.cfg.save(tmp)
+        write_json({k: [float(x) for x in v.numpy().ravel()] for k, v in self.stats.items()}, out / STATS_NAME)
 
     @classmethod
     def from_pretrained(cls, path: str | Path) -> "RSSMModel":
