@@ -29,18 +29,25 @@ def _episode(rep: Replayer, native: np.ndarray, nominal: np.ndarray) -> dict[str
     return {"sim_state": np.repeat(state[None], K, axis=0), "action_native": native, "action_nominal": nominal}
 
 
+def _prefixes(rep: Replayer, seed: int):
+    """(obs, toward, away, hold): prefixes moving the grasp point halfway to / from the orange in x-y."""
+    obs = rep.twin.reset(seed)
+    eef, orange = obs.eef_pos, obs.env_state[:3]
+    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
+    away = _prefix_toward(rep, eef - 0.5 * (orange - eef) * [1, 1, 0])
+    hold = np.repeat(obs.joints[None], K, axis=0)
+    rep.twin.reset(seed)  # labelling starts from the episode's first state
+    return obs, toward, away, hold
+
+
 def _label(rep, native, nominal, stage, eps=1e-3):
     ep = _episode(rep, native, nominal)
     return label_episode(rep, ep, np.array([0]), np.array([stage]), LabelConfig(k=K, eps=eps))
 
 
 def test_toward_the_orange_is_plus_one_and_away_is_minus_one(rep):
-    obs = rep.twin.reset(0)
-    eef, orange = obs.eef_pos, obs.env_state[:3]
-    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
-    away = _prefix_toward(rep, eef - 0.5 * (orange - eef) * [1, 1, 0])
-    hold = np.repeat(obs.joints[None], K, axis=0)
-    rep.twin.reset(0)
+    obs, toward, away, hold = _prefixes(rep, 0)
+    orange = obs.env_state[:3]
     assert _label(rep, toward, hold, APPROACH)["label"][0] == 1
     assert _label(rep, away, hold, APPROACH)["label"][0] == -1
     out = _label(rep, hold, hold, APPROACH)
@@ -51,11 +58,8 @@ def test_toward_the_orange_is_plus_one_and_away_is_minus_one(rep):
 def test_place_stage_scores_the_orange_basket_distance(rep):
     # The orange lies on the table: moving the gripper changes nothing about orange-goal,
     # so under a (frozen) place stage the same prefixes are neutral.
-    obs = rep.twin.reset(0)
-    eef, orange = obs.eef_pos, obs.env_state[:3]
-    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
-    hold = np.repeat(obs.joints[None], K, axis=0)
-    rep.twin.reset(0)
+    obs, toward, _, hold = _prefixes(rep, 0)
+    orange = obs.env_state[:3]
     out = _label(rep, toward, hold, PLACE)
     goal = obs.env_state[3:6]
     assert out["label"][0] == 0
@@ -64,21 +68,13 @@ def test_place_stage_scores_the_orange_basket_distance(rep):
 
 def test_stage_stays_frozen_at_the_anchor(rep):
     """Same branches, stage given at the anchor decides the utility, not the branch's end state."""
-    obs = rep.twin.reset(1)
-    eef, orange = obs.eef_pos, obs.env_state[:3]
-    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
-    hold = np.repeat(obs.joints[None], K, axis=0)
-    rep.twin.reset(1)
+    _, toward, _, hold = _prefixes(rep, 1)
     a = _label(rep, toward, hold, APPROACH)
     p = _label(rep, toward, hold, PLACE)
     assert a["delta_u"][0] > 1e-3 and abs(p["delta_u"][0]) < 1e-3
 
 
 def test_dead_band(rep):
-    obs = rep.twin.reset(0)
-    eef, orange = obs.eef_pos, obs.env_state[:3]
-    toward = _prefix_toward(rep, eef + 0.5 * (orange - eef) * [1, 1, 0])
-    hold = np.repeat(obs.joints[None], K, axis=0)
-    rep.twin.reset(0)
+    _, toward, _, hold = _prefixes(rep, 0)
     big = _label(rep, toward, hold, APPROACH, eps=10.0)
     assert big["label"][0] == 0 and big["delta_u"][0] > 0
