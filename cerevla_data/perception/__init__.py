@@ -1,0 +1,1 @@
+"""Perception: camera calibrations and the orange estimator (same function on twin, arm and datasets)."""
