@@ -17,7 +17,7 @@ import numpy as np
 from cerevla_data.perception.calibration import CameraCalibration, Pose
 from cerevla_data.sim.physics import STATE_SPEC
 from cerevla_data.sim.render.model import ORANGE_GROUP, RenderModelConfig, build_render_model, quat_mat
-from cerevla_data.sim.scene import SceneConfig
+from cerevla_data.sim.scene import SceneConfig, build_model
 
 CAMERAS = ("front", "wrist")
 # The body a camera's calibrated pose is relative to (the front camera: the robot base = world).
@@ -51,11 +51,13 @@ class TwinCameras:
             raise ValueError(f"unknown camera(s) {unknown or self.cameras}; the twin has {', '.join(CAMERAS)}")
         if self.width < 16 or self.height < 16:
             raise ValueError(f"image size {self.width}x{self.height} is too small")
-        self.model = build_render_model(self.scene, self.model_cfg)
+        self.model = self._build_model()
         glob = self.model.vis.global_
         glob.offwidth, glob.offheight = max(glob.offwidth, self.width), max(glob.offheight, self.height)
         self.data = mujoco.MjData(self.model)
-        self.state_size = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        self._physics = build_model(self.scene)
+        self._physics_data = mujoco.MjData(self._physics)
+        self.state_size = mujoco.mj_stateSize(self._physics, STATE_SPEC)
         self._renderer: mujoco.Renderer | None = None
         self._orange = self.model.geom("orange").id
 
@@ -70,9 +72,13 @@ class TwinCameras:
             state = np.asarray(source, dtype=np.float64)
             if state.shape != (self.state_size,):
                 raise ValueError(f"sim_state has shape {state.shape}, this scene's is ({self.state_size},)")
-            mujoco.mj_setState(self.model, self.data, state, STATE_SPEC)
+            mujoco.mj_setState(self._physics, self._physics_data, state, STATE_SPEC)
+            self.data.qpos[:] = self._physics_data.qpos
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
+
+    def _build_model(self) -> mujoco.MjModel:
+        return build_render_model(self.scene, self.model_cfg)
 
     # -- rendering --------------------------------------------------------------------
     @property
@@ -143,3 +149,52 @@ class TwinCameras:
     def calibrations(self) -> Mapping[str, CameraCalibration]:
         return {c: self.calibration(c) for c in self.cameras}
 
+
+
+@dataclass
+class BoardCameras(TwinCameras):
+    """TwinCameras with a printed calibration board that `place_board` poses (tests, benchmarks)."""
+
+    board: object = None  # a cerevla_data.perception.board.BoardConfig
+
+    def _build_model(self) -> mujoco.MjModel:
+        from cerevla_data.sim.render.model import build_board_model
+
+        image = self.board.image()
+        b = self.board
+        return build_board_model(image.tobytes(), image.shape, b.squares_x * b.square_mm / 1000,
+                                 b.squares_y * b.square_mm / 1000, self.scene, self.model_cfg)
+
+    def place_board(self, pose) -> None:
+        """Put the board frame at `pose` (a calibration.Pose in the base frame)."""
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.asarray(pose.rotation, float).ravel())
+        self.data.mocap_pos[0], self.data.mocap_quat[0] = pose.translation, quat
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+
+    def tilted_poses(self, n: int, seed: int = 0, camera: str = "front") -> list:
+        """`n` seeded board poses held in front of `camera` at 0.35-0.55 m, tilted up to 35 deg
+        about both board axes: the views a person takes for intrinsics."""
+        from cerevla_data.perception.calibration import Pose
+
+        rng = np.random.default_rng(seed)
+        cam = self.calibration(camera).pose
+        b = self.board
+        half = np.array([b.squares_x * b.square_mm, b.squares_y * b.square_mm, 0.0]) / 2000
+        poses = []
+        for _ in range(n):
+            rx, ry = np.deg2rad(rng.uniform(-35, 35, 2))
+            rz = np.deg2rad(rng.uniform(-15, 15))
+            rot = cam.rotation @ _rot([1, 0, 0], rx) @ _rot([0, 1, 0], ry) @ _rot([0, 0, 1], rz)
+            centre = cam.apply(np.array([*rng.uniform(-0.05, 0.05, 2), rng.uniform(0.35, 0.55)]))
+            poses.append(Pose(rot, centre - rot @ half))
+        return poses
+
+
+def _rot(axis, angle: float) -> np.ndarray:
+    mat = np.zeros(9)
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, np.asarray(axis, float), angle)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)

@@ -191,3 +191,35 @@ def cached_compile(spec_fn, scene: SceneConfig, cfg: RenderModelConfig, extra: b
 @lru_cache(maxsize=4)
 def build_render_model(scene: SceneConfig = SceneConfig(), cfg: RenderModelConfig = RenderModelConfig()) -> mujoco.MjModel:
     return cached_compile(lambda: render_spec(scene, cfg), scene, cfg)
+
+
+def _add_board(spec: mujoco.MjSpec, image: np.ndarray, width_m: float, height_m: float) -> None:
+    """A mocap body `board` carrying a textured quad in the board's own frame (OpenCV's: x right,
+    y down the printed page, z into the board; the printed face looks along -z)."""
+    h, w = image.shape[:2]
+    tex = spec.add_texture(name="board", type=mujoco.mjtTexture.mjTEXTURE_2D, width=w, height=h, nchannel=3)
+    tex.data = np.repeat(image[..., None], 3, axis=2).tobytes()
+    mat = spec.add_material(name="board", specular=0.0, shininess=0.0)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "board"
+    verts = np.array([[0, 0, 0], [width_m, 0, 0], [width_m, height_m, 0], [0, height_m, 0]], np.float32)
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+    faces = np.array([[0, 2, 1], [0, 3, 2]], np.int32)  # counter-clockwise seen from -z
+    spec.add_mesh(name="board", uservert=verts.ravel(), userface=faces.ravel(), usertexcoord=uv.ravel(),
+                  userfacetexcoord=faces.ravel(), inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
+    body = spec.worldbody.add_body(name="board", mocap=True)
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="board", material="board", contype=0, conaffinity=0,
+                  mass=0.01)
+
+
+@lru_cache(maxsize=2)
+def build_board_model(board_image_bytes: bytes, shape: tuple[int, int], width_m: float, height_m: float,
+                      scene: SceneConfig = SceneConfig(), cfg: RenderModelConfig = RenderModelConfig()) -> mujoco.MjModel:
+    """The render model plus a posable calibration board (`data.mocap_pos/quat[0]`)."""
+    image = np.frombuffer(board_image_bytes, np.uint8).reshape(shape)
+
+    def spec_fn() -> mujoco.MjSpec:
+        spec = render_spec(scene, cfg)
+        _add_board(spec, image, width_m, height_m)
+        return spec
+
+    return cached_compile(spec_fn, scene, cfg, extra=board_image_bytes + repr((shape, width_m, height_m)).encode())
