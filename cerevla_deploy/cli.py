@@ -25,6 +25,7 @@ from cerevla_data.errors import InputError
 
 PROG = "cerevla-deploy"
 USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=base|frr|frr_mod|cerevla] [--json]
+       {PROG} calibrate-camera --images=DIR --pose_image=FILE --board.origin=[x,y] [--board.* ...] --out=FILE
 
 The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run logs.
 `{PROG} run --help` lists every flag."""
@@ -239,10 +240,14 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    if command != "run":
-        print(f"{PROG}: error: unknown command {command!r} (expected: run)", file=sys.stderr)
+    if command not in ("run", "calibrate-camera"):
+        print(f"{PROG}: error: unknown command {command!r} (expected: run, calibrate-camera)", file=sys.stderr)
         return 2
     try:
+        if command == "calibrate-camera":
+            from cerevla_deploy.calibrate import main as calibrate_main
+
+            return calibrate_main(rest)
         return run_command(rest, hard_exit=console)
     except InputError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)

@@ -111,6 +111,8 @@ def read_image(path: Path) -> np.ndarray:
     """An image file as RGB uint8 (InputError naming the file when unreadable)."""
     import cv2
 
+    if not Path(path).is_file():
+        raise InputError(path, "image not found")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(path, "not a readable image")

@@ -1,0 +1,138 @@
+"""`cerevla-deploy calibrate-camera`: the front camera's intrinsics and pose from a ChArUco board.
+
+    cerevla-deploy calibrate-camera --images=views/ --pose_image=flat.png \
+        --board.squares_x=7 --board.squares_y=5 --board.square_mm=40 --board.marker_mm=30 \
+        --board.origin=[0.10,0.10] --board.yaw_deg=0 --out=perception.json
+
+`--images` holds 10-20 views of the board at different tilts and places (intrinsics);
+`--pose_image` one view of the board lying flat on the table with its origin corner at
+`--board.origin` (robot base frame, m; yaw about the vertical). The result is a perception
+config (cerevla_data.perception.config) written atomically: the new camera plus the scene
+(`--scene.*`, default the twin's), or merged into `--base=perception.json` (keeps its other
+cameras and scene). Flags are draccus (LeRobot style).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import sys
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import draccus
+import numpy as np
+
+from cerevla_data.errors import InputError
+from cerevla_data.perception.board import BoardConfig, calibrate, detect, read_image
+from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+@dataclass
+class SceneSection:
+    """The scene part of a new config; None = the twin's value."""
+
+    basket_goal: list[float] | None = None  # where a resting orange's centre sits in the basket (m)
+    basket_inner_half: float | None = None
+    orange_radius: float | None = None
+    table_z: float | None = None
+
+
+@dataclass
+class CalibrateConfig:
+    images: str = ""  # folder of board views for the intrinsics
+    pose_image: str = ""  # the board flat on the table at board.origin
+    board: BoardConfig = field(default_factory=BoardConfig)
+    camera: str = "front"
+    out: str = "perception.json"
+    base: str | None = None  # existing perception config to update
+    scene: SceneSection = field(default_factory=SceneSection)
+    json: bool = False
+
+
+def _images(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise InputError(folder, "--images must be a folder of board views")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise InputError(folder, f"no images ({', '.join(IMAGE_SUFFIXES)}) in it")
+    return files
+
+
+def _scene_config(cfg: CalibrateConfig, calib) -> PerceptionConfig:
+    if cfg.base:
+        return read_config(cfg.base).with_camera(calib)
+    from cerevla_data.perception.twin import basket_goal
+    from cerevla_data.sim.scene import SceneConfig
+
+    twin, s = SceneConfig(), cfg.scene
+    goal = s.basket_goal if s.basket_goal is not None else basket_goal(twin).tolist()
+    if len(goal) != 3:
+        raise InputError(None, f"--scene.basket_goal takes [x, y, z], got {goal!r}")
+    return PerceptionConfig(
+        cameras={calib.name: calib}, basket_goal=tuple(float(g) for g in goal),
+        basket_inner_half=s.basket_inner_half if s.basket_inner_half is not None else twin.basket_inner_half,
+        orange_radius=s.orange_radius if s.orange_radius is not None else twin.orange_radius,
+        table_z=s.table_z if s.table_z is not None else 0.0,
+    )
+
+
+def run(cfg: CalibrateConfig) -> dict[str, Any]:
+    if not cfg.images or not cfg.pose_image:
+        raise InputError(None, "--images=DIR (tilted views) and --pose_image=FILE (board flat at --board.origin) are needed")
+    board = cfg.board
+    board.opencv()  # a bad board is one line before any image is read
+    pose_path = Path(cfg.pose_image)
+    pose_img = read_image(pose_path)
+    size = (pose_img.shape[1], pose_img.shape[0])
+    views, skipped = [], []
+    for path in _images(Path(cfg.images)):
+        img = read_image(path)
+        if (img.shape[1], img.shape[0]) != size:
+            raise InputError(path, f"is {img.shape[1]}x{img.shape[0]}, the pose image {size[0]}x{size[1]}: "
+                             "all views must come from the same camera mode")
+        view = detect(board, img, path.name)
+        (views if view is not None else skipped).append(view if view is not None else path.name)
+    pose_view = detect(board, pose_img, pose_path.name)
+    if pose_view is None:
+        raise InputError(pose_path, "the board was not found (fewer than 8 ChArUco corners); check --board.* "
+                         "against the print")
+    calib, errors = calibrate(board, views, pose_view, size, name=cfg.camera)
+    config = _scene_config(cfg, calib)
+    out = write_config(config, cfg.out)
+    return {"out": str(out), "camera": cfg.camera, "width": size[0], "height": size[1],
+            "position": calib.pose.translation.round(5).tolist(), "fx": round(float(calib.K[0, 0]), 3),
+            "fy": round(float(calib.K[1, 1]), 3), "skipped": skipped, "board": asdict(board), **errors}
+
+
+def parse(argv: list[str]) -> CalibrateConfig:
+    """draccus parse; argparse-style errors become one `InputError` line (exit 2)."""
+    argv = ["--json=true" if a == "--json" else a for a in argv]
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return draccus.parse(CalibrateConfig, args=argv)
+    except SystemExit as exc:
+        if exc.code in (0, None):
+            raise
+        lines = [ln for ln in err.getvalue().strip().splitlines() if ln.strip()]
+        raise InputError(None, (lines[-1] if lines else "invalid arguments").split("error: ", 1)[-1]) from None
+    except Exception as exc:  # draccus DecodingError / ParsingError
+        raise InputError(None, " ".join(str(exc).split())) from None
+
+
+def main(argv: list[str]) -> int:
+    cfg = parse(argv)
+    summary = run(cfg)
+    if cfg.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(f"wrote {summary['out']}: camera {summary['camera']} {summary['width']}x{summary['height']}, "
+              f"{summary['views']} views ({len(summary['skipped'])} without the board), reprojection "
+              f"{summary['intrinsics_rms_px']:.2f} px (intrinsics) / {summary['pose_rms_px']:.2f} px (pose), "
+              f"camera at {summary['position']} m", file=sys.stdout)
+    return 0
