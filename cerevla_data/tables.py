@@ -22,6 +22,14 @@ FRAMES_REQUIRED: dict[str, pa.DataType] = {
     "action": pa.list_(pa.float32()),  # executed action
 }
 
+# LeRobot's camera features: `observation.images.<camera>` (video or image frames, HWC RGB).
+IMAGE_PREFIX = "observation.images."
+
+
+def image_key(camera: str) -> str:
+    return f"{IMAGE_PREFIX}{camera}"
+
+
 # Optional columns -> the LeRobot feature names tried, in order, when converting.
 # `cerevla-data collect` writes the first name of each list; `--map col=feature` overrides.
 FEATURE_CANDIDATES: dict[str, tuple[str, ...]] = {

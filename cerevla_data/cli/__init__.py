@@ -7,7 +7,7 @@ import importlib
 from cerevla_data.cli.runner import build_parser, run
 
 # Subcommands in data-flow order; each module registers its own parser and handler.
-COMMANDS = ("info", "convert", "collect", "anchors", "label", "twin_check")
+COMMANDS = ("info", "convert", "collect", "perceive", "anchors", "label", "twin_check")
 
 
 def main(argv: list[str] | None = None) -> int:

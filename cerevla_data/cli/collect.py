@@ -14,7 +14,7 @@ from cerevla_data.sim.tasks import TASKS
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "collect",
-        help="run the twin and record a LeRobot v3.0 dataset (state-only)",
+        help="run the twin and record a LeRobot v3.0 dataset (state-only, or with camera videos)",
         description="Run seeded twin episodes (episode i uses seed S+i) under one execution mode and record "
         "them with LeRobot's own writer; frr/frr_mod use the NoisyExpertResidual stand-in (see meta/cerevla.json). "
         "Needs the `deploy` extra.",
@@ -29,14 +29,31 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue a dataset collected with the same task, mode and seed up to N episodes")
     p.add_argument("--commit-every", type=int, default=50, metavar="K",
                    help="finalize and commit the dataset every K episodes (what a killed run keeps; default 50)")
+    p.add_argument("--cameras", type=_names, default=(), metavar="NAMES",
+                   help="render these twin cameras into videos, e.g. front,wrist (default: none, state-only)")
+    p.add_argument("--image-size", type=_size, default=(640, 480), metavar="WxH",
+                   help="camera image size (default 640x480)")
     add_common(p)
     p.set_defaults(func=handle)
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    return w, h
 
 
 def handle(args: argparse.Namespace) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
-    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every)
+    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every,
+                args.cameras, args.image_size)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

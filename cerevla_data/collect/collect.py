@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from importlib.metadata import version
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -38,14 +38,16 @@ SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
 RESIDUAL_MODES = ("frr", "frr_mod")
 # What a resumed dataset must share with the run that continues it.
-SPEC_KEYS = ("format", "task", "mode", "seed", "residual")
+SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "cameras")
 
 
-def _spec(task: str, mode: str, seed: int) -> dict[str, Any]:
+def _spec(task: str, mode: str, seed: int, cameras: Sequence[str] = (), image_size=(640, 480)) -> dict[str, Any]:
     residual = None
     if mode in RESIDUAL_MODES:  # until FRR is trained, the residual is the noisy-expert stand-in
         residual = {"source": NoisyExpertResidual.__name__, "params": asdict(NoisyExpertResidual())}
-    return {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual}
+    # Which twin cameras were rendered (from each frame's sim_state), at what size; None = state-only.
+    cams = {"names": list(cameras), "width": image_size[0], "height": image_size[1]} if cameras else None
+    return {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual, "cameras": cams}
 
 
 def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int) -> None:
@@ -55,6 +57,20 @@ def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: in
         raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(MODES)}")
     if episodes < 1 or seed < 0 or commit_every < 1:
         raise InputError(None, "--episodes and --commit-every must be >= 1 and --seed >= 0")
+
+
+def _cameras(cameras: Sequence[str], image_size: tuple[int, int]):
+    """The twin's cameras to render, or None for a state-only dataset."""
+    if not cameras:
+        return None
+    from cerevla_data.sim.render import CAMERAS, TwinCameras
+
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown or len(set(cameras)) != len(cameras):
+        raise InputError(None, f"--cameras {','.join(cameras)}: the twin's cameras are {', '.join(CAMERAS)} (each once)")
+    if min(image_size) < 16 or max(image_size) > 4096:
+        raise InputError(None, f"--image-size {image_size[0]}x{image_size[1]} is out of range (16-4096 pixels)")
+    return TwinCameras(tuple(cameras), *image_size)
 
 
 def _old(out: Path) -> Path:
@@ -143,16 +159,18 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
-            commit_every: int = 50) -> dict[str, Any]:
-    """Collect until `out` holds `episodes` episodes; returns the summary dict."""
+            commit_every: int = 50, cameras: Sequence[str] = (), image_size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
+    """Collect until `out` holds `episodes` episodes; returns the summary dict. `cameras`
+    (e.g. ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h)."""
     started = time.perf_counter()
     _check_args(task, mode, episodes, seed, commit_every)
+    renderer = _cameras(cameras, image_size)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     _recover(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
-    spec = _spec(task, mode, seed)
+    spec = _spec(task, mode, seed, cameras, image_size)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:
         raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")
@@ -164,13 +182,13 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     twin = Twin(task)
     runner = Runner(twin, NoisyExpertResidual() if spec["residual"] else None)
     instruction = twin.task.instruction
-    feats = features(twin.physics.state_size, CHUNK * 6)
+    feats = features(twin.physics.state_size, CHUNK * 6, cameras, image_size)
     new_frames = 0
     with tqdm(total=episodes, initial=min(len(done), episodes), unit="episode", desc=f"collect {mode}",
               disable=None) as bar:
         for start in range(len(done), episodes, commit_every):
             with _staged(out, copy_existing=has_dataset) as root:
-                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats)
+                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats, renderer)
                 for i in range(start, min(start + commit_every, episodes)):
                     result = runner.run(seed + i, mode, record=True)
                     frames = writer.write(result, instruction)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from importlib.metadata import version
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -18,14 +18,17 @@ from cerevla_data.atomic import write_json
 from cerevla_data.errors import InputError
 from cerevla_data.sim.rollout import EpisodeResult
 from cerevla_data.sim.units import ACTION_NAMES
+from cerevla_data.tables import image_key
 
 FPS = 30
 ROBOT_TYPE = "so101_follower"
 XYZ = ["x", "y", "z"]
 
 
-def features(sim_state_size: int, expert_chunk_size: int) -> dict[str, dict[str, Any]]:
-    """The LeRobot features dict: shapes are tuples, as LeRobot compares them with `==`."""
+def features(sim_state_size: int, expert_chunk_size: int, cameras: Sequence[str] = (),
+             image_size: tuple[int, int] = (640, 480)) -> dict[str, dict[str, Any]]:
+    """The LeRobot features dict: shapes are tuples, as LeRobot compares them with `==`.
+    Cameras are video features as `lerobot-record` writes them."""
 
     def f(dtype: str, size: int, names: list[str] | None = None) -> dict[str, Any]:
         return {"dtype": dtype, "shape": (size,), "names": names}
@@ -48,11 +51,14 @@ def features(sim_state_size: int, expert_chunk_size: int) -> dict[str, dict[str,
         "nominal_chunk": f("float32", expert_chunk_size),
         "seed": f("int64", 1),
         "next.success": f("bool", 1),
+        **{image_key(c): {"dtype": "video", "shape": (image_size[1], image_size[0], 3),
+                          "names": ["height", "width", "channels"]} for c in cameras},
     }
 
 
-def episode_frames(result: EpisodeResult, instruction: str) -> Iterator[dict[str, Any]]:
-    """`add_frame` dicts of one recorded episode, in the dtypes and shapes of `features`."""
+def episode_frames(result: EpisodeResult, instruction: str, cameras=None) -> Iterator[dict[str, Any]]:
+    """`add_frame` dicts of one recorded episode, in the dtypes and shapes of `features`; with
+    `cameras` (a `TwinCameras`) each frame's images are rendered from its recorded sim_state."""
     cols = result.log.arrays()
     n = len(cols["action"])
 
@@ -83,6 +89,9 @@ def episode_frames(result: EpisodeResult, instruction: str) -> Iterator[dict[str
         frame["seed"] = seed
         frame["next.success"] = np.array([result.success and t == n - 1])
         frame["task"] = instruction
+        if cameras is not None:
+            for name, image in cameras.render(per_frame["sim_state"][t]).items():
+                frame[image_key(name)] = image
         yield frame
 
 
@@ -100,16 +109,18 @@ def lerobot_version() -> str:
 
 
 class EpisodeWriter:
-    """A write-mode LeRobotDataset: new (`create`) or appending to a finalized one (`resume`)."""
+    """A write-mode LeRobotDataset: new (`create`) or appending to a finalized one (`resume`).
+    With `cameras` (a `TwinCameras`), frames carry rendered images, stored as videos."""
 
-    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None):
+    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None, cameras=None):
         cls = _lerobot_dataset()
-        # State-only: naming the video backend skips LeRobot's torchcodec probe and its warning.
+        self.cameras = cameras
+        # Naming the video backend skips LeRobot's torchcodec probe (it does not load here).
         if feats is None:
             self.ds = cls.resume(repo_id, root=root, video_backend="pyav")
         else:
-            self.ds = cls.create(repo_id, fps=FPS, root=root, robot_type=ROBOT_TYPE, features=feats, use_videos=False,
-                                 video_backend="pyav")
+            self.ds = cls.create(repo_id, fps=FPS, root=root, robot_type=ROBOT_TYPE, features=feats,
+                                 use_videos=cameras is not None, video_backend="pyav")
         # LeRobot's per-episode "Map" bars would clutter our episode bar; silenced after
         # construction, since loading metadata (resume) turns them back on.
         import datasets
@@ -118,7 +129,7 @@ class EpisodeWriter:
 
     def write(self, result: EpisodeResult, instruction: str) -> int:
         frames = 0
-        for frame in episode_frames(result, instruction):
+        for frame in episode_frames(result, instruction, self.cameras):
             self.ds.add_frame(frame)
             frames += 1
         self.ds.save_episode()

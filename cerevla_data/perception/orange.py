@@ -30,10 +30,10 @@ from cerevla_data.errors import InputError
 from cerevla_data.perception.calibration import CameraCalibration, Pose
 from cerevla_data.perception.config import PerceptionConfig
 from cerevla_data.sim.tasks.base import APPROACH, PLACE
+from cerevla_data.tables import IMAGE_PREFIX
 
 # FRR's visual context z_vis, the RSSM's visual input and the frames column `perception`.
 PERCEPTION_NAMES = ("front.x", "front.y", "front.z", "front.conf", "wrist.x", "wrist.y", "wrist.z", "wrist.conf", "held")
-IMAGE_PREFIX = "observation.images."
 COARSE_WIDTH = 160  # segmentation first runs on a copy about this wide
 MIN_BLOB_PX = 12  # full-resolution pixels; smaller blobs are noise
 # A blob is "at the grasp point" when its centre is within this fraction of the orange's

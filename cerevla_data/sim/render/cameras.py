@@ -18,18 +18,11 @@ from cerevla_data.perception.calibration import CameraCalibration, Pose
 from cerevla_data.sim.physics import STATE_SPEC
 from cerevla_data.sim.render.model import ORANGE_GROUP, RenderModelConfig, build_render_model, quat_mat
 from cerevla_data.sim.scene import SceneConfig, build_model
+from cerevla_data.tables import image_key  # noqa: F401  (re-exported: the dataset key of a camera)
 
 CAMERAS = ("front", "wrist")
 # The body a camera's calibrated pose is relative to (the front camera: the robot base = world).
 CAMERA_PARENT = {"front": "base", "wrist": "gripper"}
-IMAGE_PREFIX = "observation.images."
-
-
-def image_key(camera: str) -> str:
-    """LeRobot's feature name of a camera: `observation.images.<name>`."""
-    return f"{IMAGE_PREFIX}{camera}"
-
-
 # MuJoCo cameras look along -z with y up; OpenCV's along +z with y down.
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 
