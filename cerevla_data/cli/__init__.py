@@ -5,12 +5,14 @@ from __future__ import annotations
 import importlib
 
 from cerevla_data.cli.runner import build_parser, run
+from cerevla_data.gl import use_headless_gl
 
 # Subcommands in data-flow order; each module registers its own parser and handler.
 COMMANDS = ("info", "convert", "collect", "perceive", "anchors", "label", "twin_check")
 
 
 def main(argv: list[str] | None = None) -> int:
+    use_headless_gl()  # before the subcommands import mujoco: `collect --cameras` renders
     parser = build_parser("cerevla-data", "LeRobot episodes -> labelled Parquet tables, and the SO-101 twin.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:

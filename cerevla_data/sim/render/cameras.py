@@ -77,9 +77,14 @@ class TwinCameras:
     @property
     def renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            try:
+                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            except Exception:
+                from cerevla_data.gl import gl_problem
+
+                raise RuntimeError(gl_problem() or "cannot create a MuJoCo renderer") from None
             # Freed before interpreter shutdown tears down the EGL bindings it needs.
-            self._finalizer = weakref.finalize(self, self._renderer.close)
+            self._finalizer = weakref.finalize(self, _close_renderer, self._renderer)
         return self._renderer
 
     def render(self, source: np.ndarray | mujoco.MjData | None = None) -> dict[str, np.ndarray]:
@@ -92,25 +97,28 @@ class TwinCameras:
             out[name] = self.renderer.render()
         return out
 
-    def orange_pixels(self, camera: str) -> tuple[int, int]:
-        """Ground truth for benchmarks and tests: (visible, unoccluded) orange pixel counts in
-        `camera` for the last state set, from MuJoCo's segmentation rendering."""
+
+
+    def orange_mask(self, camera: str, occluders: bool = True) -> np.ndarray:
+        """Ground truth for benchmarks and tests: the orange's pixels in `camera` for the last
+        state set (MuJoCo's segmentation rendering); `occluders=False` draws the orange alone."""
         r = self.renderer
         option = mujoco.MjvOption()
+        if not occluders:
+            option.geomgroup[:] = 0
+            option.geomgroup[ORANGE_GROUP] = 1
         r.enable_segmentation_rendering()
         try:
             r.update_scene(self.data, camera=camera, scene_option=option)
-            visible = int(np.count_nonzero(self._orange_mask(r.render())))
-            option.geomgroup[:] = 0
-            option.geomgroup[ORANGE_GROUP] = 1
-            r.update_scene(self.data, camera=camera, scene_option=option)
-            alone = int(np.count_nonzero(self._orange_mask(r.render())))
+            seg = r.render()
         finally:
             r.disable_segmentation_rendering()
-        return visible, alone
-
-    def _orange_mask(self, seg: np.ndarray) -> np.ndarray:
         return (seg[..., 0] == self._orange) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+
+    def orange_pixels(self, camera: str) -> tuple[int, int]:
+        """(visible, unoccluded) orange pixel counts in `camera` for the last state set."""
+        return (int(np.count_nonzero(self.orange_mask(camera))),
+                int(np.count_nonzero(self.orange_mask(camera, occluders=False))))
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -142,6 +150,14 @@ class TwinCameras:
     def calibrations(self) -> Mapping[str, CameraCalibration]:
         return {c: self.calibration(c) for c in self.cameras}
 
+
+
+def _close_renderer(renderer: mujoco.Renderer) -> None:
+    """Free a renderer with its own context current: destroying an EGL context while another
+    renderer's is current left that other renderer drawing garbage (Mesa, measured here)."""
+    if renderer._gl_context is not None:
+        renderer._gl_context.make_current()
+    renderer.close()
 
 
 @dataclass
