@@ -10,6 +10,7 @@ import pytest
 from twin_cameras import FakeTwinCamera
 
 from cerevla_data.errors import InputError
+from cerevla_data.perception.calibration import sphere_image_centre
 from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
 from cerevla_data.perception.orange import PERCEPTION_NAMES, OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
@@ -84,13 +85,8 @@ def test_calibration_projects_the_orange_onto_its_pixels(cams, episode):
             ys, xs = np.nonzero(mask)
             if len(xs) < 50 or mask[[0, -1]].any() or mask[:, [0, -1]].any():
                 continue  # too small or cut by the image border
-            # A sphere's silhouette is an ellipse centred off its centre's projection, outward:
-            # at f (tan(theta + alpha) + tan(theta - alpha)) / 2 from the principal point, with
-            # theta the centre's angle off the optical axis and alpha its angular radius.
-            p = pose.inverse().apply(orange)
-            theta, alpha = np.arctan2(np.hypot(p[0], p[1]), p[2]), np.arcsin(0.025 / np.linalg.norm(p))
-            radial = p[:2] / np.hypot(p[0], p[1])
-            px = calib.K[:2, 2] + calib.K[0, 0] * (np.tan(theta + alpha) + np.tan(theta - alpha)) / 2 * radial
+            # A sphere's silhouette is an ellipse centred outward of its centre's projection.
+            px = calib.K[:2, 2] + calib.K[0, 0] * sphere_image_centre(pose.inverse().apply(orange), 0.025)
             np.testing.assert_allclose([xs.mean(), ys.mean()], px, atol=1.0)
             checked[name] += 1
     assert min(checked.values()) >= 2, checked

@@ -54,15 +54,18 @@ class CameraCalibration:
     def has_distortion(self) -> bool:
         return bool(np.any(self.dist != 0))
 
-    def rays(self, pixels: np.ndarray) -> np.ndarray:
-        """Unit viewing rays (n, 3) in the camera frame through pixel coordinates (n, 2)."""
+    def normalized(self, pixels: np.ndarray) -> np.ndarray:
+        """Undistorted normalized image coordinates (n, 2) (x/z, y/z) of pixel coordinates (n, 2)."""
         pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
         if self.has_distortion:
             import cv2
 
-            norm = cv2.undistortPoints(pixels.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
-        else:
-            norm = (pixels - self.K[:2, 2]) / np.diag(self.K)[:2]
+            return cv2.undistortPoints(pixels.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+        return (pixels - self.K[:2, 2]) / np.diag(self.K)[:2]
+
+    def rays(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit viewing rays (n, 3) in the camera frame through pixel coordinates (n, 2)."""
+        norm = self.normalized(pixels)
         rays = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
@@ -103,6 +106,21 @@ class CameraCalibration:
         if not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
             raise InputError(path, f"{where}.rotation is not a rotation matrix")
         return cls(name, width, height, K, dist, parent, Pose(rotation, translation))
+
+
+def sphere_image_centre(centre_cam: np.ndarray, radius: float) -> np.ndarray:
+    """Normalized image coordinates (2,) of the centre of a sphere's silhouette (an ellipse).
+
+    Off the optical axis the silhouette's centre lies outward of the centre's projection: at
+    (tan(theta + alpha) + tan(theta - alpha)) / 2 along the radial direction, theta the centre's
+    angle off the axis, alpha the sphere's angular radius (pinhole, undistorted coordinates).
+    """
+    p = np.asarray(centre_cam, np.float64)
+    off = np.hypot(p[0], p[1])
+    if off < 1e-12:
+        return np.zeros(2)
+    theta, alpha = np.arctan2(off, p[2]), np.arcsin(min(1.0, radius / np.linalg.norm(p)))
+    return p[:2] / off * (np.tan(theta + alpha) + np.tan(theta - alpha)) / 2
 
 
 def _matrix(value: Any, shape: tuple[int, ...], where: str, path: str | Path | None) -> np.ndarray:

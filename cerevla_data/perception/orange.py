@@ -27,7 +27,7 @@ from typing import Mapping
 import numpy as np
 
 from cerevla_data.errors import InputError
-from cerevla_data.perception.calibration import CameraCalibration, Pose
+from cerevla_data.perception.calibration import CameraCalibration, Pose, sphere_image_centre
 from cerevla_data.perception.config import PerceptionConfig
 from cerevla_data.sim.tasks.base import APPROACH, PLACE
 from cerevla_data.tables import IMAGE_PREFIX
@@ -146,8 +146,8 @@ class OrangeEstimator:
         front, wrist = per_cam.get("front"), per_cam.get("wrist")
         if not seen:
             return OrangeEstimate(NOT_SEEN.xyz.copy(), 0.0, False, "none", front, wrist)
-        # The wrist camera, when it sees the whole orange, is closer and so more precise.
-        name = "wrist" if wrist is not None and wrist.confidence >= 0.9 else max(seen, key=lambda n: seen[n].confidence)
+        # The most complete view: occlusion and the image border shift a blob's centre.
+        name = max(seen, key=lambda n: seen[n].confidence)
         best = seen[name]
         return OrangeEstimate(best.xyz.copy(), best.confidence, False, name, front, wrist)
 
@@ -216,8 +216,7 @@ class OrangeEstimator:
             near = np.linalg.norm(blob.centre - g_px) < AT_GRASP_RADIUS * np.sqrt(expected / np.pi)
             if near and AT_GRASP_AREA[0] <= blob.area / expected <= AT_GRASP_AREA[1]:
                 return CameraEstimate(grasp.copy(), min(1.0, blob.area / expected), True)
-        ray = pose.rotation @ calib.rays(blob.centre)[0]
-        xyz = self._on_rest_plane(pose.translation, ray)
+        xyz = self._locate(calib, pose, blob.centre)
         if xyz is None:
             return None
         depth = float((pose.inverse().apply(xyz))[2])
@@ -225,6 +224,20 @@ class OrangeEstimator:
         if conf < self.config.min_confidence:
             return None
         return CameraEstimate(xyz, conf, False)
+
+    def _locate(self, calib: CameraCalibration, pose: Pose, centre_px: np.ndarray) -> np.ndarray | None:
+        """The resting orange whose silhouette is centred at `centre_px`: the silhouette centre
+        sits outward of the centre's projection (perspective), so a fixed-point iteration moves
+        the viewing ray until the predicted silhouette centre matches the measured one."""
+        target = calib.normalized(centre_px)[0]
+        ray_n = target.copy()
+        xyz = None
+        for _ in range(3):
+            xyz = self._on_rest_plane(pose.translation, pose.rotation @ np.append(ray_n, 1.0))
+            if xyz is None:
+                return None
+            ray_n = ray_n + target - sphere_image_centre(pose.inverse().apply(xyz), self.config.orange_radius)
+        return xyz
 
     def _on_rest_plane(self, origin: np.ndarray, ray: np.ndarray) -> np.ndarray | None:
         """Where the ray meets the plane of a resting orange's centre: the table, or the basket
