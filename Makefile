@@ -1,7 +1,7 @@
 # Set-up and the two entry points of the README. Everything lands in .venv (Python 3.12).
 PYTHON := $(shell scripts/find_python.sh)
 VENV := .venv
-EXTRAS := models,deploy,ray,test
+EXTRAS := models,deploy,ray,perception,test
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
