@@ -11,7 +11,9 @@
 - Side by side, the same frames through a plain front-camera table-plane estimator (centroid ray
   onto z = radius; what one writes first), to show what the basket plane and the held test buy.
 - Estimator ms per camera frame and per two-camera tick at 640x480 and 320x240, one thread.
-- Render fps per camera, 320x240 and 640x480, decimated vs the full 322k-triangle meshes.
+- Render fps per camera, 320x240 and 640x480, decimated vs the full 322k-triangle meshes: wall
+  clock and per CPU-second of this process (llvmpipe's threads included; robust to a loaded
+  machine). Run with LP_NUM_THREADS=1 for one core.
 - Calibration: intrinsics + pose recovered from rendered ChArUco views (3 seeds) vs the truth.
 - The held orange's offset from the grasp site (what `PerceptionConfig.held_offset` holds).
 Last line: one JSON object.
@@ -57,7 +59,6 @@ def placements(twin: Twin, n: int, seed: int):
             xyz = np.array([*(goal[:2] + rng.uniform(-half, half, 2)), goal[2]])
         else:
             xyz = np.array([*rng.uniform(task.spawn_low, task.spawn_high), task.scene.orange_radius])
-        d.qpos[oq : oq + 3] = xyz
         kind = ("start", "random", "above")[i % 3]
         q = task.start_q.copy()
         if kind == "random":
@@ -66,8 +67,11 @@ def placements(twin: Twin, n: int, seed: int):
             q = kin.solve(xyz + [0, 0, rng.uniform(0.04, 0.20)], task.start_q, iters=60)
         q[5] = rng.uniform(0.3, 1.5)  # gripper open
         d.qpos[twin.physics.qpos_ids] = q
+        absent = i % 10 == 9  # no orange in any view: what the estimator must not invent
+        d.qpos[oq : oq + 3] = [1.5, rng.uniform(-0.5, 0.5), xyz[2]] if absent else xyz
         mujoco.mj_forward(m, d)
-        yield ("basket" if in_basket else "table") + "/" + kind, d
+        where = "absent" if absent else "basket" if in_basket else "table"
+        yield f"{where}/{kind}", d
 
 
 def episode_frames(twin: Twin, episodes: int, stride: int):
@@ -158,10 +162,11 @@ def estimator_ms(n: int = 200) -> dict:
         front_only = OrangeEstimator(twin_perception_config(TwinCameras(("front",), w, h)))
         for name, e, imgs in (("tick", est, images), ("frame", front_only, {"front": images["front"]})):
             e.estimate(imgs, joints)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             for _ in range(n):
                 e.estimate(imgs, joints)
             out[f"{name}_{w}x{h}"] = round((time.perf_counter() - t) / n * 1e3, 3)
+            out[f"{name}_{w}x{h}_cpu"] = round((time.process_time() - c) / n * 1e3, 3)
         cams.close()
     return out
 
@@ -175,10 +180,12 @@ def render_fps(frames: int = 40, full_frames: int = 6) -> dict:
             for cam in ("front", "wrist"):
                 cams = TwinCameras((cam,), w, h, model_cfg=RenderModelConfig(decimate=decimate))
                 cams.render(log[0])
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 for k in range(n):
                     cams.render(log[(k * 7) % len(log)])
-                out[f"{'decimated' if decimate else 'full'}_{cam}_{w}x{h}"] = round(n / (time.perf_counter() - t), 1)
+                key = f"{'decimated' if decimate else 'full'}_{cam}_{w}x{h}"
+                out[key] = round(n / (time.perf_counter() - t), 1)
+                out[f"{key}_cpu"] = round(n / (time.process_time() - c), 1)  # per CPU-second: robust to load
                 cams.close()
     out["triangles_decimated"] = int(TwinCameras(("front",), 16, 16).model.mesh_facenum.sum())
     out["triangles_full"] = int(TwinCameras(("front",), 16, 16, model_cfg=RenderModelConfig(decimate=False)).model.mesh_facenum.sum())

@@ -17,13 +17,11 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import sys
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import draccus
-import numpy as np
 
 from cerevla_data.errors import InputError
 from cerevla_data.perception.board import BoardConfig, calibrate, detect, read_image
@@ -134,5 +132,5 @@ def main(argv: list[str]) -> int:
         print(f"wrote {summary['out']}: camera {summary['camera']} {summary['width']}x{summary['height']}, "
               f"{summary['views']} views ({len(summary['skipped'])} without the board), reprojection "
               f"{summary['intrinsics_rms_px']:.2f} px (intrinsics) / {summary['pose_rms_px']:.2f} px (pose), "
-              f"camera at {summary['position']} m", file=sys.stdout)
+              f"camera at {summary['position']} m")
     return 0

@@ -40,12 +40,17 @@ MIN_BLOB_PX = 12  # full-resolution pixels; smaller blobs are noise
 # expected radius there, and at least this fraction of the expected area shows.
 AT_GRASP_RADIUS = 0.5
 AT_GRASP_AREA = (0.4, 1.6)
+# A whole blob this much bigger than a resting orange would look is off the rest plane (lifted,
+# falling): its depth then comes from its size instead.
+LIFTED_AREA = 1.3
+WHOLE = 0.9  # confidence of a view that shows (nearly) the whole orange
 
 
 @dataclass(frozen=True)
 class Blob:
     centre: np.ndarray  # (2,) pixel coordinates (OpenCV: integer pixel centres)
     area: float  # pixels
+    clipped: bool  # touches the image border
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,7 @@ class CameraEstimate:
     xyz: np.ndarray  # (3,) base frame, m
     confidence: float
     at_grasp: bool  # the blob is the orange sitting at the grasp point
+    pixels: float = 0.0  # blob area: more pixels, a more precise estimate
 
 
 @dataclass(frozen=True)
@@ -140,14 +146,17 @@ class OrangeEstimator:
         seen = {n: e for n, e in per_cam.items() if e is not None}
         if any(e.at_grasp for e in seen.values()):
             # Held: every camera that sees the orange sees it at the held point.
-            per_cam = {n: e if e is None else CameraEstimate(grasp.copy(), e.confidence, True) for n, e in per_cam.items()}
+            per_cam = {n: e if e is None else CameraEstimate(grasp.copy(), e.confidence, True, e.pixels)
+                       for n, e in per_cam.items()}
             conf = max(e.confidence for e in seen.values() if e.at_grasp)
             return OrangeEstimate(grasp.copy(), conf, True, "grasp", per_cam.get("front"), per_cam.get("wrist"))
         front, wrist = per_cam.get("front"), per_cam.get("wrist")
         if not seen:
             return OrangeEstimate(NOT_SEEN.xyz.copy(), 0.0, False, "none", front, wrist)
-        # The most complete view: occlusion and the image border shift a blob's centre.
-        name = max(seen, key=lambda n: seen[n].confidence)
+        # Of the whole views (occlusion and the image border shift a blob's centre), the one with
+        # the most pixels (the closest camera); else the most complete view.
+        whole = [n for n, e in seen.items() if e.confidence >= WHOLE]
+        name = max(whole, key=lambda n: seen[n].pixels) if whole else max(seen, key=lambda n: seen[n].confidence)
         best = seen[name]
         return OrangeEstimate(best.xyz.copy(), best.confidence, False, name, front, wrist)
 
@@ -195,10 +204,13 @@ class OrangeEstimator:
         x, y, bw, bh = (int(v) for v in stats[best, :4])
         x0, y0 = max(0, (x - 1) * step), max(0, (y - 1) * step)
         x1, y1 = min(w, (x + bw + 1) * step), min(h, (y + bh + 1) * step)
-        m = cv2.moments(self._mask(np.ascontiguousarray(rgb[y0:y1, x0:x1])), binaryImage=True)
+        mask = self._mask(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
+        m = cv2.moments(mask, binaryImage=True)
         if m["m00"] < MIN_BLOB_PX:
             return None
-        return Blob(np.array([x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]]), float(m["m00"]))
+        clipped = bool((x0 == 0 and mask[:, 0].any()) or (y0 == 0 and mask[0].any())
+                       or (x1 == w and mask[:, -1].any()) or (y1 == h and mask[-1].any()))
+        return Blob(np.array([x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]]), float(m["m00"]), clipped)
 
     def _expected_area(self, calib: CameraCalibration, depth: float) -> float:
         """Pixels a whole orange covers at `depth` (m along the optical axis)."""
@@ -215,15 +227,24 @@ class OrangeEstimator:
             expected = self._expected_area(calib, g_cam[2])
             near = np.linalg.norm(blob.centre - g_px) < AT_GRASP_RADIUS * np.sqrt(expected / np.pi)
             if near and AT_GRASP_AREA[0] <= blob.area / expected <= AT_GRASP_AREA[1]:
-                return CameraEstimate(grasp.copy(), min(1.0, blob.area / expected), True)
+                return CameraEstimate(grasp.copy(), min(1.0, blob.area / expected), True, blob.area)
         xyz = self._locate(calib, pose, blob.centre)
         if xyz is None:
             return None
         depth = float((pose.inverse().apply(xyz))[2])
-        conf = min(1.0, blob.area / self._expected_area(calib, depth))
-        if conf < self.config.min_confidence:
+        ratio = blob.area / self._expected_area(calib, depth)
+        if ratio > LIFTED_AREA and not blob.clipped:
+            xyz = self._from_size(calib, pose, blob)
+            ratio = 1.0
+        if ratio < self.config.min_confidence:
             return None
-        return CameraEstimate(xyz, conf, False)
+        return CameraEstimate(xyz, min(1.0, ratio), False, blob.area)
+
+    def _from_size(self, calib: CameraCalibration, pose: Pose, blob: Blob) -> np.ndarray:
+        """A whole orange off the rest plane: depth from its apparent size along the centre's ray."""
+        depth = self.config.orange_radius * np.sqrt(np.pi * calib.K[0, 0] * calib.K[1, 1] / blob.area)
+        ray = np.append(calib.normalized(blob.centre)[0], 1.0)
+        return pose.apply(ray * depth)
 
     def _locate(self, calib: CameraCalibration, pose: Pose, centre_px: np.ndarray) -> np.ndarray | None:
         """The resting orange whose silhouette is centred at `centre_px`: the silhouette centre
