@@ -45,9 +45,10 @@ def _spec(task: str, mode: str, seed: int, cameras: Sequence[str] = (), image_si
     residual = None
     if mode in RESIDUAL_MODES:  # until FRR is trained, the residual is the noisy-expert stand-in
         residual = {"source": NoisyExpertResidual.__name__, "params": asdict(NoisyExpertResidual())}
-    # Which twin cameras were rendered (from each frame's sim_state), at what size; None = state-only.
-    cams = {"names": list(cameras), "width": image_size[0], "height": image_size[1]} if cameras else None
-    return {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual, "cameras": cams}
+    spec = {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual}
+    if cameras:  # which twin cameras were rendered (from each frame's sim_state), at what size
+        spec["cameras"] = {"names": list(cameras), "width": image_size[0], "height": image_size[1]}
+    return spec
 
 
 def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int) -> None:
@@ -138,8 +139,8 @@ def _load_existing(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
     except (OSError, ValueError, KeyError) as err:
         raise InputError(out, f"cannot --resume: unreadable metadata ({err})") from None
     for key in SPEC_KEYS:
-        if meta.get(key) != spec[key]:
-            raise InputError(path, f"cannot --resume: dataset has {key}={meta.get(key)!r}, this run {spec[key]!r}")
+        if meta.get(key) != spec.get(key):
+            raise InputError(path, f"cannot --resume: dataset has {key}={meta.get(key)!r}, this run {spec.get(key)!r}")
     if total != len(meta["episodes"]):
         raise InputError(path, f"lists {len(meta['episodes'])} episodes, meta/info.json has {total}")
     return meta
