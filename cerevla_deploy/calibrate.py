@@ -6,7 +6,9 @@
 
 `--images` holds 10-20 views of the board at different tilts and places (intrinsics);
 `--pose_image` one view of the board lying flat on the table with its origin corner at
-`--board.origin` (robot base frame, m; yaw about the vertical). The result is a perception
+`--board.origin` (robot base frame, m; yaw about the vertical). Or capture them live from the
+camera with LeRobot's OpenCVCamera: `--capture.index_or_path=0 --capture.views=15` (press Enter
+for each view; the frames are kept in `--capture.save_dir`). The result is a perception
 config (cerevla_data.perception.config) written atomically: the new camera plus the scene
 (`--scene.*`, default the twin's), or merged into `--base=perception.json` (keeps its other
 cameras and scene). Flags are draccus (LeRobot style).
@@ -17,7 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +43,18 @@ class SceneSection:
 
 
 @dataclass
+class CaptureConfig:
+    """Live capture with LeRobot's OpenCVCamera instead of --images/--pose_image."""
+
+    index_or_path: str | None = None  # camera index (e.g. 0) or device path, as in --robot.cameras
+    width: int = 640
+    height: int = 480
+    fps: int = 30
+    views: int = 15  # tilted views for the intrinsics
+    save_dir: str = "calibration_views"  # captured frames: views/NN.png and pose.png
+
+
+@dataclass
 class CalibrateConfig:
     images: str = ""  # folder of board views for the intrinsics
     pose_image: str = ""  # the board flat on the table at board.origin
@@ -49,6 +63,7 @@ class CalibrateConfig:
     out: str = "perception.json"
     base: str | None = None  # existing perception config to update
     scene: SceneSection = field(default_factory=SceneSection)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
     json: bool = False
 
 
@@ -79,7 +94,42 @@ def _scene_config(cfg: CalibrateConfig, calib) -> PerceptionConfig:
     )
 
 
-def run(cfg: CalibrateConfig) -> dict[str, Any]:
+def lerobot_camera(cap: CaptureConfig):
+    """LeRobot's own OpenCV camera (RGB frames) for `--capture.index_or_path`."""
+    from lerobot.cameras.opencv import OpenCVCamera, OpenCVCameraConfig
+
+    where = int(cap.index_or_path) if str(cap.index_or_path).isdigit() else Path(cap.index_or_path)
+    return OpenCVCamera(OpenCVCameraConfig(index_or_path=where, fps=cap.fps, width=cap.width, height=cap.height))
+
+
+def capture(cfg: CalibrateConfig, camera, prompt=input) -> CalibrateConfig:
+    """Take the views and the pose image from a connected-on-demand LeRobot-style camera (one
+    frame per Enter) into `capture.save_dir`; returns the config pointing at them."""
+    import cv2
+
+    cap = cfg.capture
+    views = Path(cap.save_dir) / "views"
+    views.mkdir(parents=True, exist_ok=True)
+    camera.connect()
+    try:
+        for i in range(cap.views):
+            prompt(f"view {i + 1}/{cap.views}: hold the board still, tilted 20-40 deg somewhere new, press Enter ")
+            frame = camera.read()
+            found = detect(cfg.board, frame)
+            print(f"  {0 if found is None else len(found.object_points)} ChArUco corners")
+            cv2.imwrite(str(views / f"{i:02d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        prompt(f"lay the board flat on the table, origin corner at {cfg.board.origin}, yaw {cfg.board.yaw_deg} deg; "
+               "press Enter ")
+        pose = Path(cap.save_dir) / "pose.png"
+        cv2.imwrite(str(pose), cv2.cvtColor(camera.read(), cv2.COLOR_RGB2BGR))
+    finally:
+        camera.disconnect()
+    return replace(cfg, images=str(views), pose_image=str(pose))
+
+
+def run(cfg: CalibrateConfig, camera=None) -> dict[str, Any]:
+    if cfg.capture.index_or_path is not None or camera is not None:
+        cfg = capture(cfg, camera or lerobot_camera(cfg.capture))
     if not cfg.images or not cfg.pose_image:
         raise InputError(None, "--images=DIR (tilted views) and --pose_image=FILE (board flat at --board.origin) are needed")
     board = cfg.board

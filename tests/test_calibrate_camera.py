@@ -103,3 +103,38 @@ def test_bad_input_is_one_line_and_writes_nothing(shots, tmp_path, capsys, case)
     rc, _, err = _run([f"--images={images}", f"--pose_image={pose}", *FLAGS, *extra, f"--out={out}"], capsys)
     assert rc == 2 and expect in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
+
+
+class _Stills:
+    """A LeRobot-style camera that shows the given image files in turn (RGB frames)."""
+
+    def __init__(self, files: list[Path]):
+        self.files, self.connected = list(files), False
+
+    def connect(self, warmup: bool = True) -> None:
+        self.connected = True
+
+    def read(self) -> np.ndarray:
+        assert self.connected
+        return cv2.cvtColor(cv2.imread(str(self.files.pop(0))), cv2.COLOR_BGR2RGB)
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+
+def test_live_capture_takes_one_frame_per_enter(shots, tmp_path, capsys):
+    from cerevla_deploy.calibrate import CalibrateConfig, CaptureConfig, capture, run
+
+    root, truth = shots
+    views = sorted((root / "views").glob("*.png"))[:8]
+    camera = _Stills([*views, root / "flat.png"])
+    prompts: list[str] = []
+    cfg = CalibrateConfig(board=BOARD, out=str(tmp_path / "perception.json"),
+                          capture=CaptureConfig(views=8, save_dir=str(tmp_path / "captured")))
+    captured = capture(cfg, camera, prompt=prompts.append)
+    assert len(prompts) == 9 and "lay the board flat" in prompts[-1] and not camera.connected and not camera.files
+    assert len(list((tmp_path / "captured/views").glob("*.png"))) == 8
+    summary = run(captured)
+    assert summary["views"] == 8
+    calib = read_config(summary["out"]).cameras["front"]
+    assert np.linalg.norm(calib.pose.translation - truth.pose.translation) < 0.005
