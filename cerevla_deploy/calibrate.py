@@ -110,7 +110,11 @@ def capture(cfg: CalibrateConfig, camera, prompt=input) -> CalibrateConfig:
     cap = cfg.capture
     views = Path(cap.save_dir) / "views"
     views.mkdir(parents=True, exist_ok=True)
-    camera.connect()
+    try:
+        camera.connect()
+    except Exception as err:  # LeRobot: ConnectionError / RuntimeError with the camera's name
+        raise InputError(None, f"cannot open camera {cap.index_or_path!r} ({type(err).__name__}: "
+                         f"{' '.join(str(err).split())})") from None
     try:
         for i in range(cap.views):
             prompt(f"view {i + 1}/{cap.views}: hold the board still, tilted 20-40 deg somewhere new, press Enter ")
