@@ -100,13 +100,14 @@ def accuracy(args) -> dict:
     cams = TwinCameras(width=640, height=480)
     truth_cams = TwinCameras(width=320, height=240)
     est = OrangeEstimator(twin_perception_config(cams))
+    small = OrangeEstimator(twin_perception_config(truth_cams))  # the same scenes at 320x240
     units = twin.units
-    rows = []
+    rows, small_err = [], []
     for label, data in itertools.chain(placements(twin, args.placements, 0), episode_frames(twin, args.episodes, args.stride)):
         images = cams.render(data)
         joints = units.from_radians(data.qpos[twin.physics.qpos_ids])
         e = est.estimate(images, joints)
-        truth_cams.set_state(data)
+        e_small = small.estimate(truth_cams.render(data), joints)
         fractions = []
         for cam in ("front", "wrist"):
             seen, alone = truth_cams.orange_pixels(cam)
@@ -115,8 +116,15 @@ def accuracy(args) -> dict:
         base = plain_front(est, images["front"])
         rows.append((label, max(fractions), fractions[0], e.known, np.linalg.norm(e.xyz - orange) * 1e3,
                      np.linalg.norm(base - orange) * 1e3))
+        small_err.append(np.linalg.norm(e_small.xyz - orange) * 1e3)
     cams.close(), truth_cams.close()
-    return summarize(rows)
+    out = summarize(rows)
+    vis = np.array([r[1] for r in rows]) >= VISIBLE_FRACTION
+    err = np.array(small_err)[vis]
+    out["at_320x240"] = {"detect_rate": round(float(np.isfinite(err).mean()), 4),
+                         "median_err_mm": round(float(np.nanmedian(err)), 2),
+                         "p95_err_mm": round(float(np.nanpercentile(err, 95)), 2)}
+    return out
 
 
 def summarize(rows) -> dict:

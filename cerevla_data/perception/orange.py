@@ -86,9 +86,6 @@ class OrangeEstimate:
         return out
 
 
-NOT_SEEN = OrangeEstimate(np.full(3, np.nan), 0.0, False, "none")
-
-
 def image_of(images: Mapping[str, np.ndarray], camera: str) -> np.ndarray | None:
     """A camera's frame by its name (`front`, as LeRobot robots return it) or its dataset key."""
     img = images.get(camera)
@@ -152,7 +149,7 @@ class OrangeEstimator:
             return OrangeEstimate(grasp.copy(), conf, True, "grasp", per_cam.get("front"), per_cam.get("wrist"))
         front, wrist = per_cam.get("front"), per_cam.get("wrist")
         if not seen:
-            return OrangeEstimate(NOT_SEEN.xyz.copy(), 0.0, False, "none", front, wrist)
+            return OrangeEstimate(np.full(3, np.nan), 0.0, False, "none", front, wrist)
         # Of the whole views (occlusion and the image border shift a blob's centre), the one with
         # the most pixels (the closest camera); else the most complete view.
         whole = [n for n, e in seen.items() if e.confidence >= WHOLE]
