@@ -19,9 +19,10 @@ import numpy as np
 import polars as pl
 import torch
 
-from cerevla_data.sim.policies import Expert, ScriptedNominal
+from cerevla_data.sim.policies import ScriptedNominal
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import TwinView
 from cerevla_data.sim.units import clip_units
 from cerevla_models.frr import FRRConfig, FRRModel, FRRResidual, PAPER_PARAMS, count_params
 from cerevla_models.metrics import paired_recovery_harm, success_rate
@@ -29,20 +30,19 @@ from cerevla_models.metrics import paired_recovery_harm, success_rate
 
 def latency(source: FRRResidual, ticks: int, warmup: int, threads: int) -> None:
     twin = Twin()
-    nominal, expert = ScriptedNominal(twin), Expert(twin)
-    obs = twin.reset(0)
+    nominal, view = ScriptedNominal(twin), TwinView()
+    obs = view(twin.reset(0))
     nominal.reset(0)
     source.reset(0)
-    chunk, expert_chunk = None, expert.plan(obs)  # the protocol passes an expert chunk; FRR never reads it
-    times = []
+    chunk, times = None, []
     for tick in range(warmup + ticks):
         age = tick % nominal.replan_every
         if age == 0:
-            chunk = nominal.plan(obs)
+            chunk = nominal.chunk(obs)
         t0 = time.perf_counter()
-        delta, alpha = source.propose(obs, chunk, age, expert_chunk)
+        delta, alpha = source.propose(obs, chunk, age)
         times.append(time.perf_counter() - t0)
-        obs = twin.step(clip_units(chunk[age] + alpha * delta))
+        obs = view(twin.step(clip_units(chunk[age] + alpha * delta)))
     ms = np.array(times[warmup:]) * 1e3
     n = count_params(source.model)
     print(f"FRR parameters: {n:,} ({n / 1e6:.2f} M; paper's CereVLA layer {PAPER_PARAMS / 1e6:.2f} M)")
@@ -56,7 +56,7 @@ def closed_loop(checkpoint: str, episodes: int, seed: int) -> None:
     seeds = list(range(seed, seed + episodes))
     results = {}
     for mode in ("base", "frr", "frr_mod"):
-        runner = Runner(twin, FRRResidual.load(checkpoint, variant="frr" if mode == "frr" else "frr_mod"))
+        runner = Runner(twin, f"frr:{checkpoint}")
         t0 = time.perf_counter()
         results[mode] = pl.DataFrame({"seed": seeds, "success": [runner.run(s, mode).success for s in seeds]})
         sr = success_rate(results[mode].get_column("success").to_numpy())

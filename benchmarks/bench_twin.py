@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 
-from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.twin_check import rates
@@ -22,7 +21,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0)
     args = ap.parse_args()
     twin = Twin()
-    actions = Runner(twin, NoisyExpertResidual()).run(0, "frr", record=True).log.arrays()["action"]
+    actions = Runner(twin, "noisy_expert").run(0, "frr", record=True).log.arrays()["action"]
     twin.reset(0)
     r = rates(twin, actions, seconds=args.seconds)
     bare_ticks = r["physics_steps_per_s"] / r["substeps_per_tick"]

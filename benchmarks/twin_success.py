@@ -13,7 +13,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from functools import lru_cache
 
-from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_models.metrics import success_rate
@@ -21,7 +20,7 @@ from cerevla_models.metrics import success_rate
 
 @lru_cache(maxsize=1)
 def _runner() -> Runner:
-    return Runner(Twin(), NoisyExpertResidual())
+    return Runner(Twin(), "noisy_expert")
 
 
 def _episode(job: tuple[str, int]) -> tuple[str, int, bool, int]:

@@ -24,21 +24,32 @@ from typing import Any
 from cerevla_data.errors import InputError
 
 PROG = "cerevla-deploy"
-USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=base|frr|frr_mod|cerevla] [--json]
+USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=base|frequent|frr|frr_mod|cerevla|expert] [--json]
 
 The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run logs.
 `{PROG} run --help` lists every flag."""
 
 _BARE_BOOLS = ("--json", "--realtime")
+# `--SECTION.path=...` without `--SECTION.type` picks the choice that has a path.
+_PATH_TYPES = {"policy": "lerobot", "residual": "frr"}
+# Old spellings, kept for one release: flag value -> (new value, deprecation line).
+_RENAMED = {"--residual.type=stand_in": "--residual.type=noisy_expert"}
 
 
 def _normalize(argv: list[str]) -> list[str]:
-    """Bare boolean switches (`--json`) become `--json=true` for draccus; `--robot.x=...` without
-    `--robot.type` means the default robot (the twin), as draccus needs the type spelled out."""
-    out = [f"{a}=true" if a in _BARE_BOOLS else a for a in argv]
-    has_type = any(a.split("=", 1)[0] == "--robot.type" for a in out)
-    if not has_type and any(a.startswith("--robot.") for a in out):
-        out.insert(0, "--robot.type=sim")
+    """Bare boolean switches (`--json`) become `--json=true` for draccus; a `--policy.path` or
+    `--residual.path` without a type implies the type that takes a path; renamed values map onto
+    their new spelling with a deprecation line."""
+    out = []
+    for a in argv:
+        if a in _RENAMED:
+            print(f"{PROG}: warning: {a} is deprecated; use {_RENAMED[a]}", file=sys.stderr)
+            a = _RENAMED[a]
+        out.append(f"{a}=true" if a in _BARE_BOOLS else a)
+    keys = {a.split("=", 1)[0] for a in out}
+    for section, kind in _PATH_TYPES.items():
+        if f"--{section}.path" in keys and f"--{section}.type" not in keys:
+            out.insert(0, f"--{section}.type={kind}")
     return out
 
 
@@ -49,19 +60,11 @@ def _explicit(argv: list[str]) -> set[str]:
 def governor_config(section, explicit: set[str]):
     """GovernorConfig from the flags; `--governor.thresholds=FILE` fills what no flag gave."""
     from cerevla_models.governor import GovernorConfig
+    from cerevla_models.thresholds import read_thresholds
 
     values = {k: getattr(section, k) for k in ("tau1", "tauK", "delta", "d_min")}
     if section.thresholds:
-        path = Path(section.thresholds)
-        try:
-            doc = json.loads(path.read_text())
-            chosen = doc.get("governor", doc)
-            from_file = {k: float(chosen[k]) for k in values if k in chosen}
-        except (OSError, ValueError, AttributeError, TypeError) as err:
-            raise InputError(path, f"not a readable thresholds file ({type(err).__name__})") from None
-        if not from_file:
-            raise InputError(path, "no governor thresholds (tau1, tauK, delta, d_min) in it")
-        for k, v in from_file.items():
+        for k, v in read_thresholds(section.thresholds).items():
             if f"governor.{k}" not in explicit:
                 values[k] = v
     return GovernorConfig(**values)
@@ -78,35 +81,36 @@ def _run_name(cfg) -> str:
     return f"{cfg.robot.type}-{cfg.mode}-{stamp}"
 
 
-def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
-    """Every part of a run from a validated `DeployConfig` (InputError for bad inputs)."""
-    import draccus
-
-    from cerevla_deploy.loop import ControlLoop, LoopSettings
+def build_step(cfg, robot, explicit: set[str] = frozenset()):
+    """The tick step of a validated `DeployConfig` on a robot: its mode, sources, evaluator, safety."""
+    from cerevla_data.execution.safety import SafetyLayer
+    from cerevla_data.execution.tick import TickStep
     from cerevla_deploy.policies import make_nominal, make_residual
-    from cerevla_deploy.robots import make_robot
-    from cerevla_deploy.runlog import RunLog
-    from cerevla_deploy.safety import SafetyLayer
 
-    gov = governor_config(cfg.governor, explicit)
-    robot = make_robot(cfg.robot)
-    safety = SafetyLayer.from_config(cfg.safety, use_degrees=robot.use_degrees)
     evaluator = None
     if cfg.uses_evaluator:
         import cerevla_models  # noqa: F401  (registers learned H1 providers such as rssm:DIR)
         from cerevla_deploy.governed import GovernedEvaluator
 
-        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=gov)
+        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=governor_config(cfg.governor, explicit))
     nominal = make_nominal(cfg, robot)
-    residual = make_residual(cfg, robot)
-    sim = cfg.is_sim
-    settings = LoopSettings(
-        mode=cfg.mode, fps=cfg.fps, max_ticks=cfg.max_ticks, realtime=cfg.realtime,
-        replan_every=cfg.policy.replan_every, policy_deadline_s=cfg.safety.policy_deadline_s,
-        warmup_deadline_s=cfg.safety.warmup_deadline_s, warmup=cfg.safety.warmup_calls,
-        seed=cfg.robot.seed if sim else 0,
-        stop_on_success=cfg.robot.stop_on_success if sim else False,
-    )
+    residual = make_residual(cfg, robot, nominal)
+    safety = SafetyLayer.from_config(cfg.safety, use_degrees=robot.use_degrees)
+    return TickStep(cfg.execution_mode, nominal, residual, evaluator, safety, cfg.policy.replan_every)
+
+
+def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
+    """Every part of a run from a validated `DeployConfig` (InputError for bad inputs)."""
+    import draccus
+
+    from cerevla_data.execution.sources import describe
+    from cerevla_deploy.loop import ControlLoop
+    from cerevla_deploy.robots import make_robot
+    from cerevla_deploy.runlog import RunLog
+
+    gov = governor_config(cfg.governor, explicit)
+    robot = make_robot(cfg.robot)
+    step = build_step(cfg, robot, explicit)
     log = summary_path = None
     name = _run_name(cfg)
     if cfg.log.enabled:
@@ -128,13 +132,13 @@ def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
             raise InputError(folder / f"{name}.mcap", f"cannot write the run log ({err.strerror})") from None
         log.run_message("config", {"config": encoded, "governor": _governor_dict(gov)})
         summary_path = folder / f"{name}.summary.json"
-    extra = {"robot": cfg.robot.type, "run": name, "policy": nominal.name,
-             "residual": None if residual is None else residual.name,
-             "governor": _governor_dict(gov) if cfg.uses_evaluator else None}
-    if sim:
+    extra = {"robot": cfg.robot.type, "run": name, "policy": step.nominal.name,
+             "residual": None if step.residual is None else step.residual.name,
+             "residual_source": describe(step.residual),
+             "governor": _governor_dict(gov) if step.evaluator is not None else None}
+    if cfg.is_sim:
         extra["seed"] = cfg.robot.seed
-    return ControlLoop(robot, nominal, residual, evaluator, safety, log, settings,
-                       summary_path=summary_path, extra_summary=extra, progress=progress)
+    return ControlLoop(robot, step, log, cfg, summary_path=summary_path, extra_summary=extra, progress=progress)
 
 
 def _report(s: dict[str, Any]) -> list[str]:

@@ -2,12 +2,13 @@
 
     cerevla-deploy run --robot.type=so101_follower --robot.port=/dev/ttyACM0 --robot.id=my_arm \
         --policy.path=DIR --residual.type=frr --residual.path=DIR --h5=DIR/h5.json --mode=cerevla
-    cerevla-deploy run --robot.type=sim --policy.type=scripted --residual.type=stand_in \
+    cerevla-deploy run --robot.type=sim --policy.type=scripted --residual.type=noisy_expert \
         --h5=DIR/h5.json --mode=cerevla --realtime=false --max_ticks=600
 
-Dotted flags set nested fields, `--robot.type=` picks the robot, `null` sets None. Semantic
-checks (a stand-in residual needs the twin, cerevla needs an H5 artifact, ...) live in
-`DeployConfig.validate`, which raises `InputError` (one line, exit 2).
+Dotted flags set nested fields; `--robot.type=`, `--policy.type=` and `--residual.type=` pick a
+registered choice (defaults: sim, scripted, none), `null` sets None. Semantic checks (a stand-in
+residual needs the twin, cerevla needs an H5 artifact, ...) live in `DeployConfig.validate`,
+which raises `InputError` (one line, exit 2).
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ from pathlib import Path
 import draccus
 
 from cerevla_data.errors import InputError
-
-MODES = ("base", "frr", "frr_mod", "cerevla")
+from cerevla_data.execution.modes import MODES, ExecutionMode
+from cerevla_data.execution.safety import GRIPPER_MAX_STEP, MAX_STEP
+from cerevla_data.sim.policies.nominal import NominalConfig
+from cerevla_data.sim.residual import NoisyExpertConfig
 
 
 # ----------------------------------------------------------------------------------------- robot
@@ -31,6 +34,10 @@ class RobotConfig(draccus.ChoiceRegistry):
     @property
     def type(self) -> str:
         return self.get_choice_name(self.__class__)
+
+    @classmethod
+    def default_choice_name(cls) -> str:
+        return "sim"
 
 
 @RobotConfig.register_subclass("sim")
@@ -65,30 +72,82 @@ class SO101RobotConfig(RobotConfig):
 
 # ---------------------------------------------------------------------------------------- models
 @dataclass
-class PolicyConfig:
-    """Nominal chunk source: `--policy.type=scripted` (twin only) or `--policy.path=DIR` (LeRobot)."""
+class PolicyConfig(draccus.ChoiceRegistry):
+    """The nominal chunk source: `--policy.type=scripted | expert | lerobot` (implied by --policy.path)."""
 
-    type: str = "scripted"  # scripted | lerobot (implied by --policy.path)
-    path: str | None = None  # a LeRobot `save_pretrained` / `lerobot-train` checkpoint folder
+    replan_every: int = NominalConfig.replan_every  # R: ticks between chunk requests
+
+    @property
+    def type(self) -> str:
+        return self.get_choice_name(self.__class__)
+
+    @classmethod
+    def default_choice_name(cls) -> str:
+        return "scripted"
+
+
+@PolicyConfig.register_subclass("scripted")
+@dataclass
+class ScriptedPolicyConfig(PolicyConfig):
+    """The twin's scripted "VLA" stand-in (`cerevla_data.sim.policies.ScriptedNominal`)."""
+
+    imperfection: float = NominalConfig.imperfection  # scales its perception error
+
+
+@PolicyConfig.register_subclass("expert")
+@dataclass
+class ExpertPolicyConfig(PolicyConfig):
+    """The twin's privileged expert: a reference, never a result (reads the simulator's truth)."""
+
+
+@PolicyConfig.register_subclass("lerobot")
+@dataclass
+class LeRobotPolicyConfig(PolicyConfig):
+    """A LeRobot `save_pretrained` / `lerobot-train` checkpoint folder."""
+
+    path: str | None = None
     device: str = "cpu"
     task: str | None = None  # language instruction for a VLA (default: the twin task's)
-    replan_every: int = 5  # R: ticks between chunk requests
-    imperfection: float = 1.0  # scripted nominal only: scales its perception error
     use_amp: bool = False
 
 
 @dataclass
-class ResidualConfig:
-    """Residual proposal source: `stand_in` (twin's noisy expert), `frr` (trained FRR) or `none`."""
+class ResidualConfig(draccus.ChoiceRegistry):
+    """The residual proposal: `--residual.type=none | frr | noisy_expert` (the twin's named stand-in)."""
 
-    type: str = "stand_in"  # stand_in | frr | none
-    path: str | None = None  # FRR checkpoint folder (`cerevla-models train-frr`)
+    @property
+    def type(self) -> str:
+        return self.get_choice_name(self.__class__)
+
+    @classmethod
+    def default_choice_name(cls) -> str:
+        return "none"
+
+
+@ResidualConfig.register_subclass("none")
+@dataclass
+class NoResidualConfig(ResidualConfig):
+    """No residual: only `--mode=base` (and its variants) run without one."""
+
+
+@ResidualConfig.register_subclass("frr")
+@dataclass
+class FRRResidualConfig(ResidualConfig):
+    """A trained FRR (`cerevla-models train-frr`)."""
+
+    path: str | None = None
     device: str = "cpu"
-    # stand_in only (cerevla_data.sim.residual.NoisyExpertResidual)
-    bias_std: float = 0.5
-    noise_std: float = 0.5
-    max_delta: float = 15.0
-    alpha: float = 0.7
+
+
+@ResidualConfig.register_subclass("noisy_expert")
+@dataclass
+class NoisyExpertResidualConfig(ResidualConfig):
+    """The twin's stand-in: the privileged expert's correction plus noise (`cerevla_data.sim.residual`)."""
+
+    bias_std: float = NoisyExpertConfig.bias_std
+    noise_std: float = NoisyExpertConfig.noise_std
+    max_delta: float = NoisyExpertConfig.max_delta
+    alpha: float = NoisyExpertConfig.alpha
 
 
 @dataclass
@@ -108,8 +167,8 @@ class GovernorSection:
 class SafetyConfig:
     """Applied to every command on every robot, after the governor (see `cerevla_deploy.safety`)."""
 
-    max_step: float = 10.0  # arm joints: |goal - present| per tick, follower units
-    gripper_max_step: float = 50.0  # the gripper squeezes an object: its goal lags present by ~35
+    max_step: float = MAX_STEP  # arm joints: |goal - present| per tick, follower units
+    gripper_max_step: float = GRIPPER_MAX_STEP
     # Per-joint overrides (6 values, follower units); must lie inside the follower's range.
     low: list[float] | None = None
     high: list[float] | None = None
@@ -129,12 +188,12 @@ class LogConfig:
 @dataclass
 class DeployConfig:
     robot: RobotConfig = field(default_factory=SimRobotConfig)
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    policy: PolicyConfig = field(default_factory=ScriptedPolicyConfig)
+    residual: ResidualConfig = field(default_factory=NoResidualConfig)
     governor: GovernorSection = field(default_factory=GovernorSection)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     log: LogConfig = field(default_factory=LogConfig)
-    mode: str = "cerevla"  # base | frr | frr_mod | cerevla
+    mode: str = "base"  # an execution mode of cerevla_data.execution.modes (base, frequent, frr, frr_mod, cerevla, expert)
     h5: str | None = None  # H5 artifact (`cerevla-models fit-h5` -> DIR/h5.json)
     fps: float = 30.0
     max_ticks: int = 600
@@ -146,13 +205,14 @@ class DeployConfig:
     threads: int = 1
 
     @property
-    def uses_residual(self) -> bool:
-        return self.mode != "base"
+    def execution_mode(self) -> ExecutionMode:
+        return MODES[self.mode]
 
     @property
     def uses_evaluator(self) -> bool:
-        # cerevla decides with it; frr_mod runs it in shadow (evidence logged, never applied)
-        return self.mode in ("cerevla", "frr_mod")
+        # cerevla decides with it; frr_mod runs it in shadow when given (evidence logged, never applied)
+        m = self.execution_mode
+        return m.governed or (m.shadow and self.h5 is not None)
 
     @property
     def is_sim(self) -> bool:
@@ -165,38 +225,51 @@ class DeployConfig:
             raise InputError(None, f"--fps must be positive, got {self.fps}")
         if self.max_ticks < 1:
             raise InputError(None, f"--max_ticks must be at least 1, got {self.max_ticks}")
+        m = self.execution_mode
+        if m.policy is not None and self.policy.type != m.policy:
+            self.policy = ExpertPolicyConfig(replan_every=self.policy.replan_every)
+        self._validate_policy()
+        self._validate_residual()
+        if m.governed and not self.h5:
+            raise InputError(None, f"--mode={self.mode} needs an H5 artifact: --h5=DIR/h5.json")
+        if self.h5 and not Path(self.h5).is_file():
+            raise InputError(self.h5, "no such file")
+        self._validate_safety()
+        if self.threads < 0:
+            raise InputError(None, f"--threads must be 0 (leave) or positive, got {self.threads}")
+        if self.log.queue_size < 1:
+            raise InputError(None, f"--log.queue_size must be at least 1, got {self.log.queue_size}")
+        return self
+
+    def _validate_policy(self) -> None:
         p = self.policy
-        if p.path is not None and p.type == "scripted":
-            p.type = "lerobot"
-        if p.type not in ("scripted", "lerobot"):
-            raise InputError(None, f"--policy.type must be scripted or lerobot, got {p.type!r}")
-        if p.type == "scripted" and not self.is_sim:
-            raise InputError(None, "--policy.type=scripted drives the twin only; give --policy.path=DIR on a real robot")
+        if p.replan_every < 1:
+            raise InputError(None, f"--policy.replan_every must be at least 1, got {p.replan_every}")
+        if p.type in ("scripted", "expert") and not self.is_sim:
+            raise InputError(None, f"--policy.type={p.type} drives the twin only; give --policy.path=DIR on a real robot")
         if p.type == "lerobot":
             if not p.path:
                 raise InputError(None, "--policy.type=lerobot needs --policy.path=DIR")
             if not Path(p.path).is_dir():
                 raise InputError(p.path, "policy folder not found")
-        if p.replan_every < 1:
-            raise InputError(None, f"--policy.replan_every must be at least 1, got {p.replan_every}")
+
+    def _validate_residual(self) -> None:
         r = self.residual
-        if r.type not in ("stand_in", "frr", "none"):
-            raise InputError(None, f"--residual.type must be stand_in, frr or none, got {r.type!r}")
-        if self.uses_residual:
-            if r.type == "none":
-                raise InputError(None, f"--mode={self.mode} needs a residual (--residual.type=stand_in|frr)")
-            if r.type == "stand_in" and not self.is_sim:
-                raise InputError(None, "--residual.type=stand_in needs the twin's privileged expert; use --residual.type=frr on a real robot")
-            if r.type == "frr":
-                if not r.path:
-                    raise InputError(None, "--residual.type=frr needs --residual.path=DIR")
-                if not Path(r.path).exists():
-                    raise InputError(r.path, "FRR checkpoint not found")
-        if self.uses_evaluator:
-            if not self.h5:
-                raise InputError(None, f"--mode={self.mode} needs an H5 artifact: --h5=DIR/h5.json")
-            if not Path(self.h5).is_file():
-                raise InputError(self.h5, "no such file")
+        if not self.execution_mode.residual:
+            return
+        if r.type == "none":
+            raise InputError(None, f"--mode={self.mode} needs a residual: --residual.type=frr --residual.path=DIR "
+                                   "(or the twin's stand-in, --residual.type=noisy_expert)")
+        if r.type == "noisy_expert" and not self.is_sim:
+            raise InputError(None, "--residual.type=noisy_expert needs the twin's privileged expert; "
+                                   "use --residual.type=frr on a real robot")
+        if r.type == "frr":
+            if not r.path:
+                raise InputError(None, "--residual.type=frr needs --residual.path=DIR")
+            if not Path(r.path).exists():
+                raise InputError(r.path, "FRR checkpoint not found")
+
+    def _validate_safety(self) -> None:
         s = self.safety
         for name in ("max_step", "gripper_max_step", "policy_deadline_s", "warmup_deadline_s"):
             v = getattr(s, name)
@@ -208,11 +281,6 @@ class DeployConfig:
             v = getattr(s, name)
             if v is not None and (len(v) != 6 or not all(math.isfinite(x) for x in v)):
                 raise InputError(None, f"--safety.{name} must be 6 finite values, got {v}")
-        if self.threads < 0:
-            raise InputError(None, f"--threads must be 0 (leave) or positive, got {self.threads}")
-        if self.log.queue_size < 1:
-            raise InputError(None, f"--log.queue_size must be at least 1, got {self.log.queue_size}")
-        return self
 
 
 def parse_config(args: list[str]) -> DeployConfig:

@@ -1,8 +1,9 @@
 """`cerevla-eval`: paired evaluation of execution modes on the twin (paper, Tables I and II).
 
-Every mode runs the same seeds S..S+N-1, so episode pairs share initial conditions. `cerevla`
-is `frr` execution governed per tick by `GovernedEvaluator` through the Runner's executor hook.
-Episodes are independent and seeded, so the table is the same for any `--workers` (only the
+Every mode runs the same seeds S..S+N-1, so episode pairs share initial conditions. Episodes run
+through the one tick step of `cerevla-deploy run` (`cerevla_data.execution.tick.TickStep`, with
+the same safety layer), so a seed and mode execute here what the deploy loop executes; `cerevla`
+is native FRR governed per tick by `GovernedEvaluator`. Episodes are independent and seeded, so the table is the same for any `--workers` (only the
 measured overhead columns vary). Outputs in --out: episodes.parquet, report.md, success.png,
 recovery_harm.png.
 """
@@ -10,11 +11,10 @@ recovery_harm.png.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -25,32 +25,20 @@ from tqdm import tqdm
 from cerevla_data.atomic import write_parquet
 from cerevla_data.cli.runner import add_common, build_parser, run
 from cerevla_data.errors import InputError
+from cerevla_data.execution.modes import MODES
+from cerevla_data.execution.sources import STAND_IN, describe, make_residual
 from cerevla_data.labels.features import CF_LOG_EPS
-from cerevla_data.sim.residual import NoisyExpertResidual, ResidualSource
-from cerevla_data.sim.rollout import MODES, Runner, TickContext
+from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks import TASKS
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_deploy.governed import GovernedEvaluator, TickInput
+from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.report import GOVERNED, write_report
 from cerevla_models.governor import GovernorConfig, veto_mask
 from cerevla_models.h5_artifact import H5Scorer
 from cerevla_models.metrics import LocalMetrics, action_d3_rms, eef_jerk_rms, local_decision_metrics
+from cerevla_models.thresholds import read_thresholds
 
-EVAL_MODES = (*MODES, GOVERNED)
-def make_residual(spec: str) -> ResidualSource:
-    """`noisy_expert` (the stand-in) or `frr:DIR` (a `cerevla-models train-frr` checkpoint)."""
-    if spec == "noisy_expert":
-        return NoisyExpertResidual()
-    kind, _, path = spec.partition(":")
-    if kind == "frr" and path:
-        from cerevla_models.frr.inference import FRRResidual  # torch: only when asked for
-
-        try:
-            return FRRResidual.load(path)
-        except (OSError, RuntimeError, KeyError, ValueError) as err:  # missing files, other architecture
-            raise InputError(path, f"not a loadable FRR checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:120]})") from None
-    raise InputError(None, f"unknown --residual {spec!r}: use noisy_expert or frr:DIR")
 EPISODE_SCHEMA = {
     "mode": pl.String, "seed": pl.Int64, "success": pl.Boolean, "ticks": pl.Int64, "vetoes": pl.Int64,
     "action_d3": pl.Float64, "eef_jerk": pl.Float64,
@@ -67,54 +55,27 @@ class EvalConfig:
     governor: GovernorConfig
 
 
-def tick_input(ctx: TickContext) -> TickInput:
-    """The evaluator's input for a twin tick (the Runner's executor context)."""
-    o = ctx.obs
-    return TickInput(
-        frame_index=ctx.tick, state=o.joints, action_nominal=ctx.action_nominal, action_native=ctx.action_native,
-        alpha=ctx.alpha, plan_age=ctx.plan_age, eef_pos=o.eef_pos, env_state=o.env_state, stage=o.stage,
-    )
-
-
-class _GovernedExecutor:
-    """Runner executor hook -> GovernedEvaluator."""
-
-    def __init__(self, evaluator: GovernedEvaluator):
-        self.evaluator = evaluator
-        self.vetoes, self.overhead_ms = 0, []
-
-    def __call__(self, ctx: TickContext) -> np.ndarray:
-        d = self.evaluator.step(tick_input(ctx))
-        self.evaluator.record_executed(d.action)
-        self.vetoes += d.veto
-        self.overhead_ms.append(d.timings.total_ms)
-        return d.action
-
-
 class _Worker:
-    """One twin, runner and evaluator per process."""
+    """One twin and runner (the tick step of `cerevla-deploy run`) per process."""
 
     def __init__(self, cfg: EvalConfig):
         self.twin = Twin(cfg.task)
-        self.runner = Runner(self.twin, make_residual(cfg.residual))
-        self.evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
-        if self.evaluator is not None:
-            self.evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
+        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
+        if evaluator is not None:
+            evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
+        self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator)
 
     def run(self, mode: str, seed: int) -> dict:
-        executor = None
-        if mode == GOVERNED:
-            self.evaluator.reset()
-            executor = _GovernedExecutor(self.evaluator)
-        res = self.runner.run(seed, "frr" if executor else mode, record=True, executor=executor)
+        res = self.runner.run(seed, mode, record=True, record_expert=False)
         log = res.log.arrays()
+        overhead = res.evaluator_ms
         return {
             "mode": mode, "seed": seed, "success": res.success, "ticks": res.ticks,
-            "vetoes": executor.vetoes if executor else 0,
+            "vetoes": res.counts["vetoes"],
             "action_d3": action_d3_rms(log["action"]),
             "eef_jerk": eef_jerk_rms(log["eef_pos"], self.twin.control_dt),
-            "overhead_ms": float(np.mean(executor.overhead_ms)) if executor else None,
-            "overhead_p50_ms": float(np.median(executor.overhead_ms)) if executor else None,
+            "overhead_ms": float(np.mean(overhead)) if overhead else None,
+            "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
         }
 
 
@@ -155,22 +116,17 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig) -> LocalM
 
 
 def _governor_config(args: argparse.Namespace) -> GovernorConfig:
-    config = GovernorConfig()
-    if args.thresholds:
-        try:
-            section = json.loads(Path(args.thresholds).read_text())["governor"]
-            config = GovernorConfig(**{f.name: float(section[f.name]) for f in fields(GovernorConfig)})
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise InputError(args.thresholds, f"not a choose-thresholds JSON with a 'governor' section ({err!r})") from None
+    """Defaults, then the thresholds file, then explicit flags."""
+    values = read_thresholds(args.thresholds) if args.thresholds else {}
     flags = {"tau1": args.tau1, "tauK": args.tau_k, "delta": args.delta, "d_min": args.d_min}
-    return replace(config, **{k: v for k, v in flags.items() if v is not None})
+    return replace(GovernorConfig(**values), **{k: v for k, v in flags.items() if v is not None})
 
 
 def _modes(text: str) -> list[str]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
-    unknown = [m for m in modes if m not in EVAL_MODES]
+    unknown = [m for m in modes if m not in MODES]
     if unknown or not modes:
-        raise InputError(None, f"--modes: unknown mode(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(EVAL_MODES)}")
+        raise InputError(None, f"--modes: unknown mode(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(MODES)}")
     if len(set(modes)) != len(modes):
         raise InputError(None, f"--modes: a mode is repeated in {text!r}")
     return modes
@@ -182,11 +138,13 @@ def handle(args: argparse.Namespace) -> dict:
         raise InputError(None, f"--task: unknown task {args.task!r}; known: {', '.join(sorted(TASKS))}")
     if args.episodes < 1 or args.workers < 1:
         raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
-    if args.residual != "noisy_expert":
-        kind, _, path = args.residual.partition(":")
-        if kind != "frr" or not Path(path).is_dir():
-            raise InputError(path or None, f"--residual {args.residual!r}: use noisy_expert or frr:DIR with a train-frr checkpoint folder")
-        make_residual(args.residual)  # fail here, in one line, rather than in every worker
+    residual = None
+    if any(MODES[m].residual for m in modes):
+        if not args.residual:
+            raise InputError(None, f"--modes {args.modes} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
+        from cerevla_data.sim.policies import Expert
+
+        residual = describe(make_residual(args.residual, Expert(Twin(args.task))))  # one line here, not in a worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     if GOVERNED in modes and h5 is None:
         raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
@@ -206,13 +164,18 @@ def handle(args: argparse.Namespace) -> dict:
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
-        f"residual `{args.residual}`" + (" (the stand-in until FRR is trained)" if args.residual == "noisy_expert" else ""),
+        "nominal: the scripted VLA stand-in (`cerevla_data.sim.policies.ScriptedNominal`)",
     ]
+    if residual is not None:
+        setup.append(f"residual `{residual['source']}`" + (" (a privileged STAND-IN for FRR: the expert's correction plus "
+                                                            "noise)" if residual["stand_in"] else ""))
     if cfg.h5:
         setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}")
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5")
     summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
-                   governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict())
+                   governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict(),
+                   residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
+                   else residual["stand_in"])
     if not args.json:
         print((args.out / "report.md").read_text())
     return summary
@@ -221,13 +184,14 @@ def handle(args: argparse.Namespace) -> dict:
 def build() -> argparse.ArgumentParser:
     p = build_parser("cerevla-eval", __doc__.splitlines()[0].split(": ", 1)[1])
     p.add_argument("--task", default="so101_orange_basket")
-    p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla", help=f"comma-separated from {', '.join(EVAL_MODES)}")
+    p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla", help=f"comma-separated from {', '.join(MODES)}")
     p.add_argument("--episodes", type=int, default=20, help="paired episodes per mode")
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seeds S..S+N-1")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--h5", type=Path, help="h5.json (or its folder) from `cerevla-models fit-h5`; needed by cerevla")
     p.add_argument("--h1", default="geometric", help="H1 provider spec: geometric | rssm:DIR")
-    p.add_argument("--residual", default="noisy_expert", help="residual source of the frr modes: noisy_expert | frr:DIR")
+    p.add_argument("--residual", help=f"residual of the frr modes and cerevla: frr:DIR (a trained FRR) or {STAND_IN} "
+                                      "(the privileged stand-in, named in the report)")
     p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")
     d = GovernorConfig()
     p.add_argument("--governor.tau1", dest="tau1", type=float, help=f"H1 threshold (default {d.tau1})")

@@ -27,12 +27,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
+from cerevla_data.execution.tick import TickInput
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
 from cerevla_data.labels.h1 import H1Provider, make_h1, relations
 from cerevla_data.sim.tasks.base import utility
@@ -42,20 +42,6 @@ from cerevla_models.governor import Governor, GovernorConfig
 from cerevla_models.h5_artifact import H5Scorer
 
 _NO_CF = np.array([math.nan])  # dr_CF without evidence: the Governor reads its norm as +inf
-
-
-@dataclass(frozen=True, slots=True)
-class TickInput:
-    frame_index: int  # ticks since the episode start
-    state: np.ndarray  # (6,) follower units, before this tick's action
-    action_nominal: np.ndarray  # (6,) a_N
-    action_native: np.ndarray  # (6,) a_S = a_N + alpha * delta (FRR)
-    alpha: float
-    plan_age: int  # ticks since the nominal chunk was planned
-    eef_pos: np.ndarray | None = None  # (3,) m; None without forward kinematics
-    env_state: np.ndarray | None = None  # (6,) object xyz, goal xyz; None without object perception
-    stage: int | None = None  # index into cerevla_data.tables.STAGES
-    extra: Mapping[str, Any] = field(default_factory=dict)  # further frames columns an H1 provider reads
 
 
 class Timings(NamedTuple):

@@ -13,16 +13,9 @@ from pathlib import Path
 import polars as pl
 
 from cerevla_data.atomic import atomic_path
+from cerevla_data.execution.modes import MODES
 from cerevla_models.metrics import LocalMetrics, paired_recovery_harm, success_rate
 
-MODE_NAMES = {
-    "base": "Base",
-    "frequent": "Frequent replanning",
-    "frr": "FRR",
-    "frr_mod": "FRR (modulation variant)",
-    "cerevla": "CereVLA",
-    "expert": "Expert (privileged reference)",
-}
 REFERENCE, NATIVE, GOVERNED = "base", "frr", "cerevla"
 
 
@@ -69,6 +62,10 @@ def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | N
     }
 
 
+def _title(mode: str) -> str:
+    return MODES[mode].title if mode in MODES else mode
+
+
 def _fmt(value: float | None, digits: int = 2, sign: bool = False) -> str:
     if value is None or not math.isfinite(value):
         return "--"
@@ -85,7 +82,7 @@ def table1_markdown(table: pl.DataFrame, task: str) -> str:
     for r in table.iter_rows(named=True):
         rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
         success = f"{_fmt(r['success'])} [{_fmt(r['low'], 1)}, {_fmt(r['high'], 1)}]"
-        rows.append([MODE_NAMES.get(r["mode"], r["mode"]), success, rhn, str(r["n"])])
+        rows.append([_title(r["mode"]), success, rhn, str(r["n"])])
     return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "n"], rows)
 
 
@@ -106,7 +103,7 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         import matplotlib.pyplot as plt
     except ImportError:
         return []
-    names = [MODE_NAMES.get(m, m) for m in table["mode"]]
+    names = [_title(m) for m in table["mode"]]
     written = []
     fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
     s, lo, hi = (table[c].to_numpy() for c in ("success", "low", "high"))
@@ -125,7 +122,7 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         for i, r in enumerate(paired.iter_rows(named=True)):
             top = max(r["recovery"], r["harm"])
             ax.annotate(f"Net {r['net']:+.1f}", (i, top), xytext=(0, 3), textcoords="offset points", ha="center", fontsize=8)
-        ax.set_xticks(list(x), [MODE_NAMES.get(m, m) for m in paired["mode"]], rotation=20, ha="right")
+        ax.set_xticks(list(x), [_title(m) for m in paired["mode"]], rotation=20, ha="right")
         ax.margins(y=0.15)
         ax.set_ylabel("% of paired episodes")
         ax.set_title("Recovery / Harm vs Base (same seeds)")

@@ -10,25 +10,14 @@ from `get_observation` / `send_action` means the bus is gone: the loop stops saf
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from cerevla_data.errors import InputError
+from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.units import ACTION_NAMES
 
 MOTORS = tuple(name.removesuffix(".pos") for name in ACTION_NAMES)
-
-
-@dataclass
-class RobotObs:
-    state: np.ndarray  # (6,) present joint positions, follower units
-    raw: dict[str, Any]  # LeRobot-style observation (`<motor>.pos` floats, camera frames)
-    eef_pos: np.ndarray | None = None  # (3,) m, when the robot knows it (the twin)
-    env_state: np.ndarray | None = None  # (6,) orange xyz + goal xyz, m (the twin)
-    stage: int | None = None
-    sim: Any = field(default=None, repr=False)  # the twin's own Observation (twin policies)
 
 
 class Robot(abc.ABC):
@@ -62,21 +51,23 @@ class SimRobot(Robot):
     name = "sim"
     is_sim = True
 
-    def __init__(self, twin=None, seed: int = 0, task: str = "so101_orange_basket"):
+    def __init__(self, twin=None, seed: int = 0, task: str = "so101_orange_basket", view=None):
         from cerevla_data.sim.twin import Twin
+        from cerevla_data.sim.view import TwinView
 
         self.twin = twin if twin is not None else Twin(task)
+        self.view = view or TwinView()
         self.seed = seed
         self._obs = None
         self.connected = False
 
     def connect(self) -> None:
         self._obs = self.twin.reset(self.seed)
+        self.view.reset(self.seed)
         self.connected = True
 
     def get_observation(self) -> RobotObs:
-        o = self._obs
-        return RobotObs(o.joints.copy(), o.as_dict(), o.eef_pos.copy(), o.env_state.copy(), int(o.stage), o)
+        return self.view(self._obs)
 
     def send_action(self, goal: np.ndarray) -> np.ndarray:
         goal = np.asarray(goal, dtype=np.float64)

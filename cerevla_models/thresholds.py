@@ -11,10 +11,14 @@ Use anchors the H5 model was not fitted on: in-sample margins make HR look bette
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 
+from cerevla_data.errors import InputError
 from cerevla_models.governor import GovernorConfig, veto_mask
 from cerevla_models.metrics import LocalMetrics, local_decision_metrics
 
@@ -67,3 +71,29 @@ def choose_thresholds(
     # report what the governor itself does with these values (delta is applied to the norm)
     achieved = local_decision_metrics(label, veto_mask(config, q1, qK, np.exp(lc)))
     return ThresholdChoice(config, achieved, int(br.size))
+
+
+def read_thresholds(path: str | Path) -> dict[str, float]:
+    """The governor values of a `choose-thresholds --out` file (its "governor" section, or a
+    plain object of GovernorConfig fields): what deploy and eval both read. InputError on a
+    missing or malformed file, unknown keys or non-numbers."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(path, f"not a readable thresholds file ({type(err).__name__})") from None
+    section = doc.get("governor", doc) if isinstance(doc, dict) else None
+    if not isinstance(section, dict):
+        raise InputError(path, "expected a JSON object with a 'governor' section")
+    known = {f.name for f in fields(GovernorConfig)}
+    unknown = sorted(set(section) - known)
+    if unknown:
+        raise InputError(path, f"unknown governor key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    values = {}
+    for k, v in section.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+            raise InputError(path, f"governor value {k}={v!r} is not a number")
+        values[k] = float(v)
+    if not values:
+        raise InputError(path, f"no governor thresholds ({', '.join(sorted(known))}) in it")
+    return values

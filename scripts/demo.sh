@@ -11,7 +11,7 @@ cerevla-data twin-check
 cerevla-data info "$SAMPLE"
 cerevla-data label "$SAMPLE" --out "$OUT/labels.parquet" --audit 10
 cerevla-models fit-h5 "$OUT/labels.parquet" --out "$OUT/h5"
-cerevla-deploy run --robot.type=sim --robot.seed=3 --mode=cerevla --h5="$OUT/h5/h5.json" \
+cerevla-deploy run --robot.type=sim --robot.seed=3 --mode=cerevla --residual.type=noisy_expert --h5="$OUT/h5/h5.json" \
     --realtime=false --log.dir="$OUT/runs"
-cerevla-eval --modes base,frr,cerevla --episodes 6 --seed 100 --h5 "$OUT/h5/h5.json" --workers 2 --out "$OUT/eval"
+cerevla-eval --modes base,frr,cerevla --residual noisy_expert --episodes 6 --seed 100 --h5 "$OUT/h5/h5.json" --workers 2 --out "$OUT/eval"
 echo "demo outputs in $OUT: labels.parquet, h5/h5.json, runs/*.mcap + summaries, eval/ (episodes.parquet, report.md, plots)"

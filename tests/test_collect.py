@@ -24,7 +24,6 @@ from cerevla_data.cli import main
 from cerevla_data.collect import SIDECAR
 from cerevla_data.collect.writer import _lerobot_dataset
 from cerevla_data.errors import InputError
-from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_CANDIDATES
@@ -33,7 +32,8 @@ SEED, EPISODES, MODE = 1, 2, "frr"
 
 
 def _collect(out: Path, *extra: str, episodes: int = EPISODES) -> dict:
-    argv = ["collect", "--mode", MODE, "--episodes", str(episodes), "--seed", str(SEED), "--out", str(out), "--json"]
+    argv = ["collect", "--mode", MODE, "--residual", "noisy_expert", "--episodes", str(episodes), "--seed", str(SEED),
+            "--out", str(out), "--json"]
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
         assert main([*argv, *extra]) == 0
@@ -63,7 +63,7 @@ def test_summary_and_sidecar(collected):
     assert [e["seed"] for e in meta["episodes"]] == [SEED, SEED + 1]
     assert summary["episodes"] == EPISODES and summary["success_rate"] == 0.5
     assert summary["frames"] == sum(e["frames"] for e in meta["episodes"]) == _data(out).num_rows
-    assert meta["residual"]["source"] == "NoisyExpertResidual" and meta["mode"] == MODE
+    assert meta["residual"]["source"] == "noisy_expert" and meta["residual"]["stand_in"] is True and meta["mode"] == MODE
 
 
 @pytest.mark.slow
@@ -106,7 +106,7 @@ def test_sim_state_is_exact(collected):
     out, _ = collected
     table = _data(out)
     twin = Twin()
-    log = Runner(twin, NoisyExpertResidual()).run(SEED + 1, MODE, record=True).log.arrays()
+    log = Runner(twin, "noisy_expert").run(SEED + 1, MODE, record=True).log.arrays()
     sim_state = _episode(table, 1, "sim_state")
     assert sim_state.dtype == np.float64 and np.array_equal(sim_state, log["sim_state"])
     for episode in range(EPISODES):
@@ -147,7 +147,10 @@ def test_resume_cleans_up_after_a_kill(collected, tmp_path):
 @pytest.mark.parametrize("argv, problem", [
     (["--mode", "teleop"], "unknown --mode 'teleop'"),
     (["--mode", "frr", "--task", "libero_10"], "unknown --task 'libero_10'"),
-    (["--mode", "frr", "--episodes", "0"], "must be >= 1"),
+    (["--mode", "frr", "--residual", "noisy_expert", "--episodes", "0"], "must be >= 1"),
+    (["--mode", "frr"], "needs --residual"),  # the stand-in only ever runs by name
+    (["--mode", "cerevla"], "unknown --mode 'cerevla'"),  # governed runs are evaluations
+    (["--mode", "frr", "--residual", "frr:/nonexistent"], "no such FRR checkpoint folder"),
 ])
 def test_bad_arguments_are_one_line(argv, problem, tmp_path, capsys):
     rc, _, stderr = run_cli(["collect", "--episodes", "1", "--out", str(tmp_path / "ds"), *argv], capsys)

@@ -13,12 +13,15 @@ pytest.importorskip("draccus")
 
 from mcap.reader import make_reader  # noqa: E402
 
+from cerevla_data.execution.modes import MODES  # noqa: E402
+from cerevla_data.execution.observation import RobotObs  # noqa: E402
+from cerevla_data.execution.safety import SafetyLayer  # noqa: E402
+from cerevla_data.execution.tick import TickStep  # noqa: E402
 from cerevla_deploy.cli import main  # noqa: E402
-from cerevla_deploy.configuration_deploy import SafetyConfig  # noqa: E402
-from cerevla_deploy.loop import ControlLoop, LoopSettings  # noqa: E402
-from cerevla_deploy.robots import RobotObs, SimRobot  # noqa: E402
+from cerevla_deploy.configuration_deploy import DeployConfig  # noqa: E402
+from cerevla_deploy.loop import ControlLoop  # noqa: E402
+from cerevla_deploy.robots import SimRobot  # noqa: E402
 from cerevla_deploy.runlog import TICK_TOPIC, RunLog, read_ticks  # noqa: E402
-from cerevla_deploy.safety import SafetyLayer  # noqa: E402
 
 TICK_FIELDS = {"frame_index", "t", "observation", "replanned", "plan_age", "alpha", "a_N", "a_S", "a_G", "a_exec",
                "veto", "q1", "qK", "cf_norm", "reason", "safety", "timings"}
@@ -44,12 +47,14 @@ def h5_path(tmp_path_factory) -> Path:
 
 
 def test_run_cerevla_on_the_twin_end_to_end(tmp_path, h5_path, capsys):
-    argv = ["run", "--robot.type=sim", "--robot.seed=2", "--mode=cerevla", f"--h5={h5_path}", "--realtime=false",
+    argv = ["run", "--robot.type=sim", "--robot.seed=2", "--mode=cerevla", "--residual.type=noisy_expert",
+            f"--h5={h5_path}", "--realtime=false",
             "--max_ticks=90", f"--log.dir={tmp_path}", "--log.name=twin", "--json"]
     assert main(argv) == 0
     s = _last_json(capsys)
     assert s["ticks"] == 90 and s["stop_reason"] == "max_ticks" and s["exit_code"] == 0 and s["fault"] is False
-    assert s["mode"] == "cerevla" and s["robot"] == "sim" and s["policy"] == "scripted" and s["residual"] == "stand_in"
+    assert s["mode"] == "cerevla" and s["robot"] == "sim" and s["policy"] == "scripted" and s["residual"] == "noisy_expert"
+    assert s["residual_source"]["stand_in"] is True
     assert s["success"] is False and s["effective_hz"] > 30 and s["replans"] == 18
     assert 0 < s["vetoes"] < 90 and s["evaluator_errors"] == 0
     assert s["log"]["path"] == str(tmp_path / "twin.mcap") and s["log"]["closed"] and s["log"]["dropped"] == 0
@@ -80,14 +85,14 @@ def test_run_cerevla_on_the_twin_end_to_end(tmp_path, h5_path, capsys):
 
 def test_base_and_frr_reproduce_the_rollout_runner(tmp_path, capsys):
     """Same twin, seed and policies: the deploy loop executes what `cerevla_data.sim.rollout` does."""
-    from cerevla_data.sim.residual import NoisyExpertResidual
     from cerevla_data.sim.rollout import Runner
     from cerevla_data.sim.twin import Twin
 
-    runner = Runner(Twin(), NoisyExpertResidual())
+    runner = Runner(Twin(), "noisy_expert")
     for mode, seed in (("base", 1), ("frr", 2)):
         ref = runner.run(seed, mode)
         argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--mode={mode}", "--realtime=false",
+                "--residual.type=noisy_expert",
                 "--max_ticks=600", f"--log.dir={tmp_path}", "--json"]
         assert main(argv) == 0
         s = _last_json(capsys)
@@ -101,17 +106,18 @@ def test_bad_config_is_one_line_exit_2(tmp_path, capsys, h5_path):
         ["--mode=fast"],
         ["--fps=abc"],
         ["--no_such_flag=1"],
-        ["--mode=cerevla"],  # no --h5
-        ["--mode=cerevla", f"--h5={tmp_path / 'missing.json'}"],
-        ["--robot.type=so101_follower", "--mode=frr"],  # scripted policy / stand-in need the twin
+        ["--mode=cerevla", "--residual.type=noisy_expert"],  # no --h5
+        ["--mode=cerevla", "--residual.type=noisy_expert", f"--h5={tmp_path / 'missing.json'}"],
+        ["--mode=frr"],  # no residual: the stand-in is only ever used by name
+        ["--robot.type=so101_follower", "--mode=frr", "--residual.type=noisy_expert"],  # the stand-in needs the twin
         ["--robot.type=so101_follower", "--policy.path=/nonexistent", "--mode=base"],
         ["--mode=base", "--safety.max_step=-1"],
         ["--mode=base", "--safety.low=[-150,-100,-100,-100,-100,0]"],
         ["--mode=frr", "--residual.type=frr"],  # no --residual.path
-        ["--mode=cerevla", f"--h5={tmp_path}"],  # a folder, not the h5.json
+        ["--mode=cerevla", "--residual.type=noisy_expert", f"--h5={tmp_path}"],  # a folder, not the h5.json
     ]
     (tmp_path / "not_h5.json").write_text("{}")
-    bad.append(["--mode=cerevla", f"--h5={tmp_path / 'not_h5.json'}"])
+    bad.append(["--mode=cerevla", "--residual.type=noisy_expert", f"--h5={tmp_path / 'not_h5.json'}"])
     for flags in bad:
         code = main(["run", "--realtime=false", "--max_ticks=3", f"--log.dir={tmp_path / 'logs'}", *flags])
         err = capsys.readouterr().err.strip().splitlines()
@@ -178,9 +184,8 @@ class _Hold:
 def test_pacing_monotonic_deadlines_and_overruns():
     clock = _Clock()
     robot = _ClockRobot(clock)
-    safety = SafetyLayer.from_config(SafetyConfig())
-    loop = ControlLoop(robot, _Hold(), None, None, safety, None, LoopSettings(mode="base", fps=30, max_ticks=30),
-                       sleep=clock.sleep, clock=clock)
+    step = TickStep(MODES["base"], _Hold(), safety=SafetyLayer.default())
+    loop = ControlLoop(robot, step, None, DeployConfig(mode="base", fps=30, max_ticks=30), sleep=clock.sleep, clock=clock)
     s = loop.run()
     assert s["ticks"] == 30 and s["overruns"] == 1 and s["stop_reason"] == "max_ticks"
     assert len(clock.sleeps) == 28  # every tick but the overrun and the last (the hold adds no sleep)

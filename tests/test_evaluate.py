@@ -32,7 +32,7 @@ def artifacts(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def run(artifacts) -> dict:
     out = artifacts["root"] / "out"
-    argv = ["--modes", ",".join(MODES), "--episodes", "3", "--seed", "0", "--out", str(out),
+    argv = ["--modes", ",".join(MODES), "--residual", "noisy_expert", "--episodes", "3", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--labels", str(artifacts["labels"]), "--governor.delta", "1e-3", "--json"]
     summary = handle(build().parse_args(argv))  # the handler's summary is what --json prints
     return {"out": out, "summary": summary, "episodes": pl.read_parquet(out / "episodes.parquet")}
@@ -82,7 +82,7 @@ def test_report_tables(run):
 
 def test_results_do_not_depend_on_worker_count(artifacts, run, tmp_path, capsys):
     out = tmp_path / "w2"
-    argv = ["--modes", "base,cerevla", "--episodes", "2", "--seed", "0", "--out", str(out),
+    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--episodes", "2", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--governor.delta", "1e-3", "--workers", "2", "--json"]
     assert main(argv) == 0
     timing = ["overhead_ms", "overhead_p50_ms"]
@@ -93,14 +93,15 @@ def test_results_do_not_depend_on_worker_count(artifacts, run, tmp_path, capsys)
 
 
 @pytest.mark.parametrize("argv, problem", [
-    (["--modes", "base,cerevla"], "needs --h5"),
+    (["--modes", "base,cerevla", "--residual", "noisy_expert"], "needs --h5"),
+    (["--modes", "base,frr"], "need --residual"),
     (["--modes", "base,nope"], "unknown mode"),
     (["--modes", "base,base"], "repeated"),
     (["--modes", "base", "--episodes", "0"], "must be >= 1"),
     (["--modes", "base", "--task", "nope"], "unknown task"),
     (["--modes", "base", "--labels", "x.parquet"], "add cerevla"),
-    (["--modes", "base,frr", "--residual", "frr:/no/such/ckpt"], "train-frr checkpoint"),
-    (["--modes", "base,frr", "--residual", "magic"], "noisy_expert or frr:DIR"),
+    (["--modes", "base,frr", "--residual", "frr:/no/such/ckpt"], "no such FRR checkpoint folder"),
+    (["--modes", "base,frr", "--residual", "magic"], "noisy_expert, frr:DIR"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
@@ -111,5 +112,5 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
 def test_bad_h5_exits_2(tmp_path, capsys):
     bad = tmp_path / "h5.json"
     bad.write_text("{not json")
-    assert main(["--modes", "cerevla", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert main(["--modes", "cerevla", "--residual", "noisy_expert", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "not a readable H5 artifact" in capsys.readouterr().err

@@ -16,6 +16,7 @@ from cerevla_data.sim.frames import frames_from_runs
 from cerevla_data.sim.policies import ScriptedNominal
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import TwinView
 from cerevla_models.cli import main
 from cerevla_models.frr import (FRRConfig, FRRModel, FRRResidual, FRRTrainConfig, config_for_frames,
                                 frames_to_data, propose, train)
@@ -62,22 +63,22 @@ def trained(split):
 
 def _ticks(twin: Twin, n: int, seed: int = 0) -> list[tuple]:
     """(obs, chunk, plan_age) of the first n ticks of a base episode: propose() inputs."""
-    nominal = ScriptedNominal(twin)
-    obs = twin.reset(seed)
+    nominal, view = ScriptedNominal(twin), TwinView()
+    obs = view(twin.reset(seed))
     nominal.reset(seed)
     out, chunk = [], None
     for t in range(n):
         age = t % nominal.replan_every
         if age == 0:
-            chunk = nominal.plan(obs)
+            chunk = nominal.chunk(obs)
         out.append((obs, chunk, age))
-        obs = twin.step(chunk[age])
+        obs = view(twin.step(chunk[age]))
     return out
 
 
 def _run(source: FRRResidual, ticks: list[tuple], seed: int) -> np.ndarray:
     source.reset(seed)
-    return np.array([np.r_[d, a] for d, a in (source.propose(o, c, age, None) for o, c, age in ticks)])
+    return np.array([np.r_[d, a] for d, a in (source.propose(o, c, age) for o, c, age in ticks)])
 
 
 @pytest.mark.slow
@@ -155,7 +156,7 @@ def test_non_finite_output_falls_back_to_nominal(twin):
 @pytest.mark.slow
 def test_runner_episode_with_frr(twin, trained, tmp_path):
     trained.model.save_pretrained(tmp_path)
-    runner = Runner(twin, FRRResidual.load(tmp_path, variant="frr_mod"))
+    runner = Runner(twin, f"frr:{tmp_path}")
     ep = runner.run(2, "frr_mod", record=True)
     log = ep.log.arrays()
     assert ep.ticks > 0 and np.isfinite(log["action_native"]).all()

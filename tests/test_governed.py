@@ -12,12 +12,11 @@ import pytest
 from cerevla_data.labels.features import compute_features
 from cerevla_data.labels.h1 import GeometricH1
 from cerevla_data.sim.frames import frames_from_runs
-from cerevla_data.sim.residual import NoisyExpertResidual
-from cerevla_data.sim.rollout import Runner, TickContext
+from cerevla_data.execution.tick import TickInput
+from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_deploy.evaluate import tick_input
-from cerevla_deploy.governed import GovernedEvaluator, TickInput
+from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.online_features import OnlineFeatures
 from cerevla_models import governor as g
 from cerevla_models.governor import GovernorConfig
@@ -108,17 +107,21 @@ def test_governed_twin_run_records_what_the_evaluator_saw(twin, h5_path):
     ev = GovernedEvaluator.load(h5_path, "geometric", GovernorConfig(tau1=0.0, tauK=0.0, delta=1e-3))
     seen: list = []
 
-    def executor(ctx: TickContext) -> np.ndarray:
-        d = ev.step(tick_input(ctx))
-        ev.record_executed(d.action)
-        seen.append(d)
-        return d.action
+    class Recording:
+        def reset(self):
+            ev.reset()
 
-    ev.reset()
-    log = Runner(twin, NoisyExpertResidual()).run(3, "frr", record=True, executor=executor).log.arrays()
+        def step(self, tick):
+            seen.append(ev.step(tick))
+            return seen[-1]
+
+        def record_executed(self, action):
+            ev.record_executed(action)
+
+    log = Runner(twin, "noisy_expert", evaluator=Recording()).run(3, "cerevla", record=True).log.arrays()
     n = len(seen)
     table = pl.DataFrame({
-        "episode_index": np.zeros(n, np.int64), "frame_index": np.arange(n), "alpha": np.ones(n, np.float32),
+        "episode_index": np.zeros(n, np.int64), "frame_index": np.arange(n), "alpha": log["alpha"].astype(np.float32),
         "stage": log["stage"].astype(np.int8),
         **{c: pl.Series(c, log[c].astype(np.float32)) for c in ("state", "action_nominal", "action_native", "eef_pos", "env_state")},
     })

@@ -16,6 +16,7 @@ pytest.importorskip("lerobot")
 
 from cerevla_data.collect.collect import collect  # noqa: E402
 from cerevla_data.sim.twin import Twin  # noqa: E402
+from cerevla_data.sim.view import TwinView  # noqa: E402
 from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW  # noqa: E402
 from cerevla_models.cli import main  # noqa: E402
 from cerevla_models.nominal import LeRobotChunkPolicy  # noqa: E402
@@ -42,11 +43,11 @@ def trained(dataset, tmp_path_factory):
 
 
 def _observations(n: int = 3):
-    twin = Twin()
+    twin, view = Twin(), TwinView()
     obs = [twin.reset(123)]
     for _ in range(n - 1):
         obs.append(twin.step(obs[-1].joints + np.array([5.0, -3.0, 2.0, 0.0, 1.0, 4.0])))
-    return obs
+    return [view(o) for o in obs]
 
 
 @pytest.mark.slow
@@ -88,10 +89,10 @@ def test_reload_gives_identical_chunks(trained):
     for obs in _observations():
         for p in (fresh, loaded, again):
             p.reset(7)
-        a, b, c = fresh.plan(obs), loaded.plan(obs), again.plan(obs)
+        a, b, c = fresh.chunk(obs), loaded.chunk(obs), again.chunk(obs)
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(b, c)
-        np.testing.assert_array_equal(b, loaded.plan(obs))  # deterministic: eval mode, no sampling
+        np.testing.assert_array_equal(b, loaded.chunk(obs))  # deterministic: eval mode, no sampling
 
 
 @pytest.mark.slow
@@ -100,7 +101,7 @@ def test_adapter_chunks_shape_finite_in_range(trained):
     policy = LeRobotChunkPolicy.from_pretrained(out)
     policy.reset(0)
     for obs in _observations():
-        chunk = policy.plan(obs)
+        chunk = policy.chunk(obs)
         assert chunk.shape == (50, 6) and chunk.dtype == np.float64
         assert np.all(np.isfinite(chunk))
         assert np.all(chunk >= UNIT_LOW) and np.all(chunk <= UNIT_HIGH)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from cerevla_data.sim.policies import CHUNK, Expert, NominalConfig, ScriptedNominal
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import TwinView
 
 
 @pytest.fixture(scope="module")
@@ -16,24 +19,50 @@ def twin() -> Twin:
 
 
 def test_chunks_are_50_actions_in_range(twin):
-    obs = twin.reset(0)
+    obs = TwinView()(twin.reset(0))
     for policy in (Expert(twin), ScriptedNominal(twin)):
         policy.reset(0)
-        chunk = policy.plan(obs)
+        chunk = policy.chunk(obs)
         assert chunk.shape == (CHUNK, 6) and np.all(np.isfinite(chunk))
         assert np.all(chunk[:, :5] >= -100) and np.all(chunk[:, :5] <= 100)
 
 
 def test_nominal_noise_is_seeded_and_knob_scales_it(twin):
-    obs = twin.reset(0)
+    obs = TwinView()(twin.reset(0))
     nom = ScriptedNominal(twin)
     nom.reset(4)
-    a = nom.plan(obs)
+    a = nom.chunk(obs)
     nom.reset(4)
-    assert np.array_equal(a, nom.plan(obs))
+    assert np.array_equal(a, nom.chunk(obs))
     perfect = ScriptedNominal(twin, NominalConfig(imperfection=0.0))
     perfect.reset(4)
     assert np.allclose(perfect.estimate(obs), obs.env_state[:3])
+
+
+def test_nominal_plans_from_perception_not_truth(twin):
+    """The VLA stand-in reads the robot's view (RobotObs.env_state), never the twin's true state."""
+    obs = TwinView()(twin.reset(0))
+    nom = ScriptedNominal(twin, NominalConfig(imperfection=0.0))
+    nom.reset(1)
+    seen = nom.chunk(obs)
+    shifted = replace(obs, env_state=obs.env_state + np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    nom.reset(1)
+    assert not np.allclose(nom.chunk(shifted), seen)  # it follows what it perceives
+    unseen = replace(obs, env_state=np.r_[np.full(3, np.nan), obs.env_state[3:]])
+    nom.reset(1)
+    nom.chunk(obs)
+    np.testing.assert_array_equal(nom.estimate(unseen), obs.env_state[:3])  # unseen: keeps its last estimate
+
+
+def test_expert_reads_the_truth_and_plans_once_per_tick(twin):
+    truth = twin.reset(2)
+    obs = TwinView()(truth)
+    expert = Expert(twin)
+    expert.reset(2)
+    first = expert.chunk(obs)
+    assert expert.chunk(replace(obs, env_state=obs.env_state + 1.0)) is first  # same true state: the same plan
+    with pytest.raises(RuntimeError):
+        expert.chunk(replace(obs, sim=None))
 
 
 @pytest.mark.slow

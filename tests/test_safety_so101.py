@@ -21,11 +21,13 @@ from fake_feetech_bus import FakeFeetechBus  # noqa: E402
 from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig  # noqa: E402
 
 from cerevla_data.errors import InputError  # noqa: E402
-from cerevla_deploy.configuration_deploy import SafetyConfig  # noqa: E402
-from cerevla_deploy.loop import ControlLoop, LoopSettings  # noqa: E402
+from cerevla_data.execution.modes import MODES  # noqa: E402
+from cerevla_data.execution.safety import SafetyLayer  # noqa: E402
+from cerevla_data.execution.tick import TickStep  # noqa: E402
+from cerevla_deploy.configuration_deploy import DeployConfig, SafetyConfig, SO101RobotConfig  # noqa: E402
+from cerevla_deploy.loop import ControlLoop  # noqa: E402
 from cerevla_deploy.robots import MOTORS, LeRobotFollower  # noqa: E402
 from cerevla_deploy.runlog import RunLog, read_ticks  # noqa: E402
-from cerevla_deploy.safety import SafetyLayer  # noqa: E402
 
 MAX_STEP, GRIPPER_STEP = 4.0, 8.0
 
@@ -90,12 +92,13 @@ def make_safety() -> SafetyLayer:
     return SafetyLayer.from_config(SafetyConfig(max_step=MAX_STEP, gripper_max_step=GRIPPER_STEP))
 
 
-def run_loop(tmp_path, robot, nominal, residual=None, mode="frr", max_ticks=60, evaluator=None, **settings):
+def run_loop(tmp_path, robot, nominal, residual=None, mode="frr", max_ticks=60, evaluator=None, **deadlines):
     log = RunLog(tmp_path / "run.mcap", queue_size=1024)
-    settings = {"policy_deadline_s": 0.25, "warmup_deadline_s": 0.25, **settings}
-    s = LoopSettings(mode=mode, max_ticks=max_ticks, realtime=False, **settings)
-    loop = ControlLoop(robot, nominal, residual, evaluator, make_safety(), log, s,
-                       summary_path=tmp_path / "run.summary.json")
+    deadlines = {"policy_deadline_s": 0.25, "warmup_deadline_s": 0.25, **deadlines}
+    safety = SafetyConfig(max_step=MAX_STEP, gripper_max_step=GRIPPER_STEP, **deadlines)
+    cfg = DeployConfig(robot=SO101RobotConfig(), mode=mode, max_ticks=max_ticks, realtime=False, safety=safety)
+    step = TickStep(MODES[mode], nominal, residual, evaluator, make_safety())
+    loop = ControlLoop(robot, step, log, cfg, summary_path=tmp_path / "run.summary.json")
     return loop.run()
 
 
@@ -176,7 +179,8 @@ def test_every_goal_within_limits_and_step_under_nan_outputs(tmp_path, mode):
     assert_closed(tmp_path, summary, 60)
     held = [t for t in ticks if t["a_N"] == t["observation"]["state"]]
     assert len(held) >= 10  # the NaN-chunk ticks
-    assert all(t["a_exec"] == t["observation"]["state"] for t in ticks if 10 <= t["frame_index"] < 15)
+    for t in ticks[10:15]:  # held: the present position, at the float32 precision every command is recorded in
+        np.testing.assert_array_equal(t["a_exec"], np.float32(t["observation"]["state"]).astype(np.float64))
 
 
 def test_bus_lost_stops_safely(tmp_path):
@@ -295,15 +299,15 @@ def h5_artifact(tmp_path_factory) -> Path:
 def test_frr_residual_on_the_arm_with_forward_kinematics(tmp_path):
     """FRR reads joints + grasp point: on the bare arm the grasp point comes from the twin's MJCF."""
     torch = pytest.importorskip("torch")
-    from cerevla_deploy.policies import FRRResidualSource
     from cerevla_models.frr import FRRConfig, FRRModel
+    from cerevla_models.frr.source import FRRSource
 
     torch.manual_seed(1)
     ckpt = tmp_path / "frr"
     FRRModel(FRRConfig(hidden_dim=32, flow_width=32, flow_blocks=1, time_embed_dim=16, n_candidates=2,
                        heun_steps=1)).save_pretrained(ckpt)
     robot, bus = make_follower(tmp_path, fk=True)
-    summary = run_loop(tmp_path, robot, WildNominal(), FRRResidualSource(ckpt), mode="frr", max_ticks=15,
+    summary = run_loop(tmp_path, robot, WildNominal(), FRRSource.load(ckpt), mode="frr", max_ticks=15,
                        policy_deadline_s=10.0, warmup_deadline_s=30.0)  # torch on a loaded CI box
     assert summary["stop_reason"] == "max_ticks" and summary["nonfinite"]["native"] == 0
     ticks = read_ticks(tmp_path / "run.mcap")

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from cerevla_data.sim.physics import Snapshot
-from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks.base import APPROACH, PLACE, utility
 from cerevla_data.sim.twin import Twin
@@ -24,7 +23,7 @@ def twin() -> Twin:
 
 @pytest.fixture(scope="module")
 def episode(twin):
-    return Runner(twin, NoisyExpertResidual()).run(3, "frr", record=True).log.arrays()
+    return Runner(twin, "noisy_expert").run(3, "frr", record=True).log.arrays()
 
 
 def _place_orange(twin: Twin, xyz, vel=(0, 0, 0)) -> None:
@@ -74,7 +73,7 @@ def test_restore_is_exact_in_a_fresh_process(twin, episode, tmp_path):
 
 
 def test_whole_episodes_are_deterministic(twin):
-    runner = Runner(twin, NoisyExpertResidual())
+    runner = Runner(twin, "noisy_expert")
     a = runner.run(5, "frr", record=True).log.arrays()
     runner.run(6, "base")  # something else in between must not matter
     b = runner.run(5, "frr", record=True).log.arrays()

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from cerevla_data.cli.runner import add_common
-from cerevla_data.sim.rollout import MODES
+from cerevla_data.execution.modes import SOURCE_MODES
 from cerevla_data.sim.tasks import TASKS
 
 
@@ -16,12 +16,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "collect",
         help="run the twin and record a LeRobot v3.0 dataset (state-only)",
         description="Run seeded twin episodes (episode i uses seed S+i) under one execution mode and record "
-        "them with LeRobot's own writer; frr/frr_mod use the NoisyExpertResidual stand-in (see meta/cerevla.json). "
-        "Needs the `deploy` extra.",
+        "them with LeRobot's own writer; frr/frr_mod run the residual named by --residual (recorded in "
+        "meta/cerevla.json). Needs the `deploy` extra.",
     )
     # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
     p.add_argument("--task", default="so101_orange_basket", help=f"twin task ({', '.join(sorted(TASKS))})")
-    p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(MODES)})")
+    p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(SOURCE_MODES)})")
+    p.add_argument("--residual", metavar="SPEC",
+                   help="residual of the frr modes: frr:DIR (a `cerevla-models train-frr` checkpoint: native FRR "
+                        "execution) or noisy_expert (the privileged stand-in, named in the metadata)")
     p.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes the dataset should hold")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0 (default 0)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset root to write")
@@ -36,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def handle(args: argparse.Namespace) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
-    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every)
+    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

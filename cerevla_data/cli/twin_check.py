@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
-from cerevla_data.sim.rollout import MODES
+from cerevla_data.execution.modes import SOURCE_MODES
 from cerevla_data.sim.tasks import TASKS
 
 
@@ -14,7 +14,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--anchors", type=int, default=8, help="random anchors to check")
     p.add_argument("--k", type=int, default=5, help="ticks replayed from each anchor")
-    p.add_argument("--mode", default="frr", choices=MODES)
+    p.add_argument("--mode", default="frr", choices=SOURCE_MODES)
     add_common(p)
     p.set_defaults(func=run)
 

@@ -16,7 +16,6 @@ import shutil
 import tempfile
 import time
 from contextlib import contextmanager
-from dataclasses import asdict
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterator
@@ -29,30 +28,30 @@ from cerevla_data.atomic import write_json
 from cerevla_data.collect.writer import FPS, EpisodeWriter, features, lerobot_version
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
-from cerevla_data.sim.residual import NoisyExpertResidual
-from cerevla_data.sim.rollout import MODES, Runner
+from cerevla_data.execution.modes import MODES, SOURCE_MODES
+from cerevla_data.execution.sources import describe
+from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks import TASKS
 from cerevla_data.sim.twin import Twin
 
 SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
-RESIDUAL_MODES = ("frr", "frr_mod")
 # What a resumed dataset must share with the run that continues it.
 SPEC_KEYS = ("format", "task", "mode", "seed", "residual")
 
 
-def _spec(task: str, mode: str, seed: int) -> dict[str, Any]:
-    residual = None
-    if mode in RESIDUAL_MODES:  # until FRR is trained, the residual is the noisy-expert stand-in
-        residual = {"source": NoisyExpertResidual.__name__, "params": asdict(NoisyExpertResidual())}
+def _spec(task: str, mode: str, seed: int, runner: Runner) -> dict[str, Any]:
+    residual = describe(runner.residual) if MODES[mode].residual else None
     return {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual}
 
 
-def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int) -> None:
+def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int, residual: str | None) -> None:
     if task not in TASKS:
         raise InputError(None, f"unknown --task {task!r}; known: {', '.join(sorted(TASKS))}")
-    if mode not in MODES:
-        raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(MODES)}")
+    if mode not in SOURCE_MODES:
+        raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(SOURCE_MODES)}")
+    if MODES[mode].residual and not residual:
+        raise InputError(None, f"--mode {mode} needs --residual: frr:DIR (a trained FRR) or noisy_expert (the stand-in)")
     if episodes < 1 or seed < 0 or commit_every < 1:
         raise InputError(None, "--episodes and --commit-every must be >= 1 and --seed >= 0")
 
@@ -143,16 +142,19 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
-            commit_every: int = 50) -> dict[str, Any]:
-    """Collect until `out` holds `episodes` episodes; returns the summary dict."""
+            commit_every: int = 50, residual: str | None = None) -> dict[str, Any]:
+    """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
+    residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes."""
     started = time.perf_counter()
-    _check_args(task, mode, episodes, seed, commit_every)
+    _check_args(task, mode, episodes, seed, commit_every, residual)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     _recover(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
-    spec = _spec(task, mode, seed)
+    twin = Twin(task)
+    runner = Runner(twin, residual if MODES[mode].residual else None)
+    spec = _spec(task, mode, seed, runner)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:
         raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")
@@ -161,8 +163,6 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     before = len(done)
     repo_id = meta["repo_id"] if meta else f"cerevla/{out.name}"
 
-    twin = Twin(task)
-    runner = Runner(twin, NoisyExpertResidual() if spec["residual"] else None)
     instruction = twin.task.instruction
     feats = features(twin.physics.state_size, CHUNK * 6)
     new_frames = 0

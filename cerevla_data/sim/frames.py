@@ -9,7 +9,6 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 
@@ -20,7 +19,7 @@ CHUNK_COLUMNS = ("expert_chunk", "nominal_chunk")
 def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None = None,
                      runner: Runner | None = None, chunks: bool = False) -> pl.DataFrame:
     """One episode per seed (episode_index 0, 1, ...), cut at `max_ticks` if given."""
-    runner = runner or Runner(twin, NoisyExpertResidual())
+    runner = runner or Runner(twin, "noisy_expert")
     parts = []
     for e, seed in enumerate(seeds):
         res = runner.run(seed, mode, record=True)

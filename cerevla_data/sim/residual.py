@@ -1,40 +1,48 @@
-"""Residual sources: what proposes the correction delta to the nominal action.
+"""The twin's stand-in for FRR, `NoisyExpertResidual` (residual spec `noisy_expert`).
 
-Until FRR is trained (cerevla_models), the twin uses `NoisyExpertResidual`, which is honest
-about what it is: the privileged expert's correction (expert action - nominal action) plus a
-seeded per-episode bias and per-tick noise, so some corrections help and some harm.
-FRR implements the same `ResidualSource` interface.
+It is honest about what it is: the privileged expert's correction (expert action - nominal
+action) plus a seeded per-episode bias and per-tick noise, so some corrections help and some
+harm. It reads the twin's true state through the expert, so every dataset and table that uses
+it names it (`stand_in = True`). The learned FRR (`frr:DIR`) implements the same
+`cerevla_data.execution.tick.ResidualSource` protocol.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from cerevla_data.sim.twin import Observation
+from cerevla_data.execution.observation import RobotObs
+from cerevla_data.sim.policies import Expert
 
 
-class ResidualSource(Protocol):
-    def reset(self, seed: int) -> None: ...
-
-    def propose(self, obs: Observation, nominal_chunk: np.ndarray, plan_age: int, expert_chunk: np.ndarray) -> tuple[np.ndarray, float]:
-        """(delta for this tick's action, shape (6,), alpha in [0, 1]) in follower units."""
-
-
-@dataclass
-class NoisyExpertResidual:
+@dataclass(frozen=True)
+class NoisyExpertConfig:
     bias_std: float = 0.5  # follower units, per episode and joint
     noise_std: float = 0.5  # follower units, per tick and joint
     max_delta: float = 15.0  # residual clip, follower units
     alpha: float = 0.7  # the fixed modulation this stand-in reports (no learned alpha head)
 
+
+class NoisyExpertResidual:
+    name = "noisy_expert"
+    spec = "noisy_expert"
+    stand_in = True
+
+    def __init__(self, expert: Expert, cfg: NoisyExpertConfig = NoisyExpertConfig()):
+        self.expert, self.cfg = expert, cfg
+        self.reset(0)
+
+    def describe(self) -> dict:
+        return {"source": self.spec, "stand_in": True, "params": asdict(self.cfg)}
+
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng([seed, 0x524553])
-        self.bias = self.rng.normal(0.0, self.bias_std, 6)
+        self.bias = self.rng.normal(0.0, self.cfg.bias_std, 6)
 
-    def propose(self, obs: Observation, nominal_chunk: np.ndarray, plan_age: int, expert_chunk: np.ndarray) -> tuple[np.ndarray, float]:
-        correction = expert_chunk[0] - nominal_chunk[plan_age]
-        delta = np.clip(correction, -self.max_delta, self.max_delta) + self.bias + self.rng.normal(0.0, self.noise_std, 6)
-        return delta, self.alpha
+    def propose(self, obs: RobotObs, chunk: np.ndarray, plan_age: int) -> tuple[np.ndarray, float]:
+        correction = self.expert.chunk(obs)[0] - chunk[plan_age]
+        c = self.cfg
+        delta = np.clip(correction, -c.max_delta, c.max_delta) + self.bias + self.rng.normal(0.0, c.noise_std, 6)
+        return delta, c.alpha

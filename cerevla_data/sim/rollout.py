@@ -1,54 +1,25 @@
-"""Run twin episodes under an execution mode (DESIGN.md, "Execution modes").
+"""Twin episodes under an execution mode, for collection and evaluation.
 
-Every tick: the nominal chunk (replanned every R ticks, or every tick in `frequent`), the
-expert's chunk from the true state (the FRR training target), the residual proposal, and the
-executed action the mode picks. A `TickLog` can record all of it with the exact snapshot taken
-before the tick's action.
+Each tick goes through `cerevla_data.execution.tick.TickStep` (the same step the deploy loop
+runs): the nominal chunk (every R ticks, or every tick in `frequent`), the residual proposal, the
+evidence and governor when the mode has them, the safety layer. A `TickLog` can record the tick
+with the exact snapshot taken before its action and the privileged expert's chunk (the FRR
+training target).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from cerevla_data.sim.policies import Expert, ScriptedNominal
-from cerevla_data.sim.residual import ResidualSource
-from cerevla_data.sim.twin import Observation, Twin
-from cerevla_data.sim.units import clip_units
-
-MODES = ("expert", "base", "frequent", "frr", "frr_mod")
-
-def as_recorded(action: np.ndarray) -> np.ndarray:
-    """Round to float32, the dtype LeRobot stores actions in, so the run executes exactly what is
-    recorded and replaying the table reproduces the run bit for bit."""
-    return np.asarray(action, dtype=np.float32).astype(np.float64)
-
-
-def shifted_plan(chunk: np.ndarray, age: int) -> np.ndarray:
-    """The nominal plan as seen at this tick: chunk[age:], zero-padded to the chunk length
-    (FRR's context, eq:frr_context)."""
-    out = np.zeros_like(chunk)
-    out[: len(chunk) - age] = chunk[age:]
-    return out
-
-
-@dataclass(frozen=True)
-class TickContext:
-    """What an executor sees at a tick, before the action is sent."""
-
-    tick: int
-    obs: Observation
-    action_nominal: np.ndarray
-    action_native: np.ndarray
-    alpha: float
-    plan_age: int
-
-
-# Chooses the executed action from the tick's context. The governed mode of cerevla_deploy
-# plugs in here; the modes above are fixed choices.
-Executor = Callable[[TickContext], np.ndarray]
+from cerevla_data.execution.modes import get_mode
+from cerevla_data.execution.safety import SafetyLayer
+from cerevla_data.execution.sources import make_residual
+from cerevla_data.execution.tick import Evaluator, ResidualSource, Tick, TickStep, shifted_plan
+from cerevla_data.sim.policies import ChunkPolicy, Expert, ScriptedNominal
+from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import TwinView
 
 
 @dataclass
@@ -72,59 +43,73 @@ class EpisodeResult:
     success: bool
     ticks: int
     log: TickLog | None = None
+    counts: dict[str, int] = field(default_factory=dict)  # the tick step's counters (vetoes, replans, ...)
+    evaluator_ms: list[float] = field(default_factory=list)  # consequence-layer time per scored tick
 
 
 class Runner:
-    """Owns the twin and the policies; runs one seeded episode per call."""
+    """Owns the twin, its view and the policies; runs one seeded episode per call.
 
-    def __init__(self, twin: Twin, residual: ResidualSource | None = None, nominal: ScriptedNominal | None = None):
+    `residual` is a source or a spec (`noisy_expert`, `frr:DIR`); the stand-in shares the
+    runner's expert, so a tick's expert chunk is planned once. The `evaluator` governs the
+    governed modes, and runs in shadow in `frr_mod` only when `shadow` is set.
+    """
+
+    def __init__(self, twin: Twin, residual: ResidualSource | str | None = None, nominal: ChunkPolicy | None = None,
+                 evaluator: Evaluator | None = None, safety: SafetyLayer | None = None, view: TwinView | None = None,
+                 shadow: bool = False):
         self.twin = twin
         self.expert = Expert(twin)
         self.nominal = nominal or ScriptedNominal(twin)
-        self.residual = residual
+        self.residual = make_residual(residual, self.expert) if isinstance(residual, str) else residual
+        self.evaluator = evaluator
+        self.safety = safety or SafetyLayer.default()
+        self.view = view or TwinView()
+        self.shadow = shadow
 
-    def run(self, seed: int, mode: str, record: bool = False, executor: Executor | None = None) -> EpisodeResult:
-        if mode not in MODES and executor is None:
-            raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
-        needs_residual = mode in ("frr", "frr_mod") or executor is not None
-        if needs_residual and self.residual is None:
-            raise ValueError(f"mode {mode!r} needs a residual source")
+    def step_for(self, mode: str) -> TickStep:
+        m = get_mode(mode)
+        nominal = self.expert if m.policy == "expert" else self.nominal
+        evaluator = self.evaluator if m.governed or self.shadow else None
+        return TickStep(m, nominal, self.residual, evaluator, self.safety, self.nominal.replan_every)
+
+    def run(self, seed: int, mode: str, record: bool = False, record_expert: bool = True,
+            max_ticks: int | None = None) -> EpisodeResult:
+        step = self.step_for(mode)
         twin = self.twin
-        obs = twin.reset(seed)
+        truth = twin.reset(seed)
         self.expert.reset(seed)
-        self.nominal.reset(seed)
-        if self.residual is not None:
-            self.residual.reset(seed)
-        replan = 1 if mode == "frequent" else self.nominal.replan_every
+        self.view.reset(seed)
+        step.reset(seed)
         log = TickLog() if record else None
-        chunk, age, chunk_id, success = None, replan, -1, False
-        while not twin.time_up():
-            if age >= replan:
-                chunk, age, chunk_id = self.nominal.plan(obs), 0, chunk_id + 1
-            a_nom = as_recorded(chunk[age])
-            expert_chunk = self.expert.plan(obs)
-            if needs_residual:
-                delta, alpha = self.residual.propose(obs, chunk, age, expert_chunk)
-                alpha = 1.0 if mode == "frr" else float(alpha)
-                a_nat = as_recorded(clip_units(a_nom + alpha * delta))
-                if not np.all(np.isfinite(a_nat)):
-                    a_nat = a_nom  # non-finite native output executes the nominal action
-            else:
-                a_nat, alpha = a_nom, 0.0
-            if executor is not None:
-                a_exec = as_recorded(executor(TickContext(twin.tick, obs, a_nom, a_nat, alpha, age)))
-            else:
-                a_exec = {"expert": as_recorded(expert_chunk[0]), "base": a_nom, "frequent": a_nom}.get(mode, a_nat)
+        limit = twin.task.time_limit_ticks if max_ticks is None else min(max_ticks, twin.task.time_limit_ticks)
+        result = EpisodeResult(seed, mode, False, 0, log)
+        chunk_id = -1
+        while twin.tick < limit:
+            obs = self.view(truth)
+            tick = step.decide(twin.tick, obs, step.propose(obs))
+            chunk_id += tick.replanned
             if log is not None:
-                log.add(
-                    sim_state=twin.physics.get_state(), state=obs.joints, eef_pos=obs.eef_pos,
-                    env_state=obs.env_state, stage=obs.stage, action=a_exec, action_nominal=a_nom,
-                    action_native=a_nat, alpha=alpha, plan_age=age, chunk_id=chunk_id,
-                    expert_chunk=expert_chunk.reshape(-1), nominal_chunk=shifted_plan(chunk, age).reshape(-1),
-                )
-            obs = twin.step(a_exec)
-            age += 1
+                self._record(log, obs, tick, chunk_id, step, record_expert)
+            if tick.decision is not None:
+                result.evaluator_ms.append(tick.timings["evaluator_ms"])
+            truth = twin.step(tick.action)
+            step.executed(tick.action)
             if twin.is_success():
-                success = True
+                result.success = True
                 break
-        return EpisodeResult(seed, mode, success, twin.tick, log)
+        result.ticks, result.counts = twin.tick, dict(step.counts)
+        return result
+
+    def _record(self, log: TickLog, obs, tick: Tick, chunk_id: int, step: TickStep, record_expert: bool) -> None:
+        columns = dict(
+            sim_state=self.twin.physics.get_state(), state=obs.state, eef_pos=obs.eef_pos, env_state=obs.env_state,
+            stage=obs.stage, action=tick.action, action_nominal=tick.a_nom, action_native=tick.a_native_executable,
+            alpha=tick.alpha, plan_age=tick.plan_age, chunk_id=chunk_id, veto=tick.veto,
+            nominal_chunk=shifted_plan(step.chunk, tick.plan_age).reshape(-1),
+        )
+        if obs.perception is not None:
+            columns["perception"] = obs.perception
+        if record_expert:
+            columns["expert_chunk"] = self.expert.chunk(obs).reshape(-1)
+        log.add(**columns)

@@ -13,7 +13,6 @@ import mujoco
 import numpy as np
 
 from cerevla_data.sim.physics import Snapshot
-from cerevla_data.sim.residual import NoisyExpertResidual
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 
@@ -27,7 +26,7 @@ def replay(twin: Twin, start: Snapshot, actions: np.ndarray) -> np.ndarray:
 
 def twin_check(seed: int = 0, anchors: int = 8, k: int = 5, mode: str = "frr", task: str = "so101_orange_basket") -> dict:
     twin = Twin(task)
-    log = Runner(twin, NoisyExpertResidual()).run(seed, mode, record=True).log.arrays()
+    log = Runner(twin, "noisy_expert").run(seed, mode, record=True).log.arrays()
     states, actions = log["sim_state"], log["action"]
     n = len(actions)
     rng = np.random.default_rng(seed)

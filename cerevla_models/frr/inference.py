@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cerevla_data.sim.rollout import shifted_plan
-from cerevla_data.sim.twin import Observation
+from cerevla_data.execution.observation import RobotObs
+from cerevla_data.execution.tick import shifted_plan
 from cerevla_models.frr.dataset import Context
 from cerevla_models.frr.modeling_frr import FRRModel
 
@@ -83,9 +83,9 @@ class FRRResidual:
         self.history.clear()
         self.last = None
 
-    def context(self, obs: Observation, nominal_chunk: np.ndarray, plan_age: int) -> Context:
+    def context(self, obs: RobotObs, nominal_chunk: np.ndarray, plan_age: int) -> Context:
         cfg = self.cfg
-        s = np.concatenate([obs.joints, obs.eef_pos]).astype(np.float32)
+        s = np.concatenate([obs.state, obs.eef_pos]).astype(np.float32)
         while len(self.history) < cfg.history - 1:  # episode start: repeat the first frame
             self.history.append(s)
         self.history.append(s)
@@ -100,10 +100,9 @@ class FRRResidual:
             visual=t(visual),
         )
 
-    def propose(self, obs: Observation, nominal_chunk: np.ndarray, plan_age: int,
-                expert_chunk: np.ndarray | None) -> tuple[np.ndarray, float]:
-        """(delta, alpha) for this tick; `nominal_chunk` is the whole cached chunk (the twin's
-        protocol), shifted here by `plan_age`. `expert_chunk` is ignored."""
+    def propose(self, obs: RobotObs, nominal_chunk: np.ndarray, plan_age: int) -> tuple[np.ndarray, float]:
+        """(delta, alpha) for this tick; `nominal_chunk` is the whole cached chunk, shifted here by
+        `plan_age`."""
         self.last = propose(self.model, self.context(obs, nominal_chunk, plan_age), self.generator)
         alpha = 1.0 if self.variant == "frr" else float(self.last.alpha[0])
         return self.last.delta[0].double().cpu().numpy(), alpha

@@ -1,106 +1,128 @@
-"""Any LeRobot policy folder as the twin's chunk policy (`cerevla_data.sim.policies.base.ChunkPolicy`).
+"""Any LeRobot policy folder as the frozen nominal policy of the tick step
+(`cerevla_data.execution.tick.ChunkSource`), on the twin and on the arm.
 
 `LeRobotChunkPolicy.from_pretrained(DIR)` loads the policy class named in DIR/config.json
 (`PreTrainedConfig.from_pretrained` -> `get_policy_class(cfg.type).from_pretrained`) and the saved
-pre/post processors (`make_pre_post_processors(cfg, pretrained_path=DIR)`). `plan(obs)` builds the
-LeRobot observation batch, runs preprocessor -> `policy.predict_action_chunk` -> postprocessor and
-returns a (50, 6) chunk of goal positions in follower units.
+pre/post processors (`make_pre_post_processors(cfg, pretrained_path=DIR)`). `chunk(obs)` builds the
+LeRobot frame of a `RobotObs`, runs LeRobot's `prepare_observation_for_inference` -> preprocessor
+-> `predict_action_chunk` (or, for a policy without one, R pops of its `select_action` queue) ->
+postprocessor, and returns a (50, 6) chunk of goal positions (a shorter horizon holds its last
+action).
 
-Inputs are filled from the twin's `Observation` through `obs_map` (LeRobot feature -> Observation
-field). The default covers state-only policies such as the ACT that `train-nominal` writes:
-`observation.state <- joints`, `observation.environment_state <- env_state`,
-`observation.eef_pos <- eef_pos`. A VLA (SmolVLA, pi0.5) also needs its camera features
-(`observation.images.*`, rendered from the twin and mapped here) and the task string (`task=`);
-a policy whose action is not the 6 follower goal positions needs its own action mapping.
+Inputs: `observation.state` <- joints, `observation.environment_state` <- the perceived object and
+goal (`RobotObs.env_state`), `observation.eef_pos` <- forward kinematics, and
+`observation.images.<cam>` <- the camera frame `<cam>` of the robot's raw observation (LeRobot's
+camera keys). A policy input with no source is an error naming it.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import logging
+from contextlib import nullcontext
+from pathlib import Path
 
 import numpy as np
 
+from cerevla_data.errors import InputError
+from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
-from cerevla_data.sim.twin import Observation
-from cerevla_data.sim.units import clip_units
 
-# lerobot logs a multi-line traceback when torchcodec's FFmpeg libs are absent; we never decode video.
+# lerobot logs a multi-line traceback when torchcodec's FFmpeg libs are absent; we never decode video here.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
-DEFAULT_OBS_MAP = {
-    "observation.state": "joints",
-    "observation.environment_state": "env_state",
-    "observation.eef_pos": "eef_pos",
-}
-TASK = "Grab the orange to basket"
+OBS_STATE = "observation.state"
+OBS_ENV_STATE = "observation.environment_state"
+OBS_EEF = "observation.eef_pos"
+OBS_IMAGE_PREFIX = "observation.images."
+ROBOT_TYPE = "so101_follower"
 
 
 class LeRobotChunkPolicy(ChunkPolicy):
     """A frozen LeRobot policy that plans a CHUNK-action chunk every `replan_every` ticks."""
 
-    def __init__(self, policy, preprocessor, postprocessor, replan_every: int = 5,
-                 obs_map: dict[str, str] | None = None, task: str | None = None):
+    name = "lerobot"
+
+    def __init__(self, policy, preprocessor, postprocessor, replan_every: int = 5, task: str = "",
+                 use_amp: bool = False):
         import torch
 
+        self.torch = torch
         self.policy = policy.eval()
-        self.preprocessor = preprocessor
-        self.postprocessor = postprocessor
+        self.pre, self.post = preprocessor, postprocessor
         self.replan_every = int(replan_every)
-        self.obs_map = dict(DEFAULT_OBS_MAP if obs_map is None else obs_map)
         self.task = task
         self.device = torch.device(getattr(policy.config, "device", None) or "cpu")
-        missing = [k for k in policy.config.input_features if k not in self.obs_map]
-        if missing:
-            raise ValueError(f"policy inputs {missing} have no source in the twin observation; pass obs_map "
-                             f"(LeRobot feature -> Observation field, e.g. rendered camera images)")
-        if tuple(policy.config.action_feature.shape) != (6,):
-            raise ValueError(f"policy action shape {tuple(policy.config.action_feature.shape)} is not the "
+        self.use_amp = use_amp
+        self._use_chunk = True
+        action = policy.config.output_features.get("action")
+        if action is None or tuple(action.shape) != (6,):
+            raise ValueError(f"policy action shape {None if action is None else tuple(action.shape)} is not the "
                              "6 follower goal positions")
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, replan_every: int = 5, obs_map: dict[str, str] | None = None,
-                        task: str | None = None, device: str = "cpu") -> LeRobotChunkPolicy:
+    def from_pretrained(cls, path: str | Path, replan_every: int = 5, task: str = "", device: str = "cpu",
+                        use_amp: bool = False) -> "LeRobotChunkPolicy":
+        """InputError naming the folder when it is not a loadable LeRobot policy."""
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-        path = Path(path)
-        cfg = PreTrainedConfig.from_pretrained(path)
-        cfg.device = device
-        policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
-        overrides = {"device_processor": {"device": device}}
-        pre, post = make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides=overrides)
-        if task is None and cfg.type not in ("act", "diffusion", "vqbet", "tdmpc"):
-            task = TASK  # language-conditioned policies need the instruction
-        return cls(policy, pre, post, replan_every=replan_every, obs_map=obs_map, task=task)
+        path = str(path)
+        try:
+            cfg = PreTrainedConfig.from_pretrained(path)
+            cfg.pretrained_path, cfg.device = path, device
+            policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
+            pre, post = make_pre_post_processors(
+                cfg, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}})
+            return cls(policy, pre, post, replan_every, task, use_amp)
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise InputError(path, f"cannot load LeRobot policy ({type(err).__name__}: "
+                                   f"{' '.join(str(err).split())[:300]})") from None
 
     def reset(self, seed: int) -> None:
-        import torch
-
-        torch.manual_seed(int(seed))
-        self.policy.eval()
+        self.torch.manual_seed(int(seed))
         self.policy.reset()
+        self.pre.reset()
+        self.post.reset()
 
-    def batch(self, obs: Observation) -> dict:
-        import torch
-
-        out = {}
+    def frame(self, obs: RobotObs) -> dict[str, np.ndarray]:
+        """The LeRobot dataset frame of an observation (what `build_dataset_frame` gives)."""
+        out: dict[str, np.ndarray] = {}
         for key in self.policy.config.input_features:
-            value = getattr(obs, self.obs_map[key])
-            out[key] = torch.as_tensor(np.asarray(value, dtype=np.float32))
-        if self.task is not None:
-            out["task"] = self.task
+            if key == OBS_STATE:
+                value = obs.state
+            elif key in (OBS_ENV_STATE, OBS_EEF):
+                value = obs.env_state if key == OBS_ENV_STATE else obs.eef_pos
+                if value is None:
+                    raise RuntimeError(f"policy needs {key} and the robot gives none")
+            elif key.startswith(OBS_IMAGE_PREFIX):
+                cam = key[len(OBS_IMAGE_PREFIX):]
+                value = obs.raw.get(cam, obs.raw.get(key))
+                if value is None:
+                    raise RuntimeError(f"policy needs camera {cam!r} (feature {key}); configure the robot's cameras")
+                out[key] = np.asarray(value)
+                continue
+            else:
+                raise RuntimeError(f"policy input {key} has no source on this robot")
+            out[key] = np.asarray(value, dtype=np.float32)
         return out
 
-    def plan(self, obs: Observation) -> np.ndarray:
-        import torch
+    def chunk(self, obs: RobotObs) -> np.ndarray:
+        from lerobot.policies.utils import prepare_observation_for_inference
 
-        with torch.inference_mode():
-            batch = self.preprocessor(self.batch(obs))
-            actions = self.policy.predict_action_chunk(batch)
-            actions = self.postprocessor(actions)
-        chunk = np.asarray(actions.detach().cpu().numpy(), dtype=np.float64).reshape(-1, 6)
+        torch = self.torch
+        cuda_amp = self.device.type == "cuda" and self.use_amp
+        with torch.inference_mode(), torch.autocast(device_type="cuda") if cuda_amp else nullcontext():
+            batch = self.pre(prepare_observation_for_inference(self.frame(obs), self.device, self.task, ROBOT_TYPE))
+            rows = None
+            if self._use_chunk:
+                try:
+                    rows = self.post(self.policy.predict_action_chunk(batch)).reshape(-1, 6)
+                except NotImplementedError:
+                    self._use_chunk = False
+            if rows is None:
+                rows = torch.stack([self.post(self.policy.select_action(batch)).reshape(-1)
+                                    for _ in range(self.replan_every)])
+        chunk = rows.float().cpu().numpy().astype(np.float64)
         if len(chunk) < CHUNK:  # a shorter-horizon policy holds its last action
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], CHUNK - len(chunk), axis=0)])
-        return clip_units(chunk[:CHUNK])
+        return chunk[:CHUNK]

@@ -6,17 +6,20 @@ import abc
 
 import numpy as np
 
-from cerevla_data.sim.twin import Observation
+from cerevla_data.execution.observation import RobotObs
 
 CHUNK = 50  # actions per chunk, as the paper's VLAs
 
 
 class ChunkPolicy(abc.ABC):
+    """A `cerevla_data.execution.tick.ChunkSource` on the twin."""
+
+    name: str
     replan_every: int  # R: ticks between chunks (1 = closed loop)
 
     def reset(self, seed: int) -> None:
         """Start a new episode (re-seed any noise)."""
 
     @abc.abstractmethod
-    def plan(self, obs: Observation) -> np.ndarray:
+    def chunk(self, obs: RobotObs) -> np.ndarray:
         """(CHUNK, 6) actions in follower units, the first one for this tick."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.policies.base import CHUNK
-from cerevla_data.sim.twin import Observation, Twin
+from cerevla_data.sim.twin import Twin
 
 
 @dataclass(frozen=True)
@@ -61,9 +61,8 @@ class Planner:
             self._ik[key] = self.kin.solve(pos, seed)
         return self._ik[key].copy()
 
-    def waypoints(self, obs: Observation, orange: np.ndarray, grasped: bool) -> list[Waypoint]:
+    def waypoints(self, eef: np.ndarray, goal: np.ndarray, orange: np.ndarray, grasped: bool) -> list[Waypoint]:
         c = self.cfg
-        eef, goal = obs.eef_pos, obs.env_state[3:6]
         up = lambda p: np.array([p[0], p[1], c.travel_height])  # noqa: E731
         above_basket = up(goal)
         release = [Waypoint(above_basket, c.close_rad), Waypoint(above_basket, c.open_rad)]
@@ -87,19 +86,21 @@ class Planner:
         rise = [] if eef[2] > c.travel_height - 0.02 else [Waypoint(up(eef), c.open_rad)]
         return rise + [Waypoint(up(target), c.open_rad)] + grasp
 
-    def chunk(self, obs: Observation, orange: np.ndarray, grasped: bool) -> np.ndarray:
-        """(CHUNK, 6) goal positions in follower units.
+    def chunk(self, joints: np.ndarray, eef_pos: np.ndarray, goal: np.ndarray, orange: np.ndarray,
+              grasped: bool) -> np.ndarray:
+        """(CHUNK, 6) goal positions in follower units, from the measured joints (follower units) and
+        grasp point, the goal and the object position, and whether the object is held.
 
         The plan starts from the measured joints plus the servos' gravity sag (the command that
         holds them there) and is sampled `lookahead` ticks ahead: position servos lag their
         target, and leading them is what lets a policy that replans from measurements keep pace.
         """
         c = self.cfg
-        q = self.units.to_radians(obs.joints)
+        q = self.units.to_radians(joints)
         q[:5] += self.kin.gravity_offset(q, self.kp)[:5]
-        pos = obs.eef_pos.copy()
+        pos = np.array(eef_pos, dtype=np.float64)
         out: list[np.ndarray] = []
-        for wp in self.waypoints(obs, orange, grasped):
+        for wp in self.waypoints(pos, goal, orange, grasped):
             dist = np.linalg.norm(wp.pos - pos)
             ticks = max(dist / (c.speed * self.dt), abs(wp.gripper - q[5]) / (c.gripper_speed * self.dt), 1.0)
             n_ticks = int(np.ceil(ticks))

@@ -11,7 +11,8 @@ Rules, in the order `SafetyLayer.filter` applies them:
    present +- max_step per joint. Applied last, so the goal never jumps, even when the
    present position sits outside the limits (then the arm moves toward them by max_step).
 
-With the present position inside the limits the result satisfies both 2 and 3.
+With the present position inside the limits the result satisfies both 2 and 3. Commands are
+float32 values (LeRobot records actions as float32), rounded so that they stay inside the bounds.
 `hold(present)` is the safe-stop command: the present position itself.
 """
 
@@ -26,6 +27,11 @@ from cerevla_data.errors import InputError
 ARM_RANGE = (-100.0, 100.0)
 GRIPPER_RANGE = (0.0, 100.0)
 ARM_RANGE_DEGREES = (-180.0, 180.0)
+
+# Default maximum step per tick from the present position, follower units. The gripper squeezes
+# an object: its goal lags the present position by ~35 units while it holds one.
+MAX_STEP = 10.0
+GRIPPER_MAX_STEP = 50.0
 
 OK = "ok"
 NONFINITE_GOVERNED = "nonfinite_governed"  # executed the nominal action instead
@@ -77,11 +83,23 @@ class SafetyLayer:
         step = np.array([cfg.max_step] * 5 + [cfg.gripper_max_step], dtype=np.float64)
         return cls(low, high, step)
 
+    @classmethod
+    def default(cls, use_degrees: bool = False) -> "SafetyLayer":
+        """The follower's full range and the default maximum steps."""
+        return cls(*follower_range(use_degrees), np.array([MAX_STEP] * 5 + [GRIPPER_MAX_STEP]))
+
     def clip(self, goal: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, bool, bool]:
-        """Limits, then present +- max_step. `goal` and `present` must be finite."""
+        """Limits, then present +- max_step. `goal` and `present` must be finite. The result is
+        a float32 value (what a run records) that still lies inside both bounds."""
         limited = np.clip(goal, self.low, self.high)
+        lo = np.maximum(self.low, present - self.max_step)
+        hi = np.minimum(self.high, present + self.max_step)
         out = np.clip(limited, present - self.max_step, present + self.max_step)
-        return out, bool(np.any(limited != goal)), bool(np.any(out != limited))
+        out32 = out.astype(np.float32)
+        # Rounding can step just past a bound; take the neighbouring float32 inside it.
+        out32 = np.where(out32 > hi, np.nextafter(out32, np.float32(-np.inf)), out32)
+        out32 = np.where(out32 < lo, np.nextafter(out32, np.float32(np.inf)), out32)
+        return out32.astype(np.float64), bool(np.any(limited != goal)), bool(np.any(out != limited))
 
     def filter(self, governed: np.ndarray, nominal: np.ndarray, present: np.ndarray) -> SafetyResult:
         """The command to send this tick. `present` is the position read this tick (finite)."""
