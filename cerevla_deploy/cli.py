@@ -132,7 +132,7 @@ def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
             raise InputError(folder / f"{name}.mcap", f"cannot write the run log ({err.strerror})") from None
         log.run_message("config", {"config": encoded, "governor": _governor_dict(gov)})
         summary_path = folder / f"{name}.summary.json"
-    extra = {"robot": cfg.robot.type, "run": name, "policy": step.nominal.name,
+    extra = {"robot": cfg.robot.type, "run": name, "use_degrees": robot.use_degrees, "policy": step.nominal.name,
              "residual": None if step.residual is None else step.residual.name,
              "residual_source": describe(step.residual),
              "governor": _governor_dict(gov) if step.evaluator is not None else None}

@@ -36,12 +36,14 @@ from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.report import GOVERNED, write_report
 from cerevla_models.governor import GovernorConfig, veto_mask
 from cerevla_models.h5_artifact import H5Scorer
-from cerevla_models.metrics import LocalMetrics, action_d3_rms, eef_jerk_rms, local_decision_metrics
+from cerevla_models.metrics import (LocalMetrics, acceleration_rms, action_d3_rms, command_jerk_proxy, eef_jerk_rms,
+                                    execution_span, local_decision_metrics)
 from cerevla_models.thresholds import read_thresholds
 
 EPISODE_SCHEMA = {
     "mode": pl.String, "seed": pl.Int64, "success": pl.Boolean, "ticks": pl.Int64, "vetoes": pl.Int64,
     "action_d3": pl.Float64, "eef_jerk": pl.Float64,
+    "span_s": pl.Float64, "command_jerk": pl.Float64, "accel_rms": pl.Float64,  # Table III
     "overhead_ms": pl.Float64, "overhead_p50_ms": pl.Float64,  # evaluator wall time per tick: mean, median
 }
 
@@ -69,11 +71,15 @@ class _Worker:
         res = self.runner.run(seed, mode, record=True, record_expert=False)
         log = res.log.arrays()
         overhead = res.evaluator_ms
+        stamps = np.arange(res.ticks) * self.twin.control_dt
         return {
             "mode": mode, "seed": seed, "success": res.success, "ticks": res.ticks,
             "vetoes": res.counts["vetoes"],
             "action_d3": action_d3_rms(log["action"]),
             "eef_jerk": eef_jerk_rms(log["eef_pos"], self.twin.control_dt),
+            "span_s": execution_span(stamps),
+            "command_jerk": command_jerk_proxy(log["action"]),
+            "accel_rms": acceleration_rms(self.twin.units.to_radians(log["state"]), stamps),
             "overhead_ms": float(np.mean(overhead)) if overhead else None,
             "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
         }
@@ -205,7 +211,19 @@ def build() -> argparse.ArgumentParser:
     return p
 
 
+def build_report() -> argparse.ArgumentParser:
+    from cerevla_deploy import run_report
+
+    p = build_parser("cerevla-eval report", run_report.__doc__.splitlines()[0].split(": ", 1)[1])
+    run_report.register(p)
+    add_common(p)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["report"]:  # `cerevla-eval report RUN_DIR`: Table III from run logs
+        return run(build_report(), argv[1:])
     return run(build(), argv)
 
 

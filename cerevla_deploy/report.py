@@ -36,20 +36,31 @@ def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
     return pl.DataFrame(rows, schema_overrides={k: pl.Int64 for k in ("n01", "n10")} | {k: pl.Float64 for k in ("recovery", "harm", "net")})
 
 
+def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
+    """Seeds on which every mode of `modes` succeeded (the paper's common-success subset)."""
+    ok = episodes.filter(pl.col("mode").is_in(modes) & pl.col("success"))
+    counts = ok.group_by("seed").len()
+    return sorted(counts.filter(pl.col("len") == len(modes)).get_column("seed").to_list())
+
+
 def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | None:
-    """Table II for the governed mode: percentages; motion deltas relative to frr (null without frr)."""
+    """Table II for the governed mode: percentages; steps and motion deltas relative to frr over the
+    common-success subset of frr and cerevla (null without frr or without a common success)."""
     gov = episodes.filter(pl.col("mode") == GOVERNED)
     if gov.height == 0:
         return None
     native = episodes.filter(pl.col("mode") == NATIVE)
+    common = common_success(episodes, (NATIVE, GOVERNED)) if native.height else []
 
     def delta(column: str) -> float | None:
-        if native.height == 0:
+        if not common:
             return None
-        return 100 * (gov.get_column(column).mean() / native.get_column(column).mean() - 1)
+        g, n = (ep.filter(pl.col("seed").is_in(common)).get_column(column).mean() for ep in (gov, native))
+        return 100 * (g / n - 1)
 
     ticks = gov.get_column("ticks").sum()
     return {
+        "common_success": len(common),
         "br": None if local is None else 100 * local.br,
         "hr": None if local is None else 100 * local.hr,
         "veto_precision": None if local is None else 100 * local.veto_precision,
@@ -92,6 +103,31 @@ def table2_markdown(row: dict, evaluator: str) -> str:
     header = ["Evaluator", "BR (%)", "HR (%)", "Veto Prec. (%)", "Steps Δ (%)", "Action D3 Δ (%)",
               "EEF Pos. Jerk Δ (%)", "Eval. Overhead (ms)"]
     return _markdown(header, [[evaluator, *cells, _fmt(row["overhead_ms"], 3)]])
+
+
+MOTION = ("ticks", "span_s", "command_jerk", "accel_rms")  # Table III, over successful trials
+
+
+def motion_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
+    """Table III: success and, over each mode's successful episodes, mean and sample std of steps,
+    span, the command-jerk proxy and the acceleration RMS."""
+    stats = []
+    for c in MOTION:
+        stats += [pl.col(c).filter(pl.col("success")).mean().alias(f"{c}_mean"),
+                  pl.col(c).filter(pl.col("success")).std().alias(f"{c}_std")]
+    table = episodes.group_by("mode").agg(pl.col("success").mean().alias("success"), pl.len().alias("n"), *stats)
+    order = {m: i for i, m in enumerate(modes)}
+    return table.sort(pl.col("mode").replace_strict(order, return_dtype=pl.Int64))
+
+
+def table3_markdown(table: pl.DataFrame) -> str:
+    rows = []
+    for r in table.iter_rows(named=True):
+        cells = [f"{_fmt(r[f'{c}_mean'], 3 if c != 'ticks' else 2)} ± {_fmt(r[f'{c}_std'], 3 if c != 'ticks' else 2)}"
+                 for c in MOTION]
+        rows.append([_title(r["mode"]), f"{_fmt(100 * r['success'], 1)}%", *cells, str(r["n"])])
+    header = ["Method", "Success", "Steps", "Span (s)", "Command Jerk Proxy", "Acceleration RMS (rad/s²)", "n"]
+    return _markdown(header, rows)
 
 
 def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
@@ -146,6 +182,7 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
     """report.md (+ plots) in `out`; returns the JSON-able summary."""
     table = paired_table(episodes, modes)
     gov = governed_row(episodes, local)
+    motion = motion_table(episodes, modes)
     plots = write_plots(table, out)
     lines = ["# cerevla-eval report", "", *[f"- {s}" for s in setup], "",
              "## Table I: success and paired recovery-harm", "", table1_markdown(table, task), "",
@@ -154,7 +191,8 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
         lines.append("No `base` mode ran, so there is no paired R/H/Net.")
     if gov is not None:
         lines += ["", "## Table II: evaluator", "", table2_markdown(gov, evaluator), "",
-                  f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR; overhead: ms per "
+                  f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR over the "
+                  f"common-success subset ({gov['common_success']} seeds where both succeeded); overhead: ms per "
                   f"tick of the evaluator (H1 + features + H5 + governor; mean, median episode median "
                   f"{_fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {_fmt(gov['veto_rate'])} % of ticks."]
         if local is None:
@@ -164,8 +202,13 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
                          "labelled anchors (neutral excluded); in-sample if H5 or the thresholds were fitted on them.")
         if NATIVE not in modes:
             lines.append("No `frr` mode ran, so the relative columns are empty.")
+    lines += ["", "## Table III: steps and motion over successful episodes", "", table3_markdown(motion), "",
+              "Mean ± sample standard deviation over each mode's successful episodes. Command jerk proxy: RMS "
+              "third difference of the five arm-joint commands (follower units per tick); acceleration RMS: "
+              "time-weighted RMS of the measured arm-joint acceleration from positions and timestamps."]
     lines += ["", "Plots: " + (", ".join(p.name for p in plots) if plots else "skipped (matplotlib is not installed)"), ""]
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text("\n".join(lines))
     return {"report": str(out / "report.md"), "plots": [str(p) for p in plots],
-            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov}
+            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov,
+            "motion": {r.pop("mode"): r for r in motion.to_dicts()}}

@@ -152,3 +152,38 @@ def action_d3_rms(actions: np.ndarray) -> float:
 def eef_jerk_rms(positions: np.ndarray, dt: float) -> float:
     """RMS over time of the jerk magnitude ``|Delta^3 p_t| / dt^3`` of a (T, 3) EEF path."""
     return _d3_rms(positions, axis_norm=True) / dt**3
+
+
+# -- real-robot metrics (paper, Table III) ---------------------------------------------------
+ARM = slice(0, 5)  # the five arm joints (the gripper is left out of the motion metrics)
+
+
+def command_jerk_proxy(commands: np.ndarray) -> float:
+    """RMS third finite difference of the five arm-joint commands (T, 6), per tick, no time scaling."""
+    return _d3_rms(np.asarray(commands)[:, ARM], axis_norm=False)
+
+
+def acceleration_rms(positions_rad: np.ndarray, timestamps: np.ndarray) -> float:
+    """Time-weighted RMS of the measured arm-joint acceleration magnitude (rad/s^2).
+
+    Velocity and acceleration come from the measured positions (T, 6) in radians and their
+    physical timestamps (T,) by finite differences on the real (uneven) time grid; each
+    acceleration sample is weighted by the time it spans.
+    """
+    q = np.asarray(positions_rad, dtype=np.float64)[:, ARM]
+    t = np.asarray(timestamps, dtype=np.float64)
+    if len(t) < 3:
+        return math.nan
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        raise ValueError("timestamps must increase")
+    v = np.diff(q, axis=0) / dt[:, None]
+    span = 0.5 * (dt[1:] + dt[:-1])  # the time between two velocity samples
+    a = np.diff(v, axis=0) / span[:, None]
+    return float(np.sqrt((np.einsum("ij,ij->i", a, a) * span).sum() / span.sum()))
+
+
+def execution_span(timestamps: np.ndarray) -> float:
+    """Seconds from the first to the last recorded tick."""
+    t = np.asarray(timestamps, dtype=np.float64)
+    return float(t[-1] - t[0]) if len(t) else math.nan

@@ -46,7 +46,8 @@ def test_outputs_exist(run):
 
 def test_episode_table(run):
     ep = run["episodes"]
-    assert ep.columns == ["mode", "seed", "success", "ticks", "vetoes", "action_d3", "eef_jerk", "overhead_ms", "overhead_p50_ms"]
+    assert ep.columns == ["mode", "seed", "success", "ticks", "vetoes", "action_d3", "eef_jerk", "span_s", "command_jerk",
+                          "accel_rms", "overhead_ms", "overhead_p50_ms"]
     assert ep.height == 9 and ep.equals(ep.sort("mode", "seed"))
     for mode in MODES:
         assert ep.filter(pl.col("mode") == mode)["seed"].to_list() == [0, 1, 2]
@@ -114,3 +115,55 @@ def test_bad_h5_exits_2(tmp_path, capsys):
     bad.write_text("{not json")
     assert main(["--modes", "cerevla", "--residual", "noisy_expert", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "not a readable H5 artifact" in capsys.readouterr().err
+
+
+def test_motion_deltas_use_the_common_success_subset():
+    from cerevla_deploy.report import common_success, governed_row
+
+    rows = []
+    for mode, ticks, success in (("frr", [100, 200, 600], [True, True, False]),
+                                 ("cerevla", [90, 600, 300], [True, False, True])):
+        for seed, (t, s) in enumerate(zip(ticks, success)):
+            rows.append({"mode": mode, "seed": seed, "success": s, "ticks": t, "vetoes": 0, "action_d3": 1.0,
+                         "eef_jerk": 1.0, "overhead_ms": 0.1, "overhead_p50_ms": 0.1})
+    episodes = pl.DataFrame(rows)
+    assert common_success(episodes, ("frr", "cerevla")) == [0]
+    row = governed_row(episodes, None)
+    assert row["common_success"] == 1 and row["steps_delta"] == pytest.approx(-10.0)  # 90 vs 100 on seed 0 only
+
+
+def test_report_has_table3_over_successful_episodes(run):
+    report = (run["out"] / "report.md").read_text()
+    assert "## Table III" in report and "Acceleration RMS" in report
+    ep = run["episodes"]
+    assert ep.select(pl.col("span_s", "command_jerk", "accel_rms").is_finite().all()).row(0) == (True, True, True)
+    motion = run["summary"]["motion"]
+    ok = ep.filter((pl.col("mode") == "base") & pl.col("success"))
+    assert motion["base"]["ticks_mean"] == pytest.approx(ok["ticks"].mean())
+    assert run["summary"]["cerevla"]["common_success"] <= 3
+
+
+def test_report_command_reads_run_logs(tmp_path, capsys):
+    """`cerevla-eval report RUN_DIR`: Table III from MCAP logs; a real-robot log needs --outcomes."""
+    import json
+
+    from cerevla_deploy.cli import main as deploy_main
+
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        assert deploy_main(["run", "--robot.type=sim", f"--robot.seed={seed}", "--mode=base", "--realtime=false",
+                            f"--log.dir={runs}", f"--log.name=trial{seed}"]) == 0
+    assert main(["report", str(runs), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    trials = pl.read_parquet(runs / "trials.parquet")
+    assert trials["run"].to_list() == ["trial1", "trial2"] and trials["success"].all()
+    assert out["motion"]["base"]["ticks_mean"] == pytest.approx(trials["ticks"].mean())
+    assert (runs / "robot_report.md").is_file()
+    summary = runs / "trial2.summary.json"  # as a real robot writes it: the robot does not know the outcome
+    summary.write_text(json.dumps({**json.loads(summary.read_text()), "success": None}))
+    assert main(["report", str(runs)]) == 2
+    assert "--outcomes" in capsys.readouterr().err
+    (tmp_path / "outcomes.csv").write_text("run,success\ntrial2,false\n")
+    assert main(["report", str(runs), "--outcomes", str(tmp_path / "outcomes.csv"), "--json"]) == 0
+    capsys.readouterr()
+    assert pl.read_parquet(runs / "trials.parquet")["success"].to_list() == [True, False]

@@ -85,3 +85,27 @@ def test_motion_third_differences():
     assert eef_jerk_rms(pos, dt) == pytest.approx(math.sqrt(180))
     assert action_d3_rms(t[:, None] * 0.3 + 1) == pytest.approx(0.0, abs=1e-12)  # linear: smooth
     assert math.isnan(action_d3_rms(actions[:3]))
+
+
+# -- real-robot metrics (Table III) ---------------------------------------------------------
+def test_acceleration_rms_recovers_a_constant_acceleration_on_an_uneven_clock():
+    from cerevla_models.metrics import acceleration_rms
+
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.03, 0.04, 60))  # ~28.5 Hz with jitter, as a real loop
+    a = np.array([0.5, -1.0, 2.0, 0.0, 1.0, 9.0])  # rad/s^2; the gripper (last) is left out
+    q = 0.5 * a * t[:, None] ** 2
+    assert acceleration_rms(q, t) == pytest.approx(np.linalg.norm(a[:5]), rel=1e-9)
+    assert acceleration_rms(q + 3.0 * t[:, None], t) == pytest.approx(np.linalg.norm(a[:5]), rel=1e-9)  # + velocity
+    with pytest.raises(ValueError):
+        acceleration_rms(q, t[::-1])
+
+
+def test_command_jerk_proxy_reads_the_five_arm_joints():
+    from cerevla_models.metrics import command_jerk_proxy
+
+    k = np.arange(20.0)
+    commands = np.zeros((20, 6))
+    commands[:, 0] = k**3  # third difference 6 everywhere
+    commands[:, 5] = 1e6 * k**3  # the gripper does not count
+    assert command_jerk_proxy(commands) == pytest.approx(6.0 / np.sqrt(5))  # RMS over 5 joints x ticks
