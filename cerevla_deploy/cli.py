@@ -64,7 +64,7 @@ def governor_config(section, explicit: set[str]):
 
     values = {k: getattr(section, k) for k in ("tau1", "tauK", "delta", "d_min")}
     if section.thresholds:
-        for k, v in read_thresholds(section.thresholds).items():
+        for k, v in read_thresholds(section.thresholds).governor.items():
             if f"governor.{k}" not in explicit:
                 values[k] = v
     return GovernorConfig(**values)

@@ -159,7 +159,7 @@ class GovernorSection:
     delta: float = 0.0
     d_min: float = 0.0
     thresholds: str | None = None  # JSON with a "governor" section; explicit flags still win
-    h1: str = "geometric"  # H1 provider: geometric | rssm:DIR
+    h1: str | None = None  # H1 provider: geometric | rssm:DIR (default: the one the H5 artifact was fitted with)
 
 
 # ---------------------------------------------------------------------------------------- safety

@@ -38,7 +38,8 @@ from cerevla_models.governor import GovernorConfig, veto_mask
 from cerevla_models.h5_artifact import H5Scorer
 from cerevla_models.metrics import (LocalMetrics, acceleration_rms, action_d3_rms, command_jerk_proxy, eef_jerk_rms,
                                     execution_span, local_decision_metrics)
-from cerevla_models.thresholds import read_thresholds
+from cerevla_models.contract import disjoint
+from cerevla_models.thresholds import ThresholdsFile, read_thresholds
 
 EPISODE_SCHEMA = {
     "mode": pl.String, "seed": pl.Int64, "success": pl.Boolean, "ticks": pl.Int64, "vetoes": pl.Int64,
@@ -53,7 +54,7 @@ class EvalConfig:
     task: str
     residual: str
     h5: str | None
-    h1: str
+    h1: str | None
     governor: GovernorConfig
 
 
@@ -110,20 +111,24 @@ def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1) 
     return pl.DataFrame(rows, schema=EPISODE_SCHEMA).sort("mode", "seed")
 
 
-def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig) -> LocalMetrics:
-    """BR / HR / veto precision of eq:veto on labelled anchors (d = 1 there: native != nominal)."""
+def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, thresholds: ThresholdsFile | None) -> LocalMetrics:
+    """BR / HR / veto precision of eq:veto on labelled anchors (d = 1 there: native != nominal),
+    refused when the anchors come from the frames that fitted H5 or chose the thresholds."""
     from cerevla_models.cli.fit_h5 import read_labels  # validates the table; pulls in sklearn only here
 
     labels = read_labels(labels_path)
+    scorer = H5Scorer.load(h5)
+    disjoint(labels.path, ("fitted the H5 artifact", scorer.meta.get("contract")),
+             ("chose the thresholds", None if thresholds is None else thresholds.anchors))
     x = labels.features
     q1, lc = x[:, FEATURE_NAMES.index("h1_score")], x[:, FEATURE_NAMES.index("log_cf_relation_norm")]
-    veto = veto_mask(config, q1, H5Scorer.load(h5).score(x), np.exp(lc) - CF_LOG_EPS)
+    veto = veto_mask(config, q1, scorer.score(x), np.exp(lc) - CF_LOG_EPS)
     return local_decision_metrics(labels.label, veto)
 
 
-def _governor_config(args: argparse.Namespace) -> GovernorConfig:
+def _governor_config(args: argparse.Namespace, thresholds: ThresholdsFile | None) -> GovernorConfig:
     """Defaults, then the thresholds file, then explicit flags."""
-    values = read_thresholds(args.thresholds) if args.thresholds else {}
+    values = thresholds.governor if thresholds else {}
     flags = {"tau1": args.tau1, "tauK": args.tau_k, "delta": args.delta, "d_min": args.d_min}
     return replace(GovernorConfig(**values), **{k: v for k, v in flags.items() if v is not None})
 
@@ -156,13 +161,14 @@ def handle(args: argparse.Namespace) -> dict:
         raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
     if args.labels is not None and GOVERNED not in modes:
         raise InputError(args.labels, "--labels scores the cerevla mode's veto rule; add cerevla to --modes")
-    config = _governor_config(args)
+    thresholds = read_thresholds(args.thresholds) if args.thresholds else None
+    config = _governor_config(args, thresholds)
     if any(math.isnan(v) for v in asdict(config).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
     cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config)
-    if cfg.h5:
-        GovernedEvaluator.load(cfg.h5, cfg.h1, config)  # bad artifact / H1 spec: one line here, not in a worker
-    local = anchor_metrics(args.labels, cfg.h5, config) if args.labels is not None else None
+    if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
+        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config).h1_spec)
+    local = anchor_metrics(args.labels, cfg.h5, config, thresholds) if args.labels is not None else None
 
     seeds = range(args.seed, args.seed + args.episodes)
     episodes = evaluate(cfg, modes, seeds, args.workers)
@@ -195,7 +201,7 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seeds S..S+N-1")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--h5", type=Path, help="h5.json (or its folder) from `cerevla-models fit-h5`; needed by cerevla")
-    p.add_argument("--h1", default="geometric", help="H1 provider spec: geometric | rssm:DIR")
+    p.add_argument("--h1", help="H1 provider spec: geometric | rssm:DIR (default: the H5 artifact's)")
     p.add_argument("--residual", help=f"residual of the frr modes and cerevla: frr:DIR (a trained FRR) or {STAND_IN} "
                                       "(the privileged stand-in, named in the report)")
     p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")

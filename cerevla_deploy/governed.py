@@ -38,6 +38,7 @@ from cerevla_data.labels.h1 import H1Provider, make_h1, relations
 from cerevla_data.sim.tasks.base import utility
 from cerevla_data.tables import STAGES
 from cerevla_deploy.online_features import OnlineFeatures
+from cerevla_models.contract import check
 from cerevla_models.governor import Governor, GovernorConfig
 from cerevla_models.h5_artifact import H5Scorer
 
@@ -75,15 +76,29 @@ class GovernedEvaluator:
     def __init__(self, h5: H5Scorer, h1: H1Provider, config: GovernorConfig = GovernorConfig(),
                  time_limit: int = TIME_LIMIT_TICKS):
         self.h5, self.h1, self.config = h5, h1, config
+        self.h1_spec = h1.name  # the spec it was made from, when `load` made it
         self.governor = Governor(config)
         self.features = OnlineFeatures(time_limit)
 
     @classmethod
-    def load(cls, h5_path: str | Path, h1: str | H1Provider = "geometric",
-             config: GovernorConfig = GovernorConfig(), time_limit: int = TIME_LIMIT_TICKS) -> GovernedEvaluator:
-        """From an `h5.json` (raises InputError naming the file) and an H1 spec or provider."""
-        provider = make_h1(h1) if isinstance(h1, str) else h1
-        return cls(H5Scorer.load(h5_path), provider, config, time_limit)
+    def load(cls, h5_path: str | Path, h1: str | H1Provider | None = None, config: GovernorConfig = GovernorConfig(),
+             time_limit: int | None = None, perception: str | None = None) -> GovernedEvaluator:
+        """From an `h5.json` (raises InputError naming the file) and an H1 spec or provider.
+
+        The artifact's feature contract (`cerevla_models.contract`) fills what is not given (the
+        H1 provider, the time limit) and refuses a run whose features would be made differently
+        (another H1 spec, time limit or perception source)."""
+        h5 = H5Scorer.load(h5_path)
+        spec = h1 if isinstance(h1, str) or h1 is None else None
+        run = check(h5.meta.get("contract"), h5_path, h1=spec, time_limit=time_limit, perception=perception)
+        if spec is None and h1 is not None:
+            provider = h1
+        else:
+            spec = run["h1"] or "geometric"
+            provider = make_h1(spec)
+        evaluator = cls(h5, provider, config, run["time_limit"] or TIME_LIMIT_TICKS)
+        evaluator.h1_spec = spec or provider.name
+        return evaluator
 
     def reset(self) -> None:
         self.features.reset()

@@ -73,10 +73,16 @@ def choose_thresholds(
     return ThresholdChoice(config, achieved, int(br.size))
 
 
-def read_thresholds(path: str | Path) -> dict[str, float]:
-    """The governor values of a `choose-thresholds --out` file (its "governor" section, or a
-    plain object of GovernorConfig fields): what deploy and eval both read. InputError on a
-    missing or malformed file, unknown keys or non-numbers."""
+@dataclass(frozen=True)
+class ThresholdsFile:
+    governor: dict[str, float]  # GovernorConfig fields the file sets
+    anchors: dict | None  # the feature contract of the anchors that chose them (None: unknown)
+
+
+def read_thresholds(path: str | Path) -> ThresholdsFile:
+    """A `choose-thresholds --out` file (its "governor" section, or a plain object of
+    GovernorConfig fields): what deploy and eval both read. InputError on a missing or malformed
+    file, unknown keys or non-numbers."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -96,4 +102,5 @@ def read_thresholds(path: str | Path) -> dict[str, float]:
         values[k] = float(v)
     if not values:
         raise InputError(path, f"no governor thresholds ({', '.join(sorted(known))}) in it")
-    return values
+    anchors = doc.get("anchors") if "governor" in doc else None
+    return ThresholdsFile(values, anchors if isinstance(anchors, dict) else None)

@@ -19,14 +19,17 @@ MODES = ["base", "frr", "cerevla"]
 
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory) -> dict[str, Path]:
-    """Labels from 3 frr episodes (seeds disjoint from the evaluation's) and an H5 fitted on them."""
+    """Labels from 3 frr episodes (seeds disjoint from the evaluation's) and an H5 fitted on them,
+    and held-out labels of 2 other episodes for the local metrics."""
     root = tmp_path_factory.mktemp("eval")
-    frames = root / "frames.parquet"
-    frames_from_runs(Twin(), range(500, 503), "frr").write_parquet(frames)
-    labels = root / "labels.parquet"
-    assert data_main(["label", str(frames), "--out", str(labels), "--workers", "1", "--per-episode", "40"]) == 0
-    assert models_main(["fit-h5", str(labels), "--out", str(root / "h5"), "--folds", "0"]) == 0
-    return {"root": root, "labels": labels, "h5": root / "h5" / "h5.json"}
+    paths = {}
+    for name, seeds in (("fit", range(500, 503)), ("held_out", range(510, 512))):
+        frames = root / f"{name}_frames.parquet"
+        frames_from_runs(Twin(), seeds, "frr").write_parquet(frames)
+        paths[name] = root / f"{name}_labels.parquet"
+        assert data_main(["label", str(frames), "--out", str(paths[name]), "--workers", "1", "--per-episode", "40"]) == 0
+    assert models_main(["fit-h5", str(paths["fit"]), "--out", str(root / "h5"), "--folds", "0"]) == 0
+    return {"root": root, "fit_labels": paths["fit"], "labels": paths["held_out"], "h5": root / "h5" / "h5.json"}
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +111,34 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert problem in err and len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_local_metrics_refuse_in_sample_anchors(artifacts, tmp_path, capsys):
+    """BR / HR / veto precision on the anchors that fitted H5 (or chose the thresholds) are refused."""
+    argv = ["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
+            "--out", str(tmp_path / "o")]
+    assert main([*argv, "--labels", str(artifacts["fit_labels"])]) == 2
+    assert "fitted the H5 artifact" in capsys.readouterr().err
+    thr = tmp_path / "thr.json"
+    assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr)]) == 0
+    assert main([*argv, "--thresholds", str(thr), "--labels", str(artifacts["labels"])]) == 2
+    assert "chose the thresholds" in capsys.readouterr().err
+
+
+def test_h5_contract_sets_the_h1_default_and_refuses_another(artifacts, tmp_path, capsys):
+    import json
+
+    contract = json.loads(artifacts["h5"].read_text())["contract"]
+    assert contract["h1"] == "geometric" and contract["k"] == 5 and contract["time_limit"] == 600
+    argv = ["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
+            "--out", str(tmp_path / "o")]
+    bad = tmp_path / "rssm_h5.json"
+    bad.write_text(json.dumps({**json.loads(artifacts["h5"].read_text()), "contract": {**contract, "h1": "rssm:/x"}}))
+    assert main([*argv[:-4], "--h5", str(bad), "--h1", "geometric", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "h1='rssm:/x'" in err and "h1='geometric'" in err and len(err.strip().splitlines()) == 1
+    assert main([*argv[:-4], "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2  # the default is the artifact's
+    assert "RSSM checkpoint" in capsys.readouterr().err
 
 
 def test_bad_h5_exits_2(tmp_path, capsys):

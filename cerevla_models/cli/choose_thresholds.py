@@ -15,6 +15,7 @@ from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_models.cli.fit_h5 import read_labels, require_both_classes
+from cerevla_models.contract import contract_from_labels, disjoint
 from cerevla_models.h5_artifact import H5Scorer
 from cerevla_models.thresholds import choose_thresholds
 
@@ -27,6 +28,7 @@ def handle(args: argparse.Namespace) -> dict:
     labels = read_labels(args.labels)
     require_both_classes(labels)
     scorer = H5Scorer.load(args.h5)
+    disjoint(labels.path, ("fitted the H5 artifact", scorer.meta.get("contract")))
     column = {name: labels.features[:, i] for i, name in enumerate(FEATURE_NAMES)}
     choice = choose_thresholds(
         labels.label,
@@ -44,6 +46,7 @@ def handle(args: argparse.Namespace) -> dict:
         "candidates": choice.candidates,
         "labels": labels.path.name,
         "h5": Path(args.h5).name,
+        "anchors": contract_from_labels(labels.path),  # so an evaluation can refuse these anchors
     }
     if args.out:
         write_json(summary, args.out)

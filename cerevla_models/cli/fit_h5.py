@@ -19,6 +19,7 @@ from cerevla_data.errors import InputError
 from cerevla_data.tables_io import read_table
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_models.h5 import H5Classifier, h5_sample_weights
+from cerevla_models.contract import contract_from_labels
 from cerevla_models.h5_artifact import save_h5
 from cerevla_models.metrics import local_decision_metrics
 
@@ -118,7 +119,7 @@ def handle(args: argparse.Namespace) -> dict:
         "neutral": int((y == 0).sum()),
         "sample_weights": "inverse per-episode count x balanced class frequency, unit mean",
     }
-    out = save_h5(model, Path(args.out) / "h5.json", cv=cv, training=training)
+    out = save_h5(model, Path(args.out) / "h5.json", cv=cv, training=training, contract=contract_from_labels(labels.path))
     if not args.json:
         print(f"wrote {out}: fitted on {training['fitted_rows']} rows ({training['beneficial']} beneficial, "
               f"{training['harmful']} harmful; {training['neutral']} neutral left out) from {training['episodes']} episodes")

@@ -1,0 +1,72 @@
+"""The feature contract of an H5 artifact: how the features it was fitted on were made.
+
+H5 scores the 21 features; they mean what they meant in training only if the run computes them
+the same way: the same H1 provider, the same episode time limit (episode_progress), the same
+perception source for the object (truth, the estimator, or an error model), and the labels' K
+and dead band eps. `fit-h5` reads them from the labels table's provenance (which carries the
+frames table's `cerevla.*` metadata) and writes them into `h5.json` as "contract"; evaluation
+and deployment take their defaults from it and refuse a run that differs.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+
+from cerevla_data.errors import InputError
+from cerevla_data.labels.features import TIME_LIMIT_TICKS
+
+CONTRACT_KEYS = ("h1", "k", "eps", "time_limit", "perception", "frames")
+
+
+def provenance(labels_path: Path) -> dict[str, Any]:
+    """The `cerevla.provenance` metadata of a labels table ({} when it has none)."""
+    meta = pq.read_schema(labels_path).metadata or {}
+    raw = meta.get(b"cerevla.provenance")
+    try:
+        return json.loads(raw) if raw else {}
+    except ValueError:
+        raise InputError(labels_path, "unreadable cerevla.provenance metadata") from None
+
+
+def contract_from_labels(labels_path: Path) -> dict[str, Any]:
+    """The contract of features in a labels table; unknown parts are None."""
+    prov = provenance(labels_path)
+    config, source = prov.get("config", {}), prov.get("source", {})
+    label = config.get("label", {})
+    return {
+        "h1": config.get("h1"),
+        "k": label.get("k"),
+        "eps": label.get("eps"),
+        "time_limit": TIME_LIMIT_TICKS,
+        "perception": source.get("cerevla.perception"),
+        "frames": prov.get("frames"),  # fingerprint of the frames table the anchors come from
+    }
+
+
+def check(contract: dict[str, Any] | None, path: str | Path, **run: Any) -> dict[str, Any]:
+    """The run's values with the contract's filled in where the run gave None; InputError on a
+    difference. Keys the contract does not know (None) are not checked."""
+    contract = contract or {}
+    out = dict(run)
+    for key, value in run.items():
+        want = contract.get(key)
+        if value is None:
+            out[key] = want
+        elif want is not None and value != want:
+            raise InputError(path, f"H5 was fitted on features made with {key}={want!r}; this run has {key}={value!r} "
+                                   f"(fit an H5 on labels made the same way, or run with {key}={want!r})")
+    return out
+
+
+def disjoint(labels_path: Path, *others: tuple[str, dict[str, Any] | None]) -> None:
+    """Refuse labels whose anchors come from the same frames as those that fitted H5 or chose the
+    thresholds (local BR/HR/veto precision there would be in-sample)."""
+    frames = contract_from_labels(labels_path).get("frames")
+    for what, contract in others:
+        if frames is not None and contract and contract.get("frames") == frames:
+            raise InputError(labels_path, f"these anchors come from the frames that {what}; give labels of other "
+                                          "episodes (BR / HR / veto precision would be in-sample)")
