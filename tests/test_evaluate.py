@@ -19,20 +19,23 @@ MODES = ["base", "frr", "cerevla"]
 
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory) -> dict[str, Path]:
-    """Labels from 3 frr episodes (seeds disjoint from the evaluation's) and an H5 fitted on them."""
+    """Labels from 3 frr episodes (seeds disjoint from the evaluation's) and an H5 fitted on them,
+    and held-out labels of 2 other episodes for the local metrics."""
     root = tmp_path_factory.mktemp("eval")
-    frames = root / "frames.parquet"
-    frames_from_runs(Twin(), range(500, 503), "frr").write_parquet(frames)
-    labels = root / "labels.parquet"
-    assert data_main(["label", str(frames), "--out", str(labels), "--workers", "1", "--per-episode", "40"]) == 0
-    assert models_main(["fit-h5", str(labels), "--out", str(root / "h5"), "--folds", "0"]) == 0
-    return {"root": root, "labels": labels, "h5": root / "h5" / "h5.json"}
+    paths = {}
+    for name, seeds in (("fit", range(500, 503)), ("held_out", range(510, 512))):
+        frames = root / f"{name}_frames.parquet"
+        frames_from_runs(Twin(), seeds, "frr").write_parquet(frames)
+        paths[name] = root / f"{name}_labels.parquet"
+        assert data_main(["label", str(frames), "--out", str(paths[name]), "--workers", "1", "--per-episode", "40"]) == 0
+    assert models_main(["fit-h5", str(paths["fit"]), "--out", str(root / "h5"), "--folds", "0"]) == 0
+    return {"root": root, "fit_labels": paths["fit"], "labels": paths["held_out"], "h5": root / "h5" / "h5.json"}
 
 
 @pytest.fixture(scope="module")
 def run(artifacts) -> dict:
     out = artifacts["root"] / "out"
-    argv = ["--modes", ",".join(MODES), "--episodes", "3", "--seed", "0", "--out", str(out),
+    argv = ["--modes", ",".join(MODES), "--residual", "noisy_expert", "--episodes", "3", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--labels", str(artifacts["labels"]), "--governor.delta", "1e-3", "--json"]
     summary = handle(build().parse_args(argv))  # the handler's summary is what --json prints
     return {"out": out, "summary": summary, "episodes": pl.read_parquet(out / "episodes.parquet")}
@@ -46,7 +49,8 @@ def test_outputs_exist(run):
 
 def test_episode_table(run):
     ep = run["episodes"]
-    assert ep.columns == ["mode", "seed", "success", "ticks", "vetoes", "action_d3", "eef_jerk", "overhead_ms", "overhead_p50_ms"]
+    assert ep.columns == ["mode", "seed", "success", "ticks", "vetoes", "action_d3", "eef_jerk", "span_s", "command_jerk",
+                          "accel_rms", "overhead_ms", "overhead_p50_ms"]
     assert ep.height == 9 and ep.equals(ep.sort("mode", "seed"))
     for mode in MODES:
         assert ep.filter(pl.col("mode") == mode)["seed"].to_list() == [0, 1, 2]
@@ -82,7 +86,7 @@ def test_report_tables(run):
 
 def test_results_do_not_depend_on_worker_count(artifacts, run, tmp_path, capsys):
     out = tmp_path / "w2"
-    argv = ["--modes", "base,cerevla", "--episodes", "2", "--seed", "0", "--out", str(out),
+    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--episodes", "2", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--governor.delta", "1e-3", "--workers", "2", "--json"]
     assert main(argv) == 0
     timing = ["overhead_ms", "overhead_p50_ms"]
@@ -93,14 +97,15 @@ def test_results_do_not_depend_on_worker_count(artifacts, run, tmp_path, capsys)
 
 
 @pytest.mark.parametrize("argv, problem", [
-    (["--modes", "base,cerevla"], "needs --h5"),
+    (["--modes", "base,cerevla", "--residual", "noisy_expert"], "needs --h5"),
+    (["--modes", "base,frr"], "need --residual"),
     (["--modes", "base,nope"], "unknown mode"),
     (["--modes", "base,base"], "repeated"),
     (["--modes", "base", "--episodes", "0"], "must be >= 1"),
     (["--modes", "base", "--task", "nope"], "unknown task"),
     (["--modes", "base", "--labels", "x.parquet"], "add cerevla"),
-    (["--modes", "base,frr", "--residual", "frr:/no/such/ckpt"], "train-frr checkpoint"),
-    (["--modes", "base,frr", "--residual", "magic"], "noisy_expert or frr:DIR"),
+    (["--modes", "base,frr", "--residual", "frr:/no/such/ckpt"], "no such FRR checkpoint folder"),
+    (["--modes", "base,frr", "--residual", "magic"], "noisy_expert, frr:DIR"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
@@ -108,8 +113,88 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert problem in err and len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
 
 
+def test_local_metrics_refuse_in_sample_anchors(artifacts, tmp_path, capsys):
+    """BR / HR / veto precision on the anchors that fitted H5 (or chose the thresholds) are refused."""
+    argv = ["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
+            "--out", str(tmp_path / "o")]
+    assert main([*argv, "--labels", str(artifacts["fit_labels"])]) == 2
+    assert "fitted the H5 artifact" in capsys.readouterr().err
+    thr = tmp_path / "thr.json"
+    assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr)]) == 0
+    assert main([*argv, "--thresholds", str(thr), "--labels", str(artifacts["labels"])]) == 2
+    assert "chose the thresholds" in capsys.readouterr().err
+
+
+def test_h5_contract_sets_the_h1_default_and_refuses_another(artifacts, tmp_path, capsys):
+    import json
+
+    contract = json.loads(artifacts["h5"].read_text())["contract"]
+    assert contract["h1"] == "geometric" and contract["k"] == 5 and contract["time_limit"] == 600
+    argv = ["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
+            "--out", str(tmp_path / "o")]
+    bad = tmp_path / "rssm_h5.json"
+    bad.write_text(json.dumps({**json.loads(artifacts["h5"].read_text()), "contract": {**contract, "h1": "rssm:/x"}}))
+    assert main([*argv[:-4], "--h5", str(bad), "--h1", "geometric", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "h1='rssm:/x'" in err and "h1='geometric'" in err and len(err.strip().splitlines()) == 1
+    assert main([*argv[:-4], "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2  # the default is the artifact's
+    assert "RSSM checkpoint" in capsys.readouterr().err
+
+
 def test_bad_h5_exits_2(tmp_path, capsys):
     bad = tmp_path / "h5.json"
     bad.write_text("{not json")
-    assert main(["--modes", "cerevla", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert main(["--modes", "cerevla", "--residual", "noisy_expert", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "not a readable H5 artifact" in capsys.readouterr().err
+
+
+def test_motion_deltas_use_the_common_success_subset():
+    from cerevla_deploy.report import common_success, governed_row
+
+    rows = []
+    for mode, ticks, success in (("frr", [100, 200, 600], [True, True, False]),
+                                 ("cerevla", [90, 600, 300], [True, False, True])):
+        for seed, (t, s) in enumerate(zip(ticks, success)):
+            rows.append({"mode": mode, "seed": seed, "success": s, "ticks": t, "vetoes": 0, "action_d3": 1.0,
+                         "eef_jerk": 1.0, "overhead_ms": 0.1, "overhead_p50_ms": 0.1})
+    episodes = pl.DataFrame(rows)
+    assert common_success(episodes, ("frr", "cerevla")) == [0]
+    row = governed_row(episodes, None)
+    assert row["common_success"] == 1 and row["steps_delta"] == pytest.approx(-10.0)  # 90 vs 100 on seed 0 only
+
+
+def test_report_has_table3_over_successful_episodes(run):
+    report = (run["out"] / "report.md").read_text()
+    assert "## Table III" in report and "Acceleration RMS" in report
+    ep = run["episodes"]
+    assert ep.select(pl.col("span_s", "command_jerk", "accel_rms").is_finite().all()).row(0) == (True, True, True)
+    motion = run["summary"]["motion"]
+    ok = ep.filter((pl.col("mode") == "base") & pl.col("success"))
+    assert motion["base"]["ticks_mean"] == pytest.approx(ok["ticks"].mean())
+    assert run["summary"]["cerevla"]["common_success"] <= 3
+
+
+def test_report_command_reads_run_logs(tmp_path, capsys):
+    """`cerevla-eval report RUN_DIR`: Table III from MCAP logs; a real-robot log needs --outcomes."""
+    import json
+
+    from cerevla_deploy.cli import main as deploy_main
+
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        assert deploy_main(["run", "--robot.type=sim", f"--robot.seed={seed}", "--mode=base", "--realtime=false",
+                            f"--log.dir={runs}", f"--log.name=trial{seed}"]) == 0
+    assert main(["report", str(runs), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    trials = pl.read_parquet(runs / "trials.parquet")
+    assert trials["run"].to_list() == ["trial1", "trial2"] and trials["success"].all()
+    assert out["motion"]["base"]["ticks_mean"] == pytest.approx(trials["ticks"].mean())
+    assert (runs / "robot_report.md").is_file()
+    summary = runs / "trial2.summary.json"  # as a real robot writes it: the robot does not know the outcome
+    summary.write_text(json.dumps({**json.loads(summary.read_text()), "success": None}))
+    assert main(["report", str(runs)]) == 2
+    assert "--outcomes" in capsys.readouterr().err
+    (tmp_path / "outcomes.csv").write_text("run,success\ntrial2,false\n")
+    assert main(["report", str(runs), "--outcomes", str(tmp_path / "outcomes.csv"), "--json"]) == 0
+    capsys.readouterr()
+    assert pl.read_parquet(runs / "trials.parquet")["success"].to_list() == [True, False]

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow.parquet as pq
 import pytest
 from lerobot_fixtures import last_json, run_cli
 
@@ -67,6 +68,8 @@ def test_perceive_gives_real_features(dataset, tmp_path, capsys):
     s = last_json(stdout)
     assert s["frames"] == 106 and s["cameras"] == ["front", "wrist"] and s["seen_rate"] > 0.95
     assert s["held_frames"] > 20 and s["truth_median_err_mm"] < 5
+    meta = pq.read_schema(out).metadata
+    assert meta[b"cerevla.perception"] == b"estimator" and b"cerevla.perception_config" in meta
     frames = pl.read_parquet(out)
     perception = np.stack(frames["perception"].to_numpy())
     assert perception.shape == (106, len(PERCEPTION_NAMES)) and np.isfinite(perception).all()

@@ -30,6 +30,7 @@ from cerevla_data.perception.config import PerceptionConfig, read_config
 from cerevla_data.perception.orange import PERCEPTION_NAMES, OrangeEstimator
 from cerevla_data.tables import image_key
 
+PERCEPTION_SOURCE = "estimator"  # vs "truth" (the twin's recorded env_state)
 BLOCK = 64  # frames decoded per call (bounded memory: 64 x 640x480x3 bytes = 59 MB per camera)
 TWIN_SIDECAR = "meta/cerevla.json"
 
@@ -57,7 +58,11 @@ def _video_meta(root: Path):
         from lerobot.datasets.video_utils import decode_video_frames
     except ImportError as err:
         raise InputError(None, f"perceive decodes videos with LeRobot (cannot import {err.name}): pip install -e .[deploy]") from None
-    return LeRobotDatasetMetadata("local/perceive", root=root), decode_video_frames
+    try:
+        meta = LeRobotDatasetMetadata("local/perceive", root=root)
+    except Exception as err:  # LeRobot's own checks of the metadata
+        raise InputError(root, f"LeRobot cannot read this dataset's metadata ({type(err).__name__}: {one_line(err)[:200]})") from None
+    return meta, decode_video_frames
 
 
 class _Decoder:
@@ -120,8 +125,11 @@ def perceive(root: str | Path, out: str | Path, config_path: str | Path | None =
             episode = int(ep_frames["episode_index"][0])
             ts = ep_frames["timestamp"].to_numpy()
             streams = {n: d.frames(episode, ts) for n, d in decoders.items()}
-            for joints in ep_frames["state"].to_numpy():
-                images = {n: next(s) for n, s in streams.items()}
+            for i, joints in enumerate(ep_frames["state"].to_numpy()):
+                images = {n: next(s, None) for n, s in streams.items()}
+                short = [n for n, img in images.items() if img is None]
+                if short:
+                    raise InputError(root, f"{image_key(short[0])} of episode {episode} has {i} frames, the data {len(ts)}")
                 est = estimator.estimate(images, np.asarray(joints, np.float64))
                 feats.append(est.features())
                 stages.append(estimator.stage(est))
@@ -130,7 +138,9 @@ def perceive(root: str | Path, out: str | Path, config_path: str | Path | None =
     env = np.array(env)
     truth = _truth_errors(frames, env)
     table = _with_perception(frames, env, np.array(stages, np.int8), np.array(feats, np.float32))
-    write_parquet(table.to_arrow(), out, {**provenance, "cerevla.perception": json.dumps(config.to_dict(), sort_keys=True)})
+    # `cerevla.perception` names the source of env_state (H5's feature contract compares it).
+    write_parquet(table.to_arrow(), out, {**provenance, "cerevla.perception": PERCEPTION_SOURCE,
+                                          "cerevla.perception_config": json.dumps(config.to_dict(), sort_keys=True)})
     seen = np.isfinite(env[:, 0])
     seconds = time.perf_counter() - started
     return {"out": str(out), "source": str(root.resolve()), "episodes": len(per_episode), "frames": frames.height,
