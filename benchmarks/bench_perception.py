@@ -68,7 +68,7 @@ def placements(twin: Twin, n: int, seed: int):
         q[5] = rng.uniform(0.3, 1.5)  # gripper open
         d.qpos[twin.physics.qpos_ids] = q
         absent = i % 10 == 9  # no orange in any view: what the estimator must not invent
-        d.qpos[oq : oq + 3] = [1.5, rng.uniform(-0.5, 0.5), xyz[2]] if absent else xyz
+        d.qpos[oq : oq + 3] = [xyz[0], xyz[1], -0.2] if absent else xyz  # absent: under the table
         mujoco.mj_forward(m, d)
         where = "absent" if absent else "basket" if in_basket else "table"
         yield f"{where}/{kind}", d
