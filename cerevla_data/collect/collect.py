@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 import cerevla_data
 from cerevla_data.atomic import write_json
-from cerevla_data.collect.writer import FPS, EpisodeWriter, features, lerobot_version
+from cerevla_data.collect.writer import FPS, EpisodeWriter, features, lerobot_version, twin_cameras
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
 from cerevla_data.execution.modes import MODES, SOURCE_MODES
@@ -58,20 +58,6 @@ def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: in
         raise InputError(None, f"--mode {mode} needs --residual: frr:DIR (a trained FRR) or noisy_expert (the stand-in)")
     if episodes < 1 or seed < 0 or commit_every < 1:
         raise InputError(None, "--episodes and --commit-every must be >= 1 and --seed >= 0")
-
-
-def _cameras(cameras: Sequence[str], image_size: tuple[int, int]):
-    """The twin's cameras to render, or None for a state-only dataset."""
-    if not cameras:
-        return None
-    from cerevla_data.sim.render import CAMERAS, TwinCameras
-
-    unknown = [c for c in cameras if c not in CAMERAS]
-    if unknown or len(set(cameras)) != len(cameras):
-        raise InputError(None, f"--cameras {','.join(cameras)}: the twin's cameras are {', '.join(CAMERAS)} (each once)")
-    if min(image_size) < 16 or max(image_size) > 4096:
-        raise InputError(None, f"--image-size {image_size[0]}x{image_size[1]} is out of range (16-4096 pixels)")
-    return TwinCameras(tuple(cameras), *image_size)
 
 
 def _old(out: Path) -> Path:
@@ -167,7 +153,7 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h)."""
     started = time.perf_counter()
     _check_args(task, mode, episodes, seed, commit_every, residual)
-    renderer = _cameras(cameras, image_size)
+    renderer = twin_cameras(cameras, image_size)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     _recover(out)

@@ -95,6 +95,28 @@ def episode_frames(result: EpisodeResult, instruction: str, cameras=None) -> Ite
         yield frame
 
 
+def twin_cameras(cameras: Sequence[str], image_size: tuple[int, int]):
+    """The twin's cameras to render, or None for a state-only dataset."""
+    if not cameras:
+        return None
+    from cerevla_data.sim.render import CAMERAS, TwinCameras
+
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown or len(set(cameras)) != len(cameras):
+        raise InputError(None, f"--cameras {','.join(cameras)}: the twin's cameras are {', '.join(CAMERAS)} (each once)")
+    if min(image_size) < 16 or max(image_size) > 4096:
+        raise InputError(None, f"--image-size {image_size[0]}x{image_size[1]} is out of range (16-4096 pixels)")
+    from cerevla_data.gl import gl_problem
+
+    problem = gl_problem()
+    if problem:
+        raise InputError(None, f"--cameras: {problem}")
+    try:
+        return TwinCameras(tuple(cameras), *image_size)
+    except ModuleNotFoundError as err:
+        raise InputError(None, f"--cameras: {err}") from None
+
+
 def _lerobot_dataset() -> type:
     try:
         from lerobot.datasets import LeRobotDataset

@@ -74,8 +74,17 @@ def _mesh_in_file_frame(model: mujoco.MjModel, i: int) -> tuple[np.ndarray, np.n
     return v @ quat_mat(model.mesh_quat[i]).T + model.mesh_pos[i], f
 
 
+def _simplifier():
+    try:
+        import fast_simplification  # the `perception` extra; only a rebuilt render model needs it
+    except ImportError:
+        raise ModuleNotFoundError("the twin's render meshes are decimated with fast-simplification: "
+                                  "pip install -e .[perception]", name="fast_simplification") from None
+    return fast_simplification
+
+
 def decimate(verts: np.ndarray, faces: np.ndarray, fraction: float, weld_m: float) -> tuple[np.ndarray, np.ndarray]:
-    import fast_simplification  # the `perception` extra; only a rebuilt render model needs it
+    fast_simplification = _simplifier()
 
     _, first, inverse = np.unique(np.round(verts / weld_m), axis=0, return_index=True, return_inverse=True)
     welded = inverse.reshape(-1)[faces]
@@ -163,7 +172,8 @@ def render_spec(scene: SceneConfig, cfg: RenderModelConfig) -> mujoco.MjSpec:
 
 
 def _render_cache_path(scene: SceneConfig, cfg: RenderModelConfig, extra: bytes) -> Path:
-    h = hashlib.sha256(f"{mujoco.__version__}|{scene!r}|{cfg!r}|{version('fast-simplification')}".encode())
+    simplifier = version("fast-simplification") if cfg.decimate else "-"
+    h = hashlib.sha256(f"{mujoco.__version__}|{scene!r}|{cfg!r}|{simplifier}".encode())
     for part in (Path(arm_mjcf_path()).read_bytes(), Path(__file__).read_bytes(), extra):
         h.update(part)
     # The physics cache's key covers scene.py; its folder is the project's cache folder.
@@ -173,6 +183,8 @@ def _render_cache_path(scene: SceneConfig, cfg: RenderModelConfig, extra: bytes)
 
 def cached_compile(spec_fn, scene: SceneConfig, cfg: RenderModelConfig, extra: bytes = b"") -> mujoco.MjModel:
     """Compile `spec_fn()` once per key; later calls load the MJB (decimation takes seconds)."""
+    if cfg.decimate:
+        _simplifier()
     path = _render_cache_path(scene, cfg, extra)
     if path.exists():
         try:
