@@ -1,30 +1,66 @@
 """The robot's view of the twin: what an SO-101 with its cameras would know at a tick.
 
 Joints and the grasp point (forward kinematics) are what the arm has. The object comes from the
-perception source: `truth` (the simulator's object position and grasp contact, a privileged
-stand-in that every table using it names) or the orange estimator on rendered camera frames.
+perception source:
+- `estimator`: the orange estimator (`cerevla_data.perception`) on the twin's rendered front
+  and wrist frames, with the twin's own camera calibrations: what the arm will have;
+- `truth`: the simulator's object position and grasp contact, a privileged stand-in for fast
+  state-only work that every table using it names.
 The twin's true observation rides along in `RobotObs.sim` for the expert and named stand-ins.
 """
 
 from __future__ import annotations
 
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.sim.twin import Observation
+import numpy as np
 
-PERCEPTION_SOURCES = ("truth",)
+from cerevla_data.execution.observation import RobotObs
+from cerevla_data.sim.twin import Observation, Twin
+
+PERCEPTION_SOURCES = ("truth", "estimator")
+DEFAULT_IMAGE_SIZE = (320, 240)  # (width, height) rendered per camera for live perception
 
 
 class TwinView:
-    """`view(observation) -> RobotObs` for one perception source."""
+    """`view(observation) -> RobotObs` for one perception source on one twin."""
 
-    def __init__(self, source: str = "truth"):
+    def __init__(self, twin: Twin | None = None, source: str = "truth", image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
         if source not in PERCEPTION_SOURCES:
             raise ValueError(f"unknown perception source {source!r}; known: {', '.join(PERCEPTION_SOURCES)}")
-        self.source = source
+        if source != "truth" and twin is None:
+            raise ValueError("the estimator renders the twin's cameras: give the twin")
+        self.twin, self.source, self.image_size = twin, source, tuple(image_size)
+        self._cameras = self._estimator = None
 
     def reset(self, seed: int) -> None:
-        """Start an episode (a perception source may keep state across ticks)."""
+        """Start an episode (the view keeps no state across ticks)."""
 
     def __call__(self, o: Observation) -> RobotObs:
+        if self.source == "truth":
+            return self._truth(o)
+        return self._estimated(o)
+
+    def _truth(self, o: Observation) -> RobotObs:
+        orange = o.env_state[:3].astype(np.float32)
+        perception = np.concatenate([orange, [1.0], orange, [1.0], [float(o.grasped)]]).astype(np.float32)
         return RobotObs(o.joints.copy(), o.as_dict(), o.eef_pos.copy(), o.env_state.copy(), int(o.stage),
-                        bool(o.grasped), None, o)
+                        bool(o.grasped), perception, o)
+
+    def _estimated(self, o: Observation) -> RobotObs:
+        if self._cameras is None:
+            from cerevla_data.perception.orange import OrangeEstimator
+            from cerevla_data.perception.twin import twin_perception_config
+            from cerevla_data.sim.render import TwinCameras
+
+            w, h = self.image_size
+            self._cameras = TwinCameras(width=w, height=h, scene=self.twin.task.scene)
+            self._estimator = OrangeEstimator(twin_perception_config(self._cameras, self.twin.task.scene))
+        images = self._cameras.render(self.twin.physics.data)
+        est = self._estimator.estimate(images, o.joints)
+        raw = {**o.as_dict(), **images}
+        return RobotObs(o.joints.copy(), raw, o.eef_pos.copy(), self._estimator.env_state(est),
+                        self._estimator.stage(est), est.held, est.features(), o)
+
+    def close(self) -> None:
+        if self._cameras is not None:
+            self._cameras.close()
+            self._cameras = None
