@@ -43,6 +43,7 @@ FEATURE_CANDIDATES: dict[str, tuple[str, ...]] = {
     "stage": ("stage",),
     "eef_pos": ("observation.eef_pos", "eef_pos"),
     "env_state": ("observation.environment_state", "environment_state"),
+    "perception": ("observation.perception", "perception"),
     "sim_state": ("sim_state",),
     "expert_chunk": ("expert_chunk",),
     "nominal_chunk": ("nominal_chunk",),
@@ -64,7 +65,8 @@ FRAMES_VECTORS: dict[str, pa.DataType] = {
     "action_nominal": pa.float32(),
     "action_native": pa.float32(),
     "eef_pos": pa.float32(),
-    "env_state": pa.float32(),  # twin: orange xyz, basket xyz
+    "env_state": pa.float32(),  # the robot's view: perceived orange xyz (NaN unseen), basket goal xyz
+    "perception": pa.float32(),  # the estimator's 9 features (cerevla_data.perception.orange.PERCEPTION_NAMES)
     "sim_state": pa.float64(),  # mjSTATE_INTEGRATION before the tick's action
     "expert_chunk": pa.float32(),  # flattened (chunk, action_dim)
     "nominal_chunk": pa.float32(),  # the current plan shifted to this tick, zero-padded, flattened

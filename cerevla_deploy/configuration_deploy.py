@@ -24,6 +24,7 @@ from cerevla_data.execution.modes import MODES, ExecutionMode
 from cerevla_data.execution.safety import GRIPPER_MAX_STEP, MAX_STEP
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.residual import NoisyExpertConfig
+from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, PERCEPTION_DEFAULT, check_source
 
 
 # ----------------------------------------------------------------------------------------- robot
@@ -48,6 +49,10 @@ class SimRobotConfig(RobotConfig):
     task: str = "so101_orange_basket"
     seed: int = 0  # episode seed (initial orange position, nominal and residual noise)
     stop_on_success: bool = True
+    # Where the robot's view of the orange comes from: `estimator` (the twin's rendered cameras,
+    # what the arm has), `truth` (the simulator's, a named stand-in) or `error_model:FILE`.
+    perception: str = PERCEPTION_DEFAULT
+    image_size: list[int] = field(default_factory=lambda: list(DEFAULT_IMAGE_SIZE))  # width, height
 
 
 @RobotConfig.register_subclass("so101_follower")
@@ -68,6 +73,8 @@ class SO101RobotConfig(RobotConfig):
     forward_kinematics: bool = True
     # LeRobot camera configs, e.g. '{front: {type: opencv, index_or_path: 0, width: 640, height: 480, fps: 30}}'
     cameras: dict = field(default_factory=dict)
+    # The estimator's config (`cerevla-deploy calibrate-camera --out`): the orange from the cameras
+    perception: str | None = None
 
 
 # ---------------------------------------------------------------------------------------- models
@@ -235,6 +242,12 @@ class DeployConfig:
         if self.h5 and not Path(self.h5).is_file():
             raise InputError(self.h5, "no such file")
         self._validate_safety()
+        if self.is_sim:
+            check_source(self.robot.perception)
+            if len(self.robot.image_size) != 2 or min(self.robot.image_size) < 16:
+                raise InputError(None, f"--robot.image_size must be [width, height] of at least 16, got {self.robot.image_size}")
+        elif self.robot.perception is not None and not Path(self.robot.perception).is_file():
+            raise InputError(self.robot.perception, "no such perception config (write one with `cerevla-deploy calibrate-camera`)")
         if self.threads < 0:
             raise InputError(None, f"--threads must be 0 (leave) or positive, got {self.threads}")
         if self.log.queue_size < 1:

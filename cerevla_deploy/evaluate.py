@@ -31,6 +31,7 @@ from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks import TASKS
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.report import GOVERNED, write_report
@@ -56,6 +57,7 @@ class EvalConfig:
     h5: str | None
     h1: str | None
     governor: GovernorConfig
+    perception: str = PERCEPTION_DEFAULT
 
 
 class _Worker:
@@ -63,10 +65,10 @@ class _Worker:
 
     def __init__(self, cfg: EvalConfig):
         self.twin = Twin(cfg.task)
-        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
+        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor, perception=cfg.perception) if cfg.h5 else None
         if evaluator is not None:
             evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
-        self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator)
+        self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator, view=TwinView(self.twin, cfg.perception))
 
     def run(self, mode: str, seed: int) -> dict:
         res = self.runner.run(seed, mode, record=True, record_expert=False)
@@ -165,9 +167,10 @@ def handle(args: argparse.Namespace) -> dict:
     config = _governor_config(args, thresholds)
     if any(math.isnan(v) for v in asdict(config).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
-    cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config)
+    cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config,
+                     check_source(args.perception))
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
-        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config).h1_spec)
+        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config, perception=cfg.perception).h1_spec)
     local = anchor_metrics(args.labels, cfg.h5, config, thresholds) if args.labels is not None else None
 
     seeds = range(args.seed, args.seed + args.episodes)
@@ -176,7 +179,10 @@ def handle(args: argparse.Namespace) -> dict:
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
-        "nominal: the scripted VLA stand-in (`cerevla_data.sim.policies.ScriptedNominal`)",
+        "nominal: the scripted VLA stand-in (`cerevla_data.sim.policies.ScriptedNominal`), planning from the robot's view",
+        f"perception: `{cfg.perception}`" + {"truth": " (a privileged STAND-IN: the simulator's orange position and grasp)",
+                                             "estimator": " (the orange estimator on the twin's rendered cameras)"}.get(
+            cfg.perception, " (a calibrated error model standing in for the rendered estimator)"),
     ]
     if residual is not None:
         setup.append(f"residual `{residual['source']}`" + (" (a privileged STAND-IN for FRR: the expert's correction plus "
@@ -187,7 +193,7 @@ def handle(args: argparse.Namespace) -> dict:
     summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
                    governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
-                   else residual["stand_in"])
+                   else residual["stand_in"], perception=cfg.perception)
     if not args.json:
         print((args.out / "report.md").read_text())
     return summary
@@ -202,6 +208,9 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--h5", type=Path, help="h5.json (or its folder) from `cerevla-models fit-h5`; needed by cerevla")
     p.add_argument("--h1", help="H1 provider spec: geometric | rssm:DIR (default: the H5 artifact's)")
+    p.add_argument("--perception", default=PERCEPTION_DEFAULT,
+                   help="the robot's view of the orange: estimator (rendered cameras), truth (the simulator's, a "
+                        "named stand-in) or error_model:FILE (a calibrated stand-in for the estimator)")
     p.add_argument("--residual", help=f"residual of the frr modes and cerevla: frr:DIR (a trained FRR) or {STAND_IN} "
                                       "(the privileged stand-in, named in the report)")
     p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")

@@ -51,12 +51,13 @@ class SimRobot(Robot):
     name = "sim"
     is_sim = True
 
-    def __init__(self, twin=None, seed: int = 0, task: str = "so101_orange_basket", view=None):
+    def __init__(self, twin=None, seed: int = 0, task: str = "so101_orange_basket", perception: str = "truth",
+                 image_size: tuple[int, int] | None = None):
         from cerevla_data.sim.twin import Twin
-        from cerevla_data.sim.view import TwinView
+        from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, TwinView
 
         self.twin = twin if twin is not None else Twin(task)
-        self.view = view or TwinView()
+        self.view = TwinView(self.twin, perception, image_size or DEFAULT_IMAGE_SIZE)
         self.seed = seed
         self._obs = None
         self.connected = False
@@ -90,11 +91,17 @@ class LeRobotFollower(Robot):
     `connect()` never runs LeRobot's interactive calibration: an arm without a matching
     calibration file is an error (run `lerobot-calibrate` first). `disconnect()` is LeRobot's,
     which disables torque when `disable_torque_on_disconnect` (the default) is set.
+
+    With an `OrangeEstimator` (`--robot.perception=CONFIG.json`), every observation runs it on the
+    robot's camera frames (LeRobot returns them under the camera names): the perceived orange and
+    the configured basket goal fill `env_state`, the perceived stage and grasp `stage` and `held`,
+    and the estimate's features `perception`. Without it those stay None and the governor's
+    fail-closed rule vetoes every correction.
     """
 
     name = "so101_follower"
 
-    def __init__(self, robot, forward_kinematics: bool = False):
+    def __init__(self, robot, forward_kinematics: bool = False, estimator=None):
         self.robot = robot
         self.use_degrees = bool(getattr(getattr(robot, "config", None), "use_degrees", False))
         missing = [k for k in ACTION_NAMES if k not in robot.action_features]
@@ -103,6 +110,9 @@ class LeRobotFollower(Robot):
         self._fk = None
         if forward_kinematics and not self.use_degrees:
             self._fk = _TwinKinematics()
+        if estimator is not None and self.use_degrees:
+            raise InputError(None, "--robot.perception needs --robot.use_degrees=false (the twin's calibration ranges)")
+        self.estimator = estimator
 
     @classmethod
     def from_config(cls, cfg) -> "LeRobotFollower":
@@ -135,7 +145,9 @@ class LeRobotFollower(Robot):
             from pathlib import Path
 
             kwargs["calibration_dir"] = Path(cfg.calibration_dir)
-        return cls(SO101Follower(SO101FollowerConfig(**kwargs)), forward_kinematics=cfg.forward_kinematics)
+        estimator = _estimator(cfg.perception, cameras) if cfg.perception else None
+        return cls(SO101Follower(SO101FollowerConfig(**kwargs)), forward_kinematics=cfg.forward_kinematics,
+                   estimator=estimator)
 
     def connect(self) -> None:
         self.robot.connect(calibrate=False)
@@ -148,8 +160,13 @@ class LeRobotFollower(Robot):
     def get_observation(self) -> RobotObs:
         raw = self.robot.get_observation()
         state = np.array([raw[k] for k in ACTION_NAMES], dtype=np.float64)
-        eef = self._fk(state) if self._fk is not None and np.all(np.isfinite(state)) else None
-        return RobotObs(state, raw, eef_pos=eef)
+        finite = bool(np.all(np.isfinite(state)))
+        eef = self._fk(state) if self._fk is not None and finite else None
+        if self.estimator is None or not finite:
+            return RobotObs(state, raw, eef_pos=eef)
+        est = self.estimator.estimate(raw, state)
+        return RobotObs(state, raw, eef, self.estimator.env_state(est), self.estimator.stage(est), est.held,
+                        est.features())
 
     def send_action(self, goal: np.ndarray) -> np.ndarray:
         sent = self.robot.send_action({k: float(v) for k, v in zip(ACTION_NAMES, goal)})
@@ -158,6 +175,24 @@ class LeRobotFollower(Robot):
     def disconnect(self) -> None:
         if self.robot.is_connected:
             self.robot.disconnect()
+
+
+def _estimator(path: str, cameras: dict):
+    """The orange estimator of a perception config whose cameras the robot has, at their size."""
+    from cerevla_data.perception.config import read_config
+    from cerevla_data.perception.orange import OrangeEstimator
+
+    config = read_config(path)
+    for name, calib in config.cameras.items():
+        cam = cameras.get(name)
+        if cam is None:
+            raise InputError(path, f"camera {name!r} of the perception config is not in --robot.cameras "
+                                   f"({', '.join(cameras) or 'none configured'})")
+        size = (getattr(cam, "width", None), getattr(cam, "height", None))
+        if None not in size and size != (calib.width, calib.height):
+            raise InputError(path, f"camera {name!r} is calibrated at {calib.width}x{calib.height}, "
+                                   f"--robot.cameras gives {size[0]}x{size[1]}")
+    return OrangeEstimator(config)
 
 
 class _TwinKinematics:
@@ -182,7 +217,7 @@ def make_robot(cfg) -> Robot:
 
     if isinstance(cfg, SimRobotConfig):
         try:
-            return SimRobot(seed=cfg.seed, task=cfg.task)
+            return SimRobot(seed=cfg.seed, task=cfg.task, perception=cfg.perception, image_size=tuple(cfg.image_size))
         except (KeyError, ValueError) as err:
             raise InputError(None, f"--robot.task: {err}") from None
     if isinstance(cfg, SO101RobotConfig):

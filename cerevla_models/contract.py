@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from cerevla_data.errors import InputError
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
+from cerevla_data.sim.view import perception_kind
 
 CONTRACT_KEYS = ("h1", "k", "eps", "time_limit", "perception", "frames")
 
@@ -54,9 +55,10 @@ def check(contract: dict[str, Any] | None, path: str | Path, **run: Any) -> dict
     out = dict(run)
     for key, value in run.items():
         want = contract.get(key)
+        same = perception_kind if key == "perception" else (lambda v: v)  # an error model stands in for the estimator
         if value is None:
             out[key] = want
-        elif want is not None and value != want:
+        elif want is not None and same(value) != same(want):
             raise InputError(path, f"H5 was fitted on features made with {key}={want!r}; this run has {key}={value!r} "
                                    f"(fit an H5 on labels made the same way, or run with {key}={want!r})")
     return out

@@ -8,6 +8,7 @@ from typing import Any
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.execution.modes import SOURCE_MODES
+from cerevla_data.sim.view import PERCEPTION_DEFAULT
 from cerevla_data.sim.tasks import TASKS
 
 
@@ -32,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue a dataset collected with the same task, mode and seed up to N episodes")
     p.add_argument("--commit-every", type=int, default=50, metavar="K",
                    help="finalize and commit the dataset every K episodes (what a killed run keeps; default 50)")
+    p.add_argument("--perception", default=PERCEPTION_DEFAULT, metavar="SOURCE",
+                   help="the robot's view of the orange, which the nominal, FRR and the recorded "
+                        "observation.environment_state / observation.perception read: estimator (the twin's rendered "
+                        "cameras, default), truth (the simulator's, a named stand-in) or error_model:FILE")
     p.add_argument("--cameras", type=_names, default=(), metavar="NAMES",
                    help="render these twin cameras into videos, e.g. front,wrist (default: none, state-only)")
     p.add_argument("--image-size", type=_size, default=(640, 480), metavar="WxH",
@@ -56,7 +61,7 @@ def handle(args: argparse.Namespace) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
     s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual,
-                args.cameras, args.image_size)
+                args.cameras, args.image_size, args.perception)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

@@ -33,17 +33,19 @@ from cerevla_data.execution.sources import describe
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks import TASKS
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 
 SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
 # What a resumed dataset must share with the run that continues it.
-SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "cameras")
+SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras")
 
 
 def _spec(task: str, mode: str, seed: int, runner: Runner, cameras: Sequence[str] = (),
           image_size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
     residual = describe(runner.residual) if MODES[mode].residual else None
-    spec = {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual}
+    spec = {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual,
+            "perception": runner.view.source}
     if cameras:  # which twin cameras were rendered (from each frame's sim_state), at what size
         spec["cameras"] = {"names": list(cameras), "width": image_size[0], "height": image_size[1]}
     return spec
@@ -147,12 +149,14 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
             commit_every: int = 50, residual: str | None = None, cameras: Sequence[str] = (),
-            image_size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
+            image_size: tuple[int, int] = (640, 480), perception: str = PERCEPTION_DEFAULT) -> dict[str, Any]:
     """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
     residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes. `cameras` (e.g.
-    ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h)."""
+    ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h).
+    `perception` is the robot's view of the orange (`cerevla_data.sim.view`)."""
     started = time.perf_counter()
     _check_args(task, mode, episodes, seed, commit_every, residual)
+    check_source(perception)
     renderer = twin_cameras(cameras, image_size)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -160,7 +164,7 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
     twin = Twin(task)
-    runner = Runner(twin, residual if MODES[mode].residual else None)
+    runner = Runner(twin, residual if MODES[mode].residual else None, view=TwinView(twin, perception))
     spec = _spec(task, mode, seed, runner, cameras, image_size)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:

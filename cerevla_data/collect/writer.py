@@ -16,6 +16,7 @@ import numpy as np
 
 from cerevla_data.atomic import write_json
 from cerevla_data.errors import InputError
+from cerevla_data.perception.orange import PERCEPTION_NAMES
 from cerevla_data.sim.rollout import EpisodeResult
 from cerevla_data.sim.units import ACTION_NAMES
 from cerevla_data.tables import image_key
@@ -45,6 +46,7 @@ def features(sim_state_size: int, expert_chunk_size: int, cameras: Sequence[str]
         "stage": f("int64", 1),
         "observation.eef_pos": f("float32", 3, XYZ),
         "observation.environment_state": f("float32", 6, [f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ]),
+        "observation.perception": f("float32", len(PERCEPTION_NAMES), list(PERCEPTION_NAMES)),
         # float64 on purpose: the labeller restores this exact mjSTATE_INTEGRATION vector.
         "sim_state": f("float64", sim_state_size),
         "expert_chunk": f("float32", expert_chunk_size),
@@ -79,6 +81,7 @@ def episode_frames(result: EpisodeResult, instruction: str, cameras=None) -> Ite
         "stage": one("stage", np.int64),
         "observation.eef_pos": vec("eef_pos", np.float32),
         "observation.environment_state": vec("env_state", np.float32),
+        "observation.perception": vec("perception", np.float32),
         "sim_state": vec("sim_state", np.float64),
         "expert_chunk": vec("expert_chunk", np.float32),
         "nominal_chunk": vec("nominal_chunk", np.float32),

@@ -246,8 +246,20 @@ class _Stream:
         self.out, self.out_rows = [], 0
 
 
+def _perception(meta: DatasetMeta) -> dict[str, str]:
+    """The dataset's perception source (where its environment_state came from) when a
+    `cerevla-data collect` sidecar says; collect datasets without the key predate perception:
+    the simulator's truth."""
+    try:
+        sidecar = json.loads((meta.root / "meta" / "cerevla.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return {"cerevla.perception": str(sidecar.get("perception", "truth"))} if isinstance(sidecar, dict) else {}
+
+
 def _provenance(meta: DatasetMeta, mapping: Mapping) -> dict[str, str]:
     return {
+        **_perception(meta),
         "cerevla.table": "frames",
         "cerevla.source": str(meta.root.resolve()),
         "cerevla.codebase_version": meta.version,

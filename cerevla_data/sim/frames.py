@@ -12,7 +12,7 @@ import polars as pl
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 
-VECTOR_COLUMNS = ("state", "action", "action_nominal", "action_native", "eef_pos", "env_state", "sim_state")
+VECTOR_COLUMNS = ("state", "action", "action_nominal", "action_native", "eef_pos", "env_state", "perception", "sim_state")
 CHUNK_COLUMNS = ("expert_chunk", "nominal_chunk")
 
 

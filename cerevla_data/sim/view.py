@@ -17,7 +17,25 @@ from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.twin import Observation, Twin
 
 PERCEPTION_SOURCES = ("truth", "estimator")
+PERCEPTION_DEFAULT = "estimator"  # what the arm will have; `truth` only by name
 DEFAULT_IMAGE_SIZE = (320, 240)  # (width, height) rendered per camera for live perception
+
+
+def check_source(source: str) -> str:
+    """`source` if it names a perception source, else InputError (one line)."""
+    from cerevla_data.errors import InputError
+
+    if source.partition(":")[0] not in PERCEPTION_SOURCES:
+        raise InputError(None, f"unknown perception source {source!r}; known: {', '.join(PERCEPTION_SOURCES)}")
+    return source
+
+
+def perception_kind(source: str | None) -> str | None:
+    """What a source stands for in a feature contract: `truth` or `estimator` (an error model of
+    the estimator stands in for it)."""
+    if source is None:
+        return None
+    return "estimator" if source.partition(":")[0] == "error_model" else source
 
 
 class TwinView:
