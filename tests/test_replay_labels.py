@@ -78,3 +78,74 @@ def test_dead_band(rep):
     _, toward, _, hold = _prefixes(rep, 0)
     big = _label(rep, toward, hold, APPROACH, eps=10.0)
     assert big["label"][0] == 0 and big["delta_u"][0] > 0
+
+
+# -- the rollout kernel against the Python path ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def recorded():
+    """Anchor inputs (X_t, native, nominal, stage) of two recorded twin episodes."""
+    from cerevla_data.labels.anchors import select_anchors
+    from cerevla_data.labels.job import _episode_arrays
+    from cerevla_data.labels.replay import anchor_inputs
+    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.sim.twin import Twin
+
+    frames = frames_from_runs(Twin(), [0, 1], max_ticks=120)
+    parts = []
+    for (e,), rows in select_anchors(frames).group_by("episode_index", maintain_order=True):
+        ep = _episode_arrays(frames.filter(episode_index=e).sort("frame_index"))
+        parts.append((*anchor_inputs(ep, rows["frame_index"].to_numpy(), K), rows["stage"].to_numpy()))
+    return [np.concatenate(p) for p in zip(*parts)]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_rollout_kernel_equals_the_python_path_bit_for_bit(rep, recorded, threads):
+    from cerevla_data.labels.replay import RolloutReplayer, label_anchors
+
+    states, native, nominal, stages = recorded
+    assert len(states) > 100
+    cfg = LabelConfig(k=K)
+    ref = label_anchors(rep, states, native, nominal, stages, cfg)
+    got = label_anchors(RolloutReplayer(cfg.task, threads), states, native, nominal, stages, cfg)
+    for key in ref:
+        assert np.array_equal(ref[key], got[key]), key
+    assert set(np.unique(ref["label"])) == {-1, 0, 1}
+
+
+def test_rollout_kernel_passes_applied_forces_and_steps_on_after_a_warning(rep):
+    """Snapshot inputs rollout would zero (applied forces) reach it; a branch that rollout stops at a
+    MuJoCo warning (it repeats the state) is replayed by the Python path, which steps on."""
+    import mujoco
+
+    from cerevla_data.labels.replay import RolloutReplayer, state_columns
+
+    S = mujoco.mjtState
+    cols = {b: state_columns(rep.model, int(b)) for b in (S.mjSTATE_QVEL, S.mjSTATE_QFRC_APPLIED, S.mjSTATE_XFRC_APPLIED)}
+    obs = rep.twin.reset(0)
+    states = np.repeat(rep.twin.physics.get_state()[None], 4, axis=0)
+    states[1, cols[S.mjSTATE_QFRC_APPLIED][0]] = 0.2  # N m on the shoulder
+    orange = rep.model.body("orange").id
+    states[2, cols[S.mjSTATE_XFRC_APPLIED][6 * orange]] = 2.0  # N on the orange, along x
+    states[3, cols[S.mjSTATE_QVEL][0]] = 1e11  # unstable: MuJoCo warns in the first step
+    ctrl = rep.to_ctrl(np.repeat(obs.joints[None, None], len(states), axis=0).repeat(K, axis=1))
+    ref = rep.relations(states, ctrl)
+    assert not np.array_equal(ref[1], ref[0]) and not np.array_equal(ref[2], ref[0])
+    assert np.array_equal(RolloutReplayer(rep.twin.task.name, 2).relations(states, ctrl), ref)
+
+
+def test_state_columns_pick_the_components_mj_getState_returns(rep):
+    import mujoco
+
+    from cerevla_data.labels.replay import FULLPHYSICS, state_columns
+    from cerevla_data.sim.physics import STATE_SPEC
+
+    m, d = rep.model, rep.data
+    rep.twin.reset(3)
+    d.qfrc_applied[:] = np.arange(m.nv)
+    full = np.empty(mujoco.mj_stateSize(m, STATE_SPEC))
+    mujoco.mj_getState(m, d, full, STATE_SPEC)
+    for spec in (FULLPHYSICS, int(mujoco.mjtState.mjSTATE_WARMSTART), int(mujoco.mjtState.mjSTATE_USER)):
+        part = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, part, spec)
+        assert np.array_equal(full[state_columns(m, spec)], part)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from cerevla_data.cli.anchors import add_anchor_flags, anchor_config
 from cerevla_data.cli.runner import add_common
+from cerevla_data.errors import InputError
 from cerevla_data.labels.job import JobConfig, run as run_job
 from cerevla_data.labels.replay import LabelConfig
 
@@ -23,7 +24,10 @@ def register(sub) -> None:
     p.add_argument("--eps", type=float, default=LabelConfig().eps, help="dead band on delta_u, metres (default 1 mm)")
     p.add_argument("--task", default=LabelConfig().task, help="twin task the snapshots come from")
     p.add_argument("--h1", default="geometric", help="H1 provider: geometric | rssm:DIR")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: cores)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="replay threads per process (default: the cores available to this process / workers)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes (or Ray tasks in flight); threads already use one machine's cores")
     p.add_argument("--executor", choices=("local", "ray"), default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--resume", action="store_true", help="keep finished shards of an interrupted run")
@@ -35,10 +39,17 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def available_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def run(args) -> dict:
+    if args.workers < 1 or (args.threads is not None and args.threads < 1):
+        raise InputError(None, f"--workers and --threads must be >= 1, got {args.workers} and {args.threads}")
+    threads = args.threads or max(1, available_cores() // args.workers)
     cfg = JobConfig(
         label=LabelConfig(k=args.k, eps=args.eps, task=args.task), anchors=anchor_config(args), h1=args.h1,
-        workers=args.workers, executor=args.executor, address=args.address, resume=args.resume,
+        workers=args.workers, threads=threads, executor=args.executor, address=args.address, resume=args.resume,
         audit=args.audit, features_only=args.features_only,
     )
     s = run_job(args.source, args.out, cfg)

@@ -1,47 +1,47 @@
-"""Where episode shards are labelled: in this process, a local process pool, or Ray tasks.
+"""Where blocks of anchors are labelled: in this process, a local process pool, or Ray tasks.
 
-Each worker process builds one Replayer (one MuJoCo model) and keeps it. Results come back to
-the caller, which writes the shards, so the output does not depend on who computed what.
+Inside a process the kernel runs a block's branches on its own threads (`mujoco.rollout`), so
+one process uses the cores of one machine; processes and Ray are for going beyond it. Each
+worker process builds one replayer (one MuJoCo model) and keeps it. Results come back to the
+caller, which writes the shards, so the output does not depend on who computed what.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 from cerevla_data.errors import InputError
-from cerevla_data.labels.replay import LabelConfig, Replayer, label_episode
+from cerevla_data.labels.replay import LabelConfig, Replayer, label_anchors, make_replayer
 
-_REPLAYER: dict[str, Replayer] = {}
-
-
-def _replayer(task: str) -> Replayer:
-    if task not in _REPLAYER:
-        _REPLAYER[task] = Replayer(task)
-    return _REPLAYER[task]
+_REPLAYER: dict[tuple[str, int], Replayer] = {}
 
 
-def run_shard(job: dict[str, Any]) -> tuple[int, dict]:
+def _replayer(task: str, threads: int) -> Replayer:
+    if (task, threads) not in _REPLAYER:
+        _REPLAYER[(task, threads)] = make_replayer(task, threads)
+    return _REPLAYER[(task, threads)]
+
+
+def run_block(job: dict[str, Any]) -> tuple[int, dict]:
     cfg: LabelConfig = job["cfg"]
-    out = label_episode(_replayer(cfg.task), job["arrays"], job["rows"], job["stages"], cfg)
-    return job["episode_index"], out
+    rep = _replayer(cfg.task, job["threads"])
+    return job["block"], label_anchors(rep, job["states"], job["native"], job["nominal"], job["stages"], cfg)
 
 
-def run_local(jobs: list[dict], workers: int) -> Iterator[tuple[int, dict]]:
-    if not jobs:
-        return
+def run_local(jobs: Iterable[dict], workers: int, task: str, threads: int) -> Iterator[tuple[int, dict]]:
+    """Blocks in this process, or in `workers` spawned processes; `jobs` is consumed lazily."""
     if workers <= 1:
-        yield from map(run_shard, jobs)
+        yield from map(run_block, jobs)
         return
     # spawn, not fork: the parent runs polars' thread pool, and forking threads can deadlock.
     ctx = multiprocessing.get_context("spawn")
-    task = jobs[0]["cfg"].task
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_replayer, initargs=(task,)) as pool:
-        # Keep a bounded number of shards in flight: episode arrays are not small.
-        pending, todo = set(), iter(jobs)
-        for job in todo:
-            pending.add(pool.submit(run_shard, job))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_replayer, initargs=(task, threads)) as pool:
+        # Keep a bounded number of blocks in flight: their arrays are not small.
+        pending = set()
+        for job in jobs:
+            pending.add(pool.submit(run_block, job))
             if len(pending) >= 2 * workers:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 yield from (f.result() for f in done)
@@ -49,7 +49,7 @@ def run_local(jobs: list[dict], workers: int) -> Iterator[tuple[int, dict]]:
             yield f.result()
 
 
-def run_ray(jobs: list[dict], workers: int, address: str | None) -> Iterator[tuple[int, dict]]:
+def run_ray(jobs: Iterable[dict], workers: int, threads: int, address: str | None) -> Iterator[tuple[int, dict]]:
     try:
         import ray
     except ImportError:
@@ -58,8 +58,8 @@ def run_ray(jobs: list[dict], workers: int, address: str | None) -> Iterator[tup
         if address:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
         else:
-            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
-    task = ray.remote(run_shard)
+            ray.init(num_cpus=max(1, workers) * threads, include_dashboard=False, log_to_driver=False)
+    task = ray.remote(num_cpus=threads)(run_block)
     pending = [task.remote(job) for job in jobs]
     while pending:
         done, pending = ray.wait(pending, num_returns=1)

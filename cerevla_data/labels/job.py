@@ -1,9 +1,11 @@
 """`cerevla-data label`: convert -> anchors -> replays -> features -> labels.parquet.
 
 Work happens in `<out>.work/`: the frames table (when the input is a LeRobot dataset), the
-anchors, and one shard per episode, each written atomically. `--resume` keeps the shards whose
+anchors, and one shard per episode, each written atomically. The episodes still to label are
+grouped into blocks of about BLOCK_ANCHORS anchors (consecutive episodes): a block is one kernel
+call on all threads, or one task for a worker process. `--resume` keeps the shards whose
 configuration matches and labels only the missing episodes; the final table is assembled in
-(episode, frame) order, so it is byte-identical whatever the worker count, executor or
+(episode, frame) order, so it is byte-identical whatever the thread or worker count, executor or
 interruptions.
 """
 
@@ -26,12 +28,13 @@ from cerevla_data import __version__
 from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import AnchorConfig, select_anchors
-from cerevla_data.labels.executors import run_local, run_ray
-from cerevla_data.labels.replay import LabelConfig, Replayer
+from cerevla_data.labels.executors import _replayer, run_local, run_ray
+from cerevla_data.labels.replay import LabelConfig, Replayer, anchor_inputs
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
 from cerevla_data.tables_io import read_table
 
 REPLAY_COLUMNS = ("sim_state", "action", "action_native", "action_nominal")
+BLOCK_ANCHORS = 256  # per kernel call: a few seconds of one core's physics, the unit of resume
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,7 @@ class JobConfig:
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     h1: str = "geometric"
     workers: int = 1
+    threads: int = 1
     executor: str = "local"
     address: str | None = None
     resume: bool = False
@@ -92,7 +96,52 @@ def _check_replayable(frames: pl.DataFrame, path: Path, rep_state_size: int) -> 
 
 
 def _episode_arrays(ep: pl.DataFrame) -> dict[str, np.ndarray]:
-    return {c: np.array(ep[c].to_list(), dtype=np.float64) for c in REPLAY_COLUMNS}
+    return {c: np.asarray(ep[c].explode().to_numpy(), dtype=np.float64).reshape(ep.height, -1) for c in REPLAY_COLUMNS}
+
+
+def _blocks(pending: list[tuple[int, pl.DataFrame]]) -> list[list[tuple[int, pl.DataFrame]]]:
+    """Consecutive (episode, anchors) groups; a block closes once it holds BLOCK_ANCHORS anchors."""
+    blocks, size = [], BLOCK_ANCHORS
+    for item in pending:
+        if size >= BLOCK_ANCHORS:
+            blocks.append([])
+            size = 0
+        blocks[-1].append(item)
+        size += item[1].height
+    return blocks
+
+
+def _block_job(i: int, block: list[tuple[int, pl.DataFrame]], episodes: dict, cfg: JobConfig) -> dict:
+    parts = []
+    for e, rows in block:
+        ep = episodes[(e,)]
+        parts.append(anchor_inputs(_episode_arrays(ep), rows["frame_index"].to_numpy() - ep["frame_index"][0], cfg.label.k))
+    states, native, nominal = (np.concatenate(p) for p in zip(*parts))
+    stages = np.concatenate([rows["stage"].to_numpy() for _, rows in block])
+    return {"block": i, "states": states, "native": native, "nominal": nominal, "stages": stages,
+            "cfg": cfg.label, "threads": cfg.threads}
+
+
+def _label_shards(pending: list[tuple[int, pl.DataFrame]], episodes: dict, shards: Path, cfg: JobConfig) -> None:
+    """Label the pending (episode, anchors) groups block by block; one shard file per episode."""
+    shards.mkdir(exist_ok=True)
+    blocks = _blocks(pending)
+    if not blocks:
+        return
+    jobs = (_block_job(i, b, episodes, cfg) for i, b in enumerate(blocks))
+    if cfg.executor == "ray":
+        results = run_ray(jobs, cfg.workers, cfg.threads, cfg.address)
+    else:
+        results = run_local(jobs, cfg.workers, cfg.label.task, cfg.threads)
+    with tqdm(total=sum(rows.height for _, rows in pending), desc="label", unit="anchor", disable=None) as bar:
+        for i, res in results:
+            at = 0
+            for e, rows in blocks[i]:
+                part = (pl.Series(c, v[at : at + rows.height]) for c, v in res.items())
+                shard = rows.with_columns(pl.lit(cfg.label.k, pl.Int32).alias("k"), *part)
+                write_parquet(shard.to_arrow(), shards / f"episode_{e:06d}.parquet")
+                at += rows.height
+            bar.update(at)
 
 
 def run(source: Path, out: Path, cfg: JobConfig) -> dict:
@@ -112,7 +161,7 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
         shutil.rmtree(work)
         return {"out": str(out), "rows": feats.height, "features_only": True, "seconds": round(time.perf_counter() - t0, 2)}
 
-    rep = Replayer(cfg.label.task)
+    rep = _replayer(cfg.label.task, cfg.threads)
     _check_replayable(frames, frames_path, rep.state_size)
     anchors = select_anchors(frames, cfg.anchors, str(frames_path))
     write_parquet(anchors.to_arrow(), work / "anchors.parquet")
@@ -124,26 +173,14 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
     write_json(identity, stamp)
 
     shards = work / "shards"
-    shards.mkdir(exist_ok=True)
     episodes = frames.sort("episode_index", "frame_index").partition_by("episode_index", as_dict=True)
-    jobs = []
-    for (e,), rows in anchors.group_by("episode_index", maintain_order=True):
-        if (shards / f"episode_{e:06d}.parquet").exists():
-            continue
-        ep = episodes[(e,)]
-        pos = rows["frame_index"].to_numpy() - ep["frame_index"][0]
-        jobs.append({"episode_index": e, "arrays": _episode_arrays(ep), "rows": pos,
-                     "stages": rows["stage"].to_numpy(), "cfg": cfg.label})
-    done_before = anchors["episode_index"].n_unique() - len(jobs)
+    keys = anchors.select("episode_index", "frame_index", "stage")
+    pending = [(e, rows) for (e,), rows in keys.group_by("episode_index", maintain_order=True)
+               if not (shards / f"episode_{e:06d}.parquet").exists()]
     t_replay = time.perf_counter()
-    results = run_ray(jobs, cfg.workers, cfg.address) if cfg.executor == "ray" else run_local(jobs, cfg.workers)
-    anchors_of = anchors.select("episode_index", "frame_index", "stage").partition_by("episode_index", as_dict=True)
-    for e, res in tqdm(results, total=len(jobs), desc="label", unit="episode", disable=None):
-        keys = anchors_of[(e,)]
-        shard = keys.with_columns(pl.lit(cfg.label.k, pl.Int32).alias("k"), *(pl.Series(c, v) for c, v in res.items()))
-        write_parquet(shard.to_arrow(), shards / f"episode_{e:06d}.parquet")
+    _label_shards(pending, episodes, shards, cfg)
     replay_s = time.perf_counter() - t_replay
-    labelled_now = int(anchors.filter(pl.col("episode_index").is_in([j["episode_index"] for j in jobs])).height)
+    labelled_now = sum(rows.height for _, rows in pending)
 
     labels = pl.concat([pl.read_parquet(p) for p in sorted(shards.glob("episode_*.parquet"))]) if anchors.height else None
     table = _assemble(labels, compute_features(frames, h1))
@@ -151,10 +188,13 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
     write_parquet(table.to_arrow(), out, {"cerevla.provenance": json.dumps({**_provenance(frames_path, cfg), "frames": identity["frames"]})})
     shutil.rmtree(work)
     counts = {str(k): int((table["label"] == k).sum()) for k in (-1, 0, 1)}
+    n_episodes = int(anchors["episode_index"].n_unique())
     return {
-        "out": str(out), "anchors": table.height, "labels": counts, "episodes": int(anchors["episode_index"].n_unique()),
-        "resumed_episodes": done_before, "anchors_per_s": round(labelled_now / replay_s, 1) if labelled_now else None,
-        "audit": audit, "workers": cfg.workers, "executor": cfg.executor, "seconds": round(time.perf_counter() - t0, 2),
+        "out": str(out), "anchors": table.height, "labels": counts, "episodes": n_episodes,
+        "resumed_episodes": n_episodes - len(pending),
+        "anchors_per_s": round(labelled_now / replay_s, 1) if labelled_now else None,
+        "audit": audit, "kernel": rep.kernel, "threads": cfg.threads, "workers": cfg.workers, "executor": cfg.executor,
+        "seconds": round(time.perf_counter() - t0, 2),
     }
 
 
