@@ -86,17 +86,12 @@ def test_dead_band(rep):
 def recorded():
     """Anchor inputs (X_t, native, nominal, stage) of two recorded twin episodes."""
     from cerevla_data.labels.anchors import select_anchors
-    from cerevla_data.labels.job import _episode_arrays
-    from cerevla_data.labels.replay import anchor_inputs
+    from cerevla_data.labels.job import anchor_batch, anchor_groups, partition_episodes
     from cerevla_data.sim.frames import frames_from_runs
     from cerevla_data.sim.twin import Twin
 
     frames = frames_from_runs(Twin(), [0, 1], max_ticks=120)
-    parts = []
-    for (e,), rows in select_anchors(frames).group_by("episode_index", maintain_order=True):
-        ep = _episode_arrays(frames.filter(episode_index=e).sort("frame_index"))
-        parts.append((*anchor_inputs(ep, rows["frame_index"].to_numpy(), K), rows["stage"].to_numpy()))
-    return [np.concatenate(p) for p in zip(*parts)]
+    return anchor_batch(partition_episodes(frames), anchor_groups(select_anchors(frames)), K)
 
 
 @pytest.mark.parametrize("threads", [1, 2])

@@ -111,13 +111,31 @@ def _blocks(pending: list[tuple[int, pl.DataFrame]]) -> list[list[tuple[int, pl.
     return blocks
 
 
-def _block_job(i: int, block: list[tuple[int, pl.DataFrame]], episodes: dict, cfg: JobConfig) -> dict:
+def anchor_batch(episodes: dict, groups: list[tuple[int, pl.DataFrame]], k: int) -> tuple[np.ndarray, ...]:
+    """Kernel inputs (X_t, native prefixes, nominal prefixes, stages) for (episode, anchor rows) groups.
+
+    `episodes`: the frames partitioned by episode_index, each sorted by frame_index.
+    """
     parts = []
-    for e, rows in block:
+    for e, rows in groups:
         ep = episodes[(e,)]
-        parts.append(anchor_inputs(_episode_arrays(ep), rows["frame_index"].to_numpy() - ep["frame_index"][0], cfg.label.k))
+        parts.append(anchor_inputs(_episode_arrays(ep), rows["frame_index"].to_numpy() - ep["frame_index"][0], k))
     states, native, nominal = (np.concatenate(p) for p in zip(*parts))
-    stages = np.concatenate([rows["stage"].to_numpy() for _, rows in block])
+    return states, native, nominal, np.concatenate([rows["stage"].to_numpy() for _, rows in groups])
+
+
+def partition_episodes(frames: pl.DataFrame) -> dict:
+    return frames.sort("episode_index", "frame_index").partition_by("episode_index", as_dict=True)
+
+
+def anchor_groups(anchors: pl.DataFrame) -> list[tuple[int, pl.DataFrame]]:
+    """(episode, its anchors' episode_index/frame_index/stage) in episode order."""
+    keys = anchors.select("episode_index", "frame_index", "stage")
+    return [(e, rows) for (e,), rows in keys.group_by("episode_index", maintain_order=True)]
+
+
+def _block_job(i: int, block: list[tuple[int, pl.DataFrame]], episodes: dict, cfg: JobConfig) -> dict:
+    states, native, nominal, stages = anchor_batch(episodes, block, cfg.label.k)
     return {"block": i, "states": states, "native": native, "nominal": nominal, "stages": stages,
             "cfg": cfg.label, "threads": cfg.threads}
 
@@ -173,10 +191,8 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
     write_json(identity, stamp)
 
     shards = work / "shards"
-    episodes = frames.sort("episode_index", "frame_index").partition_by("episode_index", as_dict=True)
-    keys = anchors.select("episode_index", "frame_index", "stage")
-    pending = [(e, rows) for (e,), rows in keys.group_by("episode_index", maintain_order=True)
-               if not (shards / f"episode_{e:06d}.parquet").exists()]
+    episodes = partition_episodes(frames)
+    pending = [(e, rows) for e, rows in anchor_groups(anchors) if not (shards / f"episode_{e:06d}.parquet").exists()]
     t_replay = time.perf_counter()
     _label_shards(pending, episodes, shards, cfg)
     replay_s = time.perf_counter() - t_replay
