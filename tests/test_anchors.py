@@ -62,7 +62,7 @@ def test_missing_columns_are_a_clear_error():
         select_anchors(_frames().drop("action_native"), path="x.parquet")
 
 
-def test_cli(tmp_path, capsys):
+def test_cli_caps_per_episode_and_names_a_missing_input(tmp_path, capsys):
     src, out = tmp_path / "frames.parquet", tmp_path / "anchors.parquet"
     _frames().write_parquet(src)
     assert main(["anchors", str(src), "--out", str(out), "--per-episode", "4", "--json"]) == 0

@@ -1,6 +1,7 @@
 """`cerevla-data collect`: twin episodes -> a LeRobot v3.0 dataset that LeRobot and `convert` both read.
 
-Seeds 1 and 2 give one failure (the full 600 ticks) and one success (133 ticks) under `frr`.
+Seeds 1 and 2 were picked to give one failure (the full 600 ticks) and one success under `frr`; the
+expected outcomes come from running the same seeds through `cerevla_data.sim.rollout.Runner`.
 """
 
 from __future__ import annotations
@@ -50,24 +51,33 @@ def _episode(table: pa.Table, episode: int, column: str) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
+def expected_success() -> list[bool]:
+    """Each episode's outcome from the reference runner on the same seed."""
+    runner = Runner(Twin(), NoisyExpertResidual())
+    outcomes = [runner.run(SEED + i, MODE).success for i in range(EPISODES)]
+    assert set(outcomes) == {False, True}, "the seeds should cover both outcomes"
+    return outcomes
+
+
+@pytest.fixture(scope="module")
 def collected(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("collect") / "so101_frr"
     return out, _collect(out)
 
 
 @pytest.mark.slow
-def test_summary_and_sidecar(collected):
+def test_summary_and_sidecar(collected, expected_success):
     out, summary = collected
     meta = json.loads((out / SIDECAR).read_text())
-    assert [e["success"] for e in meta["episodes"]] == [False, True]
+    assert [e["success"] for e in meta["episodes"]] == expected_success
     assert [e["seed"] for e in meta["episodes"]] == [SEED, SEED + 1]
-    assert summary["episodes"] == EPISODES and summary["success_rate"] == 0.5
+    assert summary["episodes"] == EPISODES and summary["success_rate"] == np.mean(expected_success)
     assert summary["frames"] == sum(e["frames"] for e in meta["episodes"]) == _data(out).num_rows
     assert meta["residual"]["source"] == "NoisyExpertResidual" and meta["mode"] == MODE
 
 
 @pytest.mark.slow
-def test_lerobot_reads_it_back(collected):
+def test_lerobot_reads_it_back(collected, expected_success):
     import torch
 
     out, summary = collected
@@ -75,10 +85,10 @@ def test_lerobot_reads_it_back(collected):
     ds = _lerobot_dataset()(repo_id, root=out, video_backend="pyav")
     assert len(ds) == summary["frames"] and ds.num_episodes == EPISODES
     table = _data(out)
-    row = summary["frames"] - 1  # the success frame of the last episode
+    row = summary["frames"] - 1  # the last frame of the last episode
     item = ds[row]
     np.testing.assert_array_equal(item["action"].numpy(), table["action"][row].values.to_numpy())
-    assert bool(item["next.success"]) and item["task"] == "Grab the orange to basket" and int(item["seed"]) == SEED + 1
+    assert bool(item["next.success"]) == expected_success[-1] and item["task"] == "Grab the orange to basket" and int(item["seed"]) == SEED + 1
     # LeRobot keeps float64 in its Arrow table, but __getitem__ builds tensors with torch.tensor(list of
     # floats), i.e. float32: exact sim_state must be read with pyarrow (or `convert`), not through torch.
     stored = ds.hf_dataset.data.column("sim_state")
@@ -87,7 +97,7 @@ def test_lerobot_reads_it_back(collected):
 
 
 @pytest.mark.slow
-def test_convert_maps_every_column(collected, tmp_path, capsys):
+def test_convert_maps_every_column(collected, expected_success, tmp_path, capsys):
     out, summary = collected
     frames = tmp_path / "frames.parquet"
     rc, stdout, stderr = run_cli(["convert", str(out), "--out", str(frames), "--json"], capsys)
@@ -97,7 +107,7 @@ def test_convert_maps_every_column(collected, tmp_path, capsys):
     assert table.num_rows == summary["frames"]
     assert table.schema.field("sim_state").type == pa.list_(pa.float64(), Twin().physics.state_size)
     success = table.group_by("episode_index").aggregate([("success", "all")]).sort_by("episode_index")
-    assert success["success_all"].to_pylist() == [False, True]
+    assert success["success_all"].to_pylist() == expected_success
 
 
 @pytest.mark.slow

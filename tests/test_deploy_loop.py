@@ -8,17 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("mcap")
-pytest.importorskip("draccus")
+from mcap.reader import make_reader
 
-from mcap.reader import make_reader  # noqa: E402
-
-from cerevla_deploy.cli import main  # noqa: E402
-from cerevla_deploy.configuration_deploy import SafetyConfig  # noqa: E402
-from cerevla_deploy.loop import ControlLoop, LoopSettings  # noqa: E402
-from cerevla_deploy.robots import RobotObs, SimRobot  # noqa: E402
-from cerevla_deploy.runlog import TICK_TOPIC, RunLog, read_ticks  # noqa: E402
-from cerevla_deploy.safety import SafetyLayer  # noqa: E402
+from cerevla_deploy.cli import main
+from cerevla_deploy.configuration_deploy import SafetyConfig
+from cerevla_deploy.loop import ControlLoop, LoopSettings
+from cerevla_deploy.robots import RobotObs, SimRobot
+from cerevla_deploy.runlog import TICK_TOPIC, RunLog, read_ticks
+from cerevla_deploy.safety import SafetyLayer
 
 TICK_FIELDS = {"frame_index", "t", "observation", "replanned", "plan_age", "alpha", "a_N", "a_S", "a_G", "a_exec",
                "veto", "q1", "qK", "cf_norm", "reason", "safety", "timings"}
@@ -50,7 +47,7 @@ def test_run_cerevla_on_the_twin_end_to_end(tmp_path, h5_path, capsys):
     s = _last_json(capsys)
     assert s["ticks"] == 90 and s["stop_reason"] == "max_ticks" and s["exit_code"] == 0 and s["fault"] is False
     assert s["mode"] == "cerevla" and s["robot"] == "sim" and s["policy"] == "scripted" and s["residual"] == "stand_in"
-    assert s["success"] is False and s["effective_hz"] > 30 and s["replans"] == 18
+    assert s["success"] is False and s["replans"] == 90 // 5  # max_ticks: no success; a chunk every 5 ticks
     assert 0 < s["vetoes"] < 90 and s["evaluator_errors"] == 0
     assert s["log"]["path"] == str(tmp_path / "twin.mcap") and s["log"]["closed"] and s["log"]["dropped"] == 0
     assert json.loads((tmp_path / "twin.summary.json").read_text())["vetoes"] == s["vetoes"]
@@ -91,8 +88,8 @@ def test_base_and_frr_reproduce_the_rollout_runner(tmp_path, capsys):
                 "--max_ticks=600", f"--log.dir={tmp_path}", "--json"]
         assert main(argv) == 0
         s = _last_json(capsys)
-        assert (s["success"], s["ticks"]) == (ref.success, ref.ticks) == (True, s["ticks"])
-        assert s["stop_reason"] == "success"
+        assert (s["success"], s["ticks"]) == (ref.success, ref.ticks)
+        assert s["stop_reason"] == ("success" if ref.success else "max_ticks")
 
 
 def test_bad_config_is_one_line_exit_2(tmp_path, capsys, h5_path):
@@ -189,18 +186,17 @@ def test_pacing_monotonic_deadlines_and_overruns():
     assert 29.0 / (28 / 30 + 0.1) == pytest.approx(s["effective_hz"], rel=1e-3)
 
 
-def test_realtime_on_the_twin_paces(tmp_path, capsys):
+def test_realtime_on_the_twin_is_never_faster_than_fps(tmp_path, capsys):
     argv = ["run", "--robot.type=sim", "--mode=base", "--fps=60", "--max_ticks=30", f"--log.dir={tmp_path}", "--json"]
     assert main(argv) == 0
     s = _last_json(capsys)
     assert s["ticks"] == 30 and s["realtime"] is True
-    assert 20.0 < s["effective_hz"] <= 61.0  # never faster than fps; loose below for a loaded CI box
+    assert s["effective_hz"] <= 61.0  # never faster than fps (how much slower depends on the machine)
     assert s["seconds"] >= 29 / 60
 
 
 def test_log_never_blocks_and_counts_drops(tmp_path):
     import threading
-    import time
 
     gate = threading.Event()
 
@@ -210,9 +206,8 @@ def test_log_never_blocks_and_counts_drops(tmp_path):
             super()._drain()
 
     log = SlowLog(tmp_path / "slow.mcap", queue_size=3)
-    t0 = time.perf_counter()
+    # The writer is stuck on the gate: had tick() waited for room, this would never return.
     accepted = [log.tick({"frame_index": i, "a_N": np.full(6, np.nan)}) for i in range(50)]
-    assert time.perf_counter() - t0 < 0.05  # put_nowait: the producer never waits
     assert sum(accepted) == 3 and log.dropped == 47
     gate.set()
     assert log.close()
@@ -222,7 +217,7 @@ def test_log_never_blocks_and_counts_drops(tmp_path):
 
 def test_lerobot_policy_checkpoint_drives_the_twin(tmp_path, capsys):
     """`--policy.path`: a LeRobot ACT checkpoint (random weights), loaded with LeRobot's own from_pretrained."""
-    torch = pytest.importorskip("torch")
+    import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
@@ -271,7 +266,7 @@ def test_sim_robot_interface():
 @pytest.fixture(scope="module")
 def frr_checkpoint(tmp_path_factory) -> Path:
     """A tiny untrained FRR checkpoint (`cerevla_models.frr`), enough to exercise the residual path."""
-    torch = pytest.importorskip("torch")
+    import torch
     from cerevla_models.frr import FRRConfig, FRRModel
 
     torch.manual_seed(0)

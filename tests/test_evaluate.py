@@ -80,7 +80,7 @@ def test_report_tables(run):
     assert gov["overhead_ms"] > 0
 
 
-def test_results_do_not_depend_on_worker_count(artifacts, run, tmp_path, capsys):
+def test_two_workers_give_the_one_worker_episodes_table(artifacts, run, tmp_path, capsys):
     out = tmp_path / "w2"
     argv = ["--modes", "base,cerevla", "--episodes", "2", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--governor.delta", "1e-3", "--workers", "2", "--json"]

@@ -1,4 +1,7 @@
-"""GovernedEvaluator: online features == batch features, the veto, missing evidence, per-tick cost."""
+"""GovernedEvaluator: online features == batch features, the veto, missing evidence.
+
+Its per-tick cost is measured in benchmarks/bench_h5_governor.py (no timing asserts in tests).
+"""
 
 from __future__ import annotations
 
@@ -185,11 +188,3 @@ def test_bounded_history_matches_batch_past_buffer_compaction():
         for t in range(n)
     ])
     assert_same(got, want)
-
-
-def test_per_tick_overhead_is_well_under_a_millisecond(frames, h5_path):
-    ev = GovernedEvaluator.load(h5_path, "geometric", GovernorConfig(tau1=0.0, tauK=0.0, delta=1e-3))
-    inputs = ticks(frames, 1)
-    ev.warm_up()
-    total = np.array([d.timings.total_ms for d in online(ev, inputs)])
-    assert np.median(total) < 0.5, f"median {np.median(total):.3f} ms per tick"

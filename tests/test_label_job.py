@@ -1,4 +1,4 @@
-"""`cerevla-data label` end to end: table contract, determinism across workers/executors,
+"""`cerevla-data label` end to end: table contract, determinism across threads/workers/executors,
 resume after kill -9, audit, and the messages for inputs it cannot label."""
 
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -15,6 +16,7 @@ import polars as pl
 import pyarrow.parquet as pq
 import pytest
 
+from cerevla_data.atomic import current_umask
 from cerevla_data.cli import main
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
@@ -38,6 +40,7 @@ def _run(src, out, *extra, capsys=None) -> dict:
 def test_labels_table_contract_and_audit(frames_path, tmp_path, capsys):
     out = tmp_path / "labels.parquet"
     s = _run(frames_path, out, "--workers", "1", "--audit", "6", capsys=capsys)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~current_umask()  # as open() would make it
     table = pl.read_parquet(out)
     assert table.columns == [*LABEL_KEYS, *FEATURE_NAMES]
     assert s["anchors"] == table.height > 100
@@ -52,11 +55,15 @@ def test_labels_table_contract_and_audit(frames_path, tmp_path, capsys):
     assert (joined["stage"] == joined["recorded"]).all()
 
 
-def test_output_is_byte_identical_for_any_worker_count(frames_path, tmp_path, capsys):
-    one, two = tmp_path / "one.parquet", tmp_path / "two.parquet"
-    _run(frames_path, one, "--workers", "1", capsys=capsys)
-    _run(frames_path, two, "--workers", "2", capsys=capsys)
-    assert one.read_bytes() == two.read_bytes()
+def test_output_is_byte_identical_for_1_or_2_threads_and_2_worker_processes(frames_path, tmp_path, capsys):
+    runs = {"t1": ["--threads", "1"], "t2": ["--threads", "2"], "w2": ["--workers", "2", "--threads", "1"]}
+    outs = {}
+    for name, flags in runs.items():
+        s = _run(frames_path, tmp_path / f"{name}.parquet", *flags, capsys=capsys)
+        assert (s["threads"], s["workers"], s["kernel"]) == (int(flags[-1]), 2 if name == "w2" else 1, "rollout")
+        assert s["anchors_per_s"] > 0
+        outs[name] = (tmp_path / f"{name}.parquet").read_bytes()
+    assert outs["t1"] == outs["t2"] == outs["w2"]
 
 
 @pytest.mark.slow

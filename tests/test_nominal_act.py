@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-torch = pytest.importorskip("torch")
-pytest.importorskip("lerobot")
+import torch  # noqa: E402
 
 from cerevla_data.collect.collect import collect  # noqa: E402
 from cerevla_data.sim.twin import Twin  # noqa: E402

@@ -37,7 +37,7 @@ def test_nominal_noise_is_seeded_and_knob_scales_it(twin):
 
 
 @pytest.mark.slow
-def test_expert_succeeds_and_nominal_does_not_always(twin):
+def test_expert_succeeds_on_9_of_10_seeds_and_base_on_fewer(twin):
     runner = Runner(twin)
     seeds = range(100, 110)
     expert = [runner.run(s, "expert").success for s in seeds]

@@ -137,7 +137,9 @@ def _sign_agreement(provider, frames, labels) -> tuple[float, int]:
 
 
 @pytest.mark.slow
-def test_rssm_ranks_actions_on_held_out_replays():
+def test_rssm_h1_ranks_held_out_replays_within_a_tenth_of_the_geometric_h1():
+    """sign(q_H1) agrees with the replay label's sign on held-out anchors at most 0.1 less often than
+    the geometric H1 does (it reads the same relation map through the twin's kinematics); chance is 0.5."""
     from cerevla_data.labels.anchors import select_anchors
     from cerevla_data.labels.replay import LabelConfig, Replayer, label_episode
 
@@ -159,4 +161,4 @@ def test_rssm_ranks_actions_on_held_out_replays():
     geo, _ = _sign_agreement(GeometricH1(), test_frames, labels)
     print(f"\nsign(q_H1) == sign(delta_u) on {n} non-neutral held-out anchors: RSSM {rate:.3f}, geometric {geo:.3f}")
     assert n > 50
-    assert rate > 0.5
+    assert rate >= geo - 0.1, f"RSSM {rate:.3f} vs geometric {geo:.3f}"

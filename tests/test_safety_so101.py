@@ -8,24 +8,21 @@ a stalled policy and Ctrl-C; every stop holds the arm, disconnects (torque off) 
 from __future__ import annotations
 
 import json
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("lerobot.robots.so_follower")
-pytest.importorskip("mcap")
+from fake_feetech_bus import FakeFeetechBus
+from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
 
-from fake_feetech_bus import FakeFeetechBus  # noqa: E402
-from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig  # noqa: E402
-
-from cerevla_data.errors import InputError  # noqa: E402
-from cerevla_deploy.configuration_deploy import SafetyConfig  # noqa: E402
-from cerevla_deploy.loop import ControlLoop, LoopSettings  # noqa: E402
-from cerevla_deploy.robots import MOTORS, LeRobotFollower  # noqa: E402
-from cerevla_deploy.runlog import RunLog, read_ticks  # noqa: E402
-from cerevla_deploy.safety import SafetyLayer  # noqa: E402
+from cerevla_data.errors import InputError
+from cerevla_deploy.configuration_deploy import SafetyConfig
+from cerevla_deploy.loop import ControlLoop, LoopSettings
+from cerevla_deploy.robots import MOTORS, LeRobotFollower
+from cerevla_deploy.runlog import RunLog, read_ticks
+from cerevla_deploy.safety import SafetyLayer
 
 MAX_STEP, GRIPPER_STEP = 4.0, 8.0
 
@@ -38,6 +35,8 @@ class WildNominal:
 
     def __init__(self, nan_calls=(), stall_call=None, stall_s=0.0, fail_call=None):
         self.nan_calls, self.stall_call, self.stall_s, self.fail_call = set(nan_calls), stall_call, stall_s, fail_call
+        self.release = threading.Event()  # ends a stall early
+        self.stall_over = False
 
     def reset(self, seed):
         self.rng = np.random.default_rng(seed)
@@ -46,7 +45,8 @@ class WildNominal:
     def chunk(self, obs):
         self.calls += 1
         if self.calls == self.stall_call:
-            time.sleep(self.stall_s)
+            self.release.wait(self.stall_s)
+            self.stall_over = True
         if self.calls == self.fail_call:
             raise RuntimeError("CUDA error: device-side assert triggered")
         c = self.rng.uniform(-250.0, 250.0, (50, 6))
@@ -201,10 +201,10 @@ def test_bus_lost_on_write_stops_safely(tmp_path):
 
 def test_stalled_policy_stops_safely(tmp_path):
     robot, bus = make_follower(tmp_path)
-    nominal = WildNominal(stall_call=4, stall_s=1.0)  # 4th chunk (tick 15) sleeps past the 0.25 s deadline
-    t0 = time.monotonic()
+    nominal = WildNominal(stall_call=4, stall_s=60.0)  # 4th chunk (tick 15) blocks far past the 0.25 s deadline
     summary = run_loop(tmp_path, robot, nominal, WildResidual(), mode="frr", max_ticks=100)
-    assert time.monotonic() - t0 < 0.9  # the loop did not wait for the stalled call
+    assert not nominal.stall_over  # the loop stopped without waiting for the stalled call
+    nominal.release.set()
     assert summary["stop_reason"] == "policy_stall" and summary["exit_code"] == 1 and summary["ticks"] == 15
     goals = assert_goals_safe(bus, make_safety())
     last = bus.goals[-1]  # the hold: the present position itself
@@ -294,7 +294,7 @@ def h5_artifact(tmp_path_factory) -> Path:
 
 def test_frr_residual_on_the_arm_with_forward_kinematics(tmp_path):
     """FRR reads joints + grasp point: on the bare arm the grasp point comes from the twin's MJCF."""
-    torch = pytest.importorskip("torch")
+    import torch
     from cerevla_deploy.policies import FRRResidualSource
     from cerevla_models.frr import FRRConfig, FRRModel
 
