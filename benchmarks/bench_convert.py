@@ -1,18 +1,23 @@
-"""Throughput and peak memory of `cerevla-data convert` against a plain pyarrow rewrite (the floor).
+"""Throughput and peak memory of `cerevla-data convert` against pyarrow doing the same read and write.
 
-    .venv/bin/python benchmarks/bench_convert.py [--frames 1000000] [--files 8]
+    python benchmarks/bench_convert.py [--frames 1000000] [--files 8] [--repeat 3]
 
 Generates a v3.0-layout dataset (6-d state/action, one row group per episode as LeRobot writes it)
 in a temp dir, then runs, each in a fresh subprocess so peak RSS is its own:
-(a) our convert (read, check, map, write frames.parquet), (b) pyarrow reading the same data files
-and writing them into one Parquet file with the same compression. Prints frames/s for both, the
-ratio ours/plain (goal >= 0.8) and each child's peak RSS.
+(a) our convert (read meta, check, map, write frames.parquet);
+(b) what a user would write with pyarrow instead: read the same 7 columns of the same files in
+    the same batches and write them with the same frames schema (fixed-size lists, task strings
+    looked up from task_index, success per episode) and the same zstd compression: the same table,
+    without the checks. The column list and schema are handed to it, untimed.
+Prints frames/s for both, the ratio ours/pyarrow (goal >= 0.8), each child's peak RSS, and a JSON
+line last.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -25,17 +30,45 @@ EPISODE_FRAMES = 500
 
 
 def _plain(src: Path, out: Path) -> int:
-    """The same record batches copied into one file: no checks, no mapping (the fastest plain variant here)."""
+    """pyarrow alone: the same columns in, the same schema out (the mapping is known ahead, untimed below)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
+    columns, schema, sources, tasks = _PLAIN_SETUP
     files = sorted(src.glob("data/chunk-*/file-*.parquet"))
+    keys, values = pa.array(list(tasks), pa.int64()), pa.array(list(tasks.values()), pa.string())
+    # success is per episode in the frames table (any frame's): one pass over two columns first.
+    flags = pa.concat_tables(pq.read_table(f, columns=["episode_index", sources["success"]]) for f in files)
+    per_episode = flags.group_by("episode_index").aggregate([(sources["success"], "any")]).combine_chunks()
+    episode_keys, episode_any = per_episode["episode_index"].chunk(0), per_episode[f"{sources['success']}_any"].chunk(0)
     rows = 0
-    with pq.ParquetWriter(out, pq.read_schema(files[0]), compression="zstd") as writer:
+    with pq.ParquetWriter(out, schema, compression="zstd") as writer:
         for path in files:
-            for batch in pq.ParquetFile(path).iter_batches(batch_size=65_536):
-                writer.write_batch(batch)
+            for batch in pq.ParquetFile(path).iter_batches(batch_size=65_536, columns=columns):
+                derived = {
+                    "task": values.take(pc.index_in(batch["task_index"], value_set=keys)),
+                    "success": episode_any.take(pc.index_in(batch["episode_index"], value_set=episode_keys)),
+                }
+                cols = [derived[n] if n in derived else batch[sources[n]].cast(schema.field(n).type) for n in schema.names]
+                writer.write_batch(pa.RecordBatch.from_arrays(cols, schema=schema))
                 rows += batch.num_rows
     return rows
+
+
+_PLAIN_SETUP: tuple = ()
+
+
+def _plain_setup(src: Path) -> tuple:
+    from cerevla_data.lerobot_io.convert import INDEX_COLUMNS
+    from cerevla_data.lerobot_io.mapping import detect, frames_schema
+    from cerevla_data.lerobot_io.meta import read_meta
+
+    meta = read_meta(src)
+    mapping = detect(meta)
+    sources = {**{c: c for c in INDEX_COLUMNS}, **mapping.columns}
+    columns = list(dict.fromkeys(sources.values()))
+    return columns, frames_schema(meta, mapping), sources, meta.tasks
 
 
 def _generate(src: Path, frames: int, files: int) -> None:
@@ -54,10 +87,14 @@ def _ours(src: Path, out: Path) -> int:
 
 def child(kind: str, src: Path, out: Path) -> None:
     """Run one side and print {frames, seconds, rss_mb, rss_before_mb} as JSON."""
+    global _PLAIN_SETUP
     work = {"ours": _ours, "plain": _plain}[kind]
     import pyarrow.parquet  # noqa: F401  (import cost is not conversion cost)
 
     import cerevla_data.lerobot_io  # noqa: F401
+
+    if kind == "plain":
+        _PLAIN_SETUP = _plain_setup(src)
 
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     started = time.perf_counter()
@@ -86,6 +123,8 @@ def main() -> None:
     if args.generate:
         return _generate(args.generate, args.frames, args.files)
 
+    import pyarrow.parquet as pq
+
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "dataset"
         n_episodes = -(-args.frames // EPISODE_FRAMES)
@@ -103,11 +142,18 @@ def main() -> None:
                 if kind not in best or result["seconds"] < best[kind]["seconds"]:
                     best[kind] = result
         rate = {kind: r["frames"] / r["seconds"] for kind, r in best.items()}
-        for kind, label in (("plain", "plain pyarrow rewrite"), ("ours", "cerevla-data convert")):
+        same = pq.read_table(Path(tmp) / "plain.parquet").equals(pq.read_table(Path(tmp) / "ours.parquet"))
+        for kind, label in (("plain", "pyarrow, same columns"), ("ours", "cerevla-data convert")):
             r = best[kind]
             print(f"{label:<22} {rate[kind]:>12,.0f} frames/s  {r['seconds']:6.2f} s  "
                   f"peak RSS {r['rss_mb']:6.0f} MiB (after imports {r['rss_before_mb']:.0f} MiB)")
-        print(f"ratio ours/plain: {rate['ours'] / rate['plain']:.2f} (goal >= 0.8)")
+        ratio = rate["ours"] / rate["plain"]
+        print(f"ratio ours/pyarrow: {ratio:.2f} (goal >= 0.8); same table contents: {same}")
+        print(json.dumps({"frames": best["ours"]["frames"], "files": args.files,
+                          "ours_frames_per_s": round(rate["ours"]), "pyarrow_frames_per_s": round(rate["plain"]),
+                          "ours_over_pyarrow": round(ratio, 3), "same_table": same,
+                          "ours_peak_rss_mb": round(best["ours"]["rss_mb"]), "pyarrow_peak_rss_mb": round(best["plain"]["rss_mb"]),
+                          "loadavg": round(os.getloadavg()[0], 2)}))
 
 
 if __name__ == "__main__":
