@@ -173,7 +173,10 @@ KERNELS: dict[str, type[Replayer]] = {"so101_orange_basket": RolloutReplayer}
 
 
 def make_replayer(task: str, threads: int = 1) -> Replayer:
-    return KERNELS.get(task, Replayer)(task, threads)
+    kernel = KERNELS.get(task, Replayer)
+    if issubclass(kernel, RolloutReplayer) and not hasattr(mujoco.rollout, "Rollout"):
+        kernel = Replayer  # MuJoCo before the threaded rollout API
+    return kernel(task, threads)
 
 
 def stage_utility(relations: np.ndarray, stages: np.ndarray) -> np.ndarray:
