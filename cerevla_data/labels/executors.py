@@ -15,18 +15,18 @@ from typing import Any, Iterable, Iterator
 from cerevla_data.errors import InputError
 from cerevla_data.labels.replay import LabelConfig, Replayer, label_anchors, make_replayer
 
-_REPLAYER: dict[tuple[str, int], Replayer] = {}
+_REPLAYERS: dict[tuple[str, int], Replayer] = {}
 
 
-def _replayer(task: str, threads: int) -> Replayer:
-    if (task, threads) not in _REPLAYER:
-        _REPLAYER[(task, threads)] = make_replayer(task, threads)
-    return _REPLAYER[(task, threads)]
+def cached_replayer(task: str, threads: int) -> Replayer:
+    if (task, threads) not in _REPLAYERS:
+        _REPLAYERS[(task, threads)] = make_replayer(task, threads)
+    return _REPLAYERS[(task, threads)]
 
 
 def run_block(job: dict[str, Any]) -> tuple[int, dict]:
     cfg: LabelConfig = job["cfg"]
-    rep = _replayer(cfg.task, job["threads"])
+    rep = cached_replayer(cfg.task, job["threads"])
     return job["block"], label_anchors(rep, job["states"], job["native"], job["nominal"], job["stages"], cfg)
 
 
@@ -37,7 +37,7 @@ def run_local(jobs: Iterable[dict], workers: int, task: str, threads: int) -> It
         return
     # spawn, not fork: the parent runs polars' thread pool, and forking threads can deadlock.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_replayer, initargs=(task, threads)) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=cached_replayer, initargs=(task, threads)) as pool:
         # Keep a bounded number of blocks in flight: their arrays are not small.
         pending = set()
         for job in jobs:

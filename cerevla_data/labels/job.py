@@ -28,7 +28,7 @@ from cerevla_data import __version__
 from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import AnchorConfig, select_anchors
-from cerevla_data.labels.executors import _replayer, run_local, run_ray
+from cerevla_data.labels.executors import cached_replayer, run_local, run_ray
 from cerevla_data.labels.replay import LabelConfig, Replayer, anchor_inputs
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
 from cerevla_data.tables_io import read_table
@@ -179,7 +179,7 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
         shutil.rmtree(work)
         return {"out": str(out), "rows": feats.height, "features_only": True, "seconds": round(time.perf_counter() - t0, 2)}
 
-    rep = _replayer(cfg.label.task, cfg.threads)
+    rep = cached_replayer(cfg.label.task, cfg.threads)
     _check_replayable(frames, frames_path, rep.state_size)
     anchors = select_anchors(frames, cfg.anchors, str(frames_path))
     write_parquet(anchors.to_arrow(), work / "anchors.parquet")
