@@ -4,13 +4,14 @@
 
 Generates a v3.0-layout dataset (6-d state/action, one row group per episode as LeRobot writes it)
 in a temp dir, then runs, each in a fresh subprocess so peak RSS is its own:
-(a) our convert (read meta, check, map, write frames.parquet);
-(b) what a user would write with pyarrow instead: read the same 7 columns of the same files in
-    the same batches and write them with the same frames schema (fixed-size lists, task strings
-    looked up from task_index, success per episode) and the same zstd compression: the same table,
-    without the checks. The column list and schema are handed to it, untimed.
-Prints frames/s for both, the ratio ours/pyarrow (goal >= 0.8), each child's peak RSS, and a JSON
-line last.
+(a) our convert (read meta, check, map, write frames.parquet, bounded memory);
+(b) what a user would write with pyarrow instead, producing the same table (same 7 columns in; the
+    frames schema out: fixed-size lists, task strings from task_index, per-episode success; zstd),
+    without the checks, the column list and schema handed to it untimed, two ways:
+    batch by batch into one writer (bounded memory, like ours), and every file read whole into
+    memory and written with one write_table (simplest; memory grows with the dataset).
+Prints frames/s and peak RSS of each, ours/pyarrow ratios (goal >= 0.8 against the bounded one),
+whether all three tables are equal, and a JSON line last.
 """
 
 from __future__ import annotations
@@ -29,34 +30,57 @@ ROOT = Path(__file__).resolve().parents[1]
 EPISODE_FRAMES = 500
 
 
-def _plain(src: Path, out: Path) -> int:
-    """pyarrow alone: the same columns in, the same schema out (the mapping is known ahead, untimed below)."""
+def _frames_batch(batch, setup: tuple, success):
+    """One source batch in the frames schema: cast columns, task strings, per-episode success."""
     import pyarrow as pa
     import pyarrow.compute as pc
+
+    _, schema, sources, (keys, values) = setup
+    derived = {"task": values.take(pc.index_in(batch["task_index"], value_set=keys)),
+               "success": success[1].take(pc.index_in(batch["episode_index"], value_set=success[0]))}
+    cols = [derived[n] if n in derived else batch[sources[n]].cast(schema.field(n).type) for n in schema.names]
+    return pa.Table.from_arrays(cols, schema=schema)
+
+
+def _episode_success(files: list[Path], source: str) -> tuple:
+    """(episode_index, any frame's success) over all files: one pass over the two columns."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    columns, schema, sources, tasks = _PLAIN_SETUP
+    flags = pa.concat_tables(pq.read_table(f, columns=["episode_index", source]) for f in files)
+    per = flags.group_by("episode_index").aggregate([(source, "any")]).combine_chunks()
+    return per["episode_index"].chunk(0), per[f"{source}_any"].chunk(0)
+
+
+def _pyarrow_stream(src: Path, out: Path) -> int:
+    """pyarrow, bounded memory like ours: the same columns batch by batch into one writer."""
+    import pyarrow.parquet as pq
+
+    columns, schema, sources, _ = _SETUP
     files = sorted(src.glob("data/chunk-*/file-*.parquet"))
-    keys, values = pa.array(list(tasks), pa.int64()), pa.array(list(tasks.values()), pa.string())
-    # success is per episode in the frames table (any frame's): one pass over two columns first.
-    flags = pa.concat_tables(pq.read_table(f, columns=["episode_index", sources["success"]]) for f in files)
-    per_episode = flags.group_by("episode_index").aggregate([(sources["success"], "any")]).combine_chunks()
-    episode_keys, episode_any = per_episode["episode_index"].chunk(0), per_episode[f"{sources['success']}_any"].chunk(0)
+    success = _episode_success(files, sources["success"])
     rows = 0
     with pq.ParquetWriter(out, schema, compression="zstd") as writer:
         for path in files:
             for batch in pq.ParquetFile(path).iter_batches(batch_size=65_536, columns=columns):
-                derived = {
-                    "task": values.take(pc.index_in(batch["task_index"], value_set=keys)),
-                    "success": episode_any.take(pc.index_in(batch["episode_index"], value_set=episode_keys)),
-                }
-                cols = [derived[n] if n in derived else batch[sources[n]].cast(schema.field(n).type) for n in schema.names]
-                writer.write_batch(pa.RecordBatch.from_arrays(cols, schema=schema))
+                writer.write_table(_frames_batch(batch, _SETUP, success))
                 rows += batch.num_rows
     return rows
 
 
-_PLAIN_SETUP: tuple = ()
+def _pyarrow_whole(src: Path, out: Path) -> int:
+    """pyarrow, simplest: every file read whole into memory, one write_table."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    columns, schema, sources, _ = _SETUP
+    files = sorted(src.glob("data/chunk-*/file-*.parquet"))
+    table = pa.concat_tables(pq.read_table(f, columns=columns) for f in files)
+    pq.write_table(_frames_batch(table, _SETUP, _episode_success(files, sources["success"])), out, compression="zstd")
+    return table.num_rows
+
+
+_SETUP: tuple = ()  # (columns, frames schema, frames column -> source column, task lookup), set untimed
 
 
 def _plain_setup(src: Path) -> tuple:
@@ -66,9 +90,12 @@ def _plain_setup(src: Path) -> tuple:
 
     meta = read_meta(src)
     mapping = detect(meta)
+    import pyarrow as pa
+
     sources = {**{c: c for c in INDEX_COLUMNS}, **mapping.columns}
     columns = list(dict.fromkeys(sources.values()))
-    return columns, frames_schema(meta, mapping), sources, meta.tasks
+    tasks = pa.array(list(meta.tasks), pa.int64()), pa.array(list(meta.tasks.values()), pa.string())
+    return columns, frames_schema(meta, mapping), sources, tasks
 
 
 def _generate(src: Path, frames: int, files: int) -> None:
@@ -85,16 +112,20 @@ def _ours(src: Path, out: Path) -> int:
     return convert(src, out)["frames"]
 
 
+SIDES = {"stream": ("pyarrow, batch by batch", _pyarrow_stream), "whole": ("pyarrow, whole table", _pyarrow_whole),
+         "ours": ("cerevla-data convert", _ours)}
+
+
 def child(kind: str, src: Path, out: Path) -> None:
     """Run one side and print {frames, seconds, rss_mb, rss_before_mb} as JSON."""
-    global _PLAIN_SETUP
-    work = {"ours": _ours, "plain": _plain}[kind]
+    global _SETUP
+    work = SIDES[kind][1]
     import pyarrow.parquet  # noqa: F401  (import cost is not conversion cost)
 
     import cerevla_data.lerobot_io  # noqa: F401
 
-    if kind == "plain":
-        _PLAIN_SETUP = _plain_setup(src)
+    if kind != "ours":
+        _SETUP = _plain_setup(src)
 
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     started = time.perf_counter()
@@ -136,23 +167,25 @@ def main() -> None:
         print(f"dataset: {n_episodes * EPISODE_FRAMES} frames, {n_episodes} episodes, {args.files} files, "
               f"{size:.0f} MiB ({time.perf_counter() - started:.1f} s to generate)")
         best = {}
-        for _ in range(args.repeat):  # interleaved, so drift in machine load hits both sides
-            for kind in ("plain", "ours"):
+        for _ in range(args.repeat):  # interleaved, so drift in machine load hits every side
+            for kind in SIDES:
                 result = _run(kind, src, Path(tmp) / f"{kind}.parquet")
                 if kind not in best or result["seconds"] < best[kind]["seconds"]:
                     best[kind] = result
         rate = {kind: r["frames"] / r["seconds"] for kind, r in best.items()}
-        same = pq.read_table(Path(tmp) / "plain.parquet").equals(pq.read_table(Path(tmp) / "ours.parquet"))
-        for kind, label in (("plain", "pyarrow, same columns"), ("ours", "cerevla-data convert")):
+        ours = pq.read_table(Path(tmp) / "ours.parquet")
+        same = all(pq.read_table(Path(tmp) / f"{k}.parquet").equals(ours) for k in ("stream", "whole"))
+        for kind, (label, _) in SIDES.items():
             r = best[kind]
-            print(f"{label:<22} {rate[kind]:>12,.0f} frames/s  {r['seconds']:6.2f} s  "
+            print(f"{label:<24} {rate[kind]:>12,.0f} frames/s  {r['seconds']:6.2f} s  "
                   f"peak RSS {r['rss_mb']:6.0f} MiB (after imports {r['rss_before_mb']:.0f} MiB)")
-        ratio = rate["ours"] / rate["plain"]
-        print(f"ratio ours/pyarrow: {ratio:.2f} (goal >= 0.8); same table contents: {same}")
-        print(json.dumps({"frames": best["ours"]["frames"], "files": args.files,
-                          "ours_frames_per_s": round(rate["ours"]), "pyarrow_frames_per_s": round(rate["plain"]),
-                          "ours_over_pyarrow": round(ratio, 3), "same_table": same,
-                          "ours_peak_rss_mb": round(best["ours"]["rss_mb"]), "pyarrow_peak_rss_mb": round(best["plain"]["rss_mb"]),
+        ratio = {k: rate["ours"] / rate[k] for k in ("stream", "whole")}
+        print(f"ours / pyarrow batch by batch: {ratio['stream']:.2f} (goal >= 0.8); ours / pyarrow whole table: "
+              f"{ratio['whole']:.2f}; same table from all three: {same}")
+        print(json.dumps({"frames": best["ours"]["frames"], "files": args.files, "same_table": same,
+                          **{f"{k}_frames_per_s": round(v) for k, v in rate.items()},
+                          **{f"ours_over_{k}": round(v, 3) for k, v in ratio.items()},
+                          **{f"{k}_peak_rss_mb": round(r["rss_mb"]) for k, r in best.items()},
                           "loadavg": round(os.getloadavg()[0], 2)}))
 
 
