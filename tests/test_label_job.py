@@ -129,6 +129,8 @@ def test_bad_inputs_are_one_line(tmp_path, capsys, frames_path):
     assert "Git LFS pointer" in capsys.readouterr().err
     assert main(["label", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "o.parquet")]) == 2
     assert "no such file" in capsys.readouterr().err
+    assert main(["label", str(frames_path), "--out", str(tmp_path / "o.parquet"), "--threads", "0"]) == 2
+    assert "--threads must be >= 1" in capsys.readouterr().err.strip()
     bad = tmp_path / "short_state.parquet"
     pl.read_parquet(frames_path).with_columns(pl.col("sim_state").list.head(10)).write_parquet(bad)
     assert main(["label", str(bad), "--out", str(tmp_path / "o.parquet")]) == 2

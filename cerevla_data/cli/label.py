@@ -45,7 +45,7 @@ def available_cores() -> int:
 
 def run(args) -> dict:
     if args.workers < 1 or (args.threads is not None and args.threads < 1):
-        raise InputError(None, f"--workers and --threads must be >= 1, got {args.workers} and {args.threads}")
+        raise InputError(None, f"--workers and --threads must be >= 1, got --workers {args.workers} --threads {args.threads}")
     threads = args.threads or max(1, available_cores() // args.workers)
     cfg = JobConfig(
         label=LabelConfig(k=args.k, eps=args.eps, task=args.task), anchors=anchor_config(args), h1=args.h1,
@@ -59,5 +59,5 @@ def run(args) -> dict:
         else:
             audit = "" if not s["audit"] else f"; audit {s['audit']['anchors']} anchors exact={s['audit']['exact']}"
             print(f"wrote {s['out']}: {s['anchors']} anchors in {s['episodes']} episodes, labels {s['labels']}, "
-                  f"{s['anchors_per_s']} anchors/s{audit}")
+                  f"{s['anchors_per_s']} anchors/s on {s['threads']} thread(s) x {s['workers']} worker(s){audit}")
     return s
