@@ -14,7 +14,7 @@ find_py311() {
 if ! PY311=$(find_py311); then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && grep -qs bookworm /etc/os-release; then
     echo "no Python 3.11 here: installing Debian's python3.11 + python3.11-venv"
-    apt-get update -qq && apt-get install -y -qq --no-install-recommends python3.11 python3.11-venv >/dev/null || true
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends --no-upgrade python3.11 python3.11-venv >/dev/null || true
   fi
   PY311=$(find_py311) || { echo "core check FAILED: no Python 3.11 (install python3.11 + venv, or set PYTHON311)" >&2; exit 1; }
 fi
