@@ -1,7 +1,15 @@
-"""Shared test set-up: headless OpenGL for the rendering tests (before anything imports mujoco)."""
+"""Suite-wide set-up and policy.
+
+- Headless OpenGL for the rendering tests, before anything imports mujoco.
+- A skipped test fails the run (a skip is not a pass). Every extra the suite needs is declared
+  in pyproject.toml and imported plainly, so a broken install is an error, not a quiet skip. The
+  one tolerated skip is a rendering test on a machine with no offscreen GL at all (the `gl`
+  fixture says why), and not even that in CI (`CEREVLA_CI=1`, set by .ci/run, which installs GL).
+"""
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 
 import pytest
@@ -9,6 +17,14 @@ import pytest
 from cerevla_data.gl import gl_problem, use_headless_gl
 
 use_headless_gl()
+NO_GL = "offscreen rendering is unavailable"
+
+# sklearn's estimator checks skip their array-API input check unless this is set before scipy loads.
+os.environ.setdefault("SCIPY_ARRAY_API", "1")
+
+ALLOWED_SKIPS: dict[str, str] = {}
+
+_skipped: list[tuple[str, str]] = []
 
 
 @lru_cache(maxsize=1)
@@ -22,3 +38,31 @@ def gl() -> None:
     problem = _gl()
     if problem:
         pytest.skip(problem)
+
+
+def _tolerated(reason: str) -> bool:
+    return NO_GL in reason and os.environ.get("CEREVLA_CI") != "1"
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    if report.skipped and not hasattr(report, "wasxfail") and report.nodeid not in ALLOWED_SKIPS:
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        if not _tolerated(reason):
+            _skipped.append((report.nodeid, reason))
+
+
+def pytest_collectreport(report: pytest.CollectReport) -> None:
+    if report.skipped:  # a module-level skip
+        _skipped.append((report.nodeid, str(report.longrepr)))
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    if _skipped:
+        terminalreporter.section("skipped tests fail this run (tests/conftest.py)", red=True)
+        for nodeid, reason in _skipped:
+            terminalreporter.line(f"{nodeid}: {reason}")
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if _skipped and exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

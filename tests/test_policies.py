@@ -66,7 +66,7 @@ def test_expert_reads_the_truth_and_plans_once_per_tick(twin):
 
 
 @pytest.mark.slow
-def test_expert_succeeds_and_nominal_does_not_always(twin):
+def test_expert_succeeds_on_9_of_10_seeds_and_base_on_fewer(twin):
     runner = Runner(twin)
     seeds = range(100, 110)
     expert = [runner.run(s, "expert").success for s in seeds]
