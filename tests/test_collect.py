@@ -33,7 +33,7 @@ SEED, EPISODES, MODE = 1, 2, "frr"
 
 
 def _collect(out: Path, *extra: str, episodes: int = EPISODES) -> dict:
-    argv = ["collect", "--mode", MODE, "--residual", "noisy_expert", "--episodes", str(episodes), "--seed", str(SEED),
+    argv = ["collect", "--mode", MODE, "--residual", "noisy_expert", "--perception", "truth", "--episodes", str(episodes), "--seed", str(SEED),
             "--out", str(out), "--json"]
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
@@ -53,7 +53,7 @@ def _episode(table: pa.Table, episode: int, column: str) -> np.ndarray:
 @pytest.fixture(scope="module")
 def expected_success() -> list[bool]:
     """Each episode's outcome from the reference runner on the same seed."""
-    runner = Runner(Twin(), NoisyExpertResidual())
+    runner = Runner(Twin(), "noisy_expert")
     outcomes = [runner.run(SEED + i, MODE).success for i in range(EPISODES)]
     assert set(outcomes) == {False, True}, "the seeds should cover both outcomes"
     return outcomes

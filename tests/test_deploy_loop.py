@@ -89,6 +89,7 @@ def test_base_and_frr_reproduce_the_rollout_runner(tmp_path, capsys):
     for mode, seed in (("base", 1), ("frr", 2)):
         ref = runner.run(seed, mode)
         argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--mode={mode}", "--realtime=false",
+                "--robot.perception=truth",
                 "--residual.type=noisy_expert",
                 "--max_ticks=600", f"--log.dir={tmp_path}", "--json"]
         assert main(argv) == 0
@@ -192,7 +193,8 @@ def test_pacing_monotonic_deadlines_and_overruns():
 
 
 def test_realtime_on_the_twin_is_never_faster_than_fps(tmp_path, capsys):
-    argv = ["run", "--robot.type=sim", "--mode=base", "--fps=60", "--max_ticks=30", f"--log.dir={tmp_path}", "--json"]
+    argv = ["run", "--robot.type=sim", "--robot.perception=truth", "--mode=base", "--fps=60", "--max_ticks=30",
+            f"--log.dir={tmp_path}", "--json"]
     assert main(argv) == 0
     s = _last_json(capsys)
     assert s["ticks"] == 30 and s["realtime"] is True
@@ -313,7 +315,8 @@ def test_sigint_on_a_real_time_run_stops_safely(tmp_path):
     import sys
     import time
 
-    cmd = [sys.executable, "-m", "cerevla_deploy.cli", "run", "--robot.type=sim", "--mode=base", "--max_ticks=100000",
+    cmd = [sys.executable, "-m", "cerevla_deploy.cli", "run", "--robot.type=sim", "--robot.perception=truth", "--mode=base",
+           "--max_ticks=100000",
            "--robot.stop_on_success=false", f"--log.dir={tmp_path}", "--log.name=sig", "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "HF_HUB_OFFLINE": "1"})

@@ -35,7 +35,7 @@ def artifacts(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def run(artifacts) -> dict:
     out = artifacts["root"] / "out"
-    argv = ["--modes", ",".join(MODES), "--residual", "noisy_expert", "--episodes", "3", "--seed", "0", "--out", str(out),
+    argv = ["--modes", ",".join(MODES), "--residual", "noisy_expert", "--perception", "truth", "--episodes", "3", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--labels", str(artifacts["labels"]), "--governor.delta", "1e-3", "--json"]
     summary = handle(build().parse_args(argv))  # the handler's summary is what --json prints
     return {"out": out, "summary": summary, "episodes": pl.read_parquet(out / "episodes.parquet")}
@@ -86,7 +86,7 @@ def test_report_tables(run):
 
 def test_two_workers_give_the_one_worker_episodes_table(artifacts, run, tmp_path, capsys):
     out = tmp_path / "w2"
-    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--episodes", "2", "--seed", "0", "--out", str(out),
+    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--perception", "truth", "--episodes", "2", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--governor.delta", "1e-3", "--workers", "2", "--json"]
     assert main(argv) == 0
     timing = ["overhead_ms", "overhead_p50_ms"]
@@ -183,6 +183,7 @@ def test_report_command_reads_run_logs(tmp_path, capsys):
     runs = tmp_path / "runs"
     for seed in (1, 2):
         assert deploy_main(["run", "--robot.type=sim", f"--robot.seed={seed}", "--mode=base", "--realtime=false",
+                            "--robot.perception=truth",
                             f"--log.dir={runs}", f"--log.name=trial{seed}"]) == 0
     assert main(["report", str(runs), "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

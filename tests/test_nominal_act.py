@@ -28,7 +28,7 @@ TINY = dict(steps=40, batch_size=8, dim_model=32, n_heads=4, dim_feedforward=64,
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("nominal") / "expert2"
-    collect("so101_orange_basket", "expert", episodes=2, seed=0, out=out)
+    collect("so101_orange_basket", "expert", episodes=2, seed=0, out=out, perception="truth")
     return out
 
 

@@ -313,3 +313,67 @@ def test_frr_residual_on_the_arm_with_forward_kinematics(tmp_path):
     ticks = read_ticks(tmp_path / "run.mcap")
     assert all(len(t["observation"]["eef_pos"]) == 3 and t["observation"]["env_state"] is None for t in ticks)
     assert_goals_safe(bus, make_safety())
+
+
+def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_path, h5_artifact, gl):
+    """LeRobot's follower with two cameras that show the twin posed by the bus's own joint readings:
+    the estimator finds the orange, H1/H5 have evidence, and the governor vetoes some corrections
+    and keeps others (without perception it vetoed them all, above)."""
+    import mujoco
+    from twin_cameras import FakeTwinCamera
+
+    from cerevla_data.perception.orange import OrangeEstimator
+    from cerevla_data.perception.twin import twin_perception_config
+    from cerevla_data.sim.render import TwinCameras
+    from cerevla_data.sim.twin import Twin
+    from cerevla_deploy.governed import GovernedEvaluator
+    from cerevla_models.governor import GovernorConfig
+
+    class Nominal:
+        name = "toward"
+
+        def reset(self, seed):
+            pass
+
+        def chunk(self, obs):
+            return np.tile(obs.state, (50, 1))
+
+    class Alternating:
+        """A shoulder_pan correction that swings the jaws left, then right: toward the orange on
+        some ticks and away from it on others."""
+
+        name = "alternating"
+
+        def reset(self, seed):
+            self.k = 0
+
+        def propose(self, obs, chunk, age):
+            self.k += 1
+            return np.array([4.0 if self.k % 2 else -4.0, 0, 0, 0, 0, 0]), 1.0
+
+    robot, bus = make_follower(tmp_path)
+    twin = Twin()
+    twin.reset(0)
+
+    def posed():  # the twin's arm where the bus says the arm is; the orange where the twin put it
+        q = twin.units.to_radians(np.array([bus.present[m] for m in MOTORS]))
+        twin.physics.data.qpos[twin.physics.qpos_ids] = q
+        mujoco.mj_kinematics(twin.model, twin.physics.data)
+        return twin.physics.data
+
+    robot.robot.cameras = {name: FakeTwinCamera(name, posed, 320, 240) for name in ("front", "wrist")}
+    with TwinCameras(width=320, height=240) as cams:
+        estimator = OrangeEstimator(twin_perception_config(cams))
+    arm = LeRobotFollower(robot.robot, forward_kinematics=True, estimator=estimator)
+    ev = GovernedEvaluator.load(h5_artifact, config=GovernorConfig(tau1=0.0, tauK=1e9, delta=0.0))
+    summary = run_loop(tmp_path, arm, Nominal(), Alternating(), mode="cerevla", max_ticks=12, evaluator=ev,
+                       policy_deadline_s=10.0, warmup_deadline_s=30.0)
+    assert summary["stop_reason"] == "max_ticks" and summary["evaluator_errors"] == 0
+    ticks = read_ticks(tmp_path / "run.mcap")
+    assert all(t["q1"] is not None and t["observation"]["env_state"][0] is not None for t in ticks)  # seen
+    vetoed = [t["veto"] for t in ticks]
+    assert 0 < sum(vetoed) < len(vetoed)
+    for t in ticks:
+        np.testing.assert_allclose(t["a_G"], t["a_N"] if t["veto"] else t["a_S"], atol=1e-4)
+        assert t["veto"] == (t["q1"] < 0)  # the H1 gate decides here (tauK is open, delta 0)
+    assert_goals_safe(bus, make_safety())

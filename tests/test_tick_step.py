@@ -173,9 +173,11 @@ def h5_path(tmp_path_factory):
     return save_h5(model, tmp_path_factory.mktemp("h5") / "h5.json")
 
 
-@pytest.mark.parametrize("mode, seed", [("base", 3), ("frequent", 4), ("frr", 2), ("frr_mod", 5), ("cerevla", 2)])
-def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, mode, seed, capsys):
-    """`cerevla-eval`'s worker and `cerevla-deploy run --robot.type=sim` on one seed and mode."""
+@pytest.mark.parametrize("mode, seed, perception", [("base", 3, "truth"), ("frequent", 4, "truth"), ("frr", 2, "truth"),
+                                                    ("frr_mod", 5, "truth"), ("cerevla", 2, "estimator")])
+def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, mode, seed, perception, capsys):
+    """`cerevla-eval`'s worker and `cerevla-deploy run --robot.type=sim` on one seed and mode (the
+    governed one with the estimator on rendered frames, the others with the truth stand-in)."""
     from cerevla_deploy.cli import main
     from cerevla_deploy.evaluate import EvalConfig, _Worker
     from cerevla_deploy.runlog import read_ticks
@@ -183,10 +185,11 @@ def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, mode, seed,
 
     gov = GovernorConfig(delta=1e-3)
     worker = _Worker(EvalConfig("so101_orange_basket", "noisy_expert", str(h5_path) if mode == "cerevla" else None,
-                                "geometric", gov))
+                                "geometric", gov, perception))
     ref = worker.runner.run(seed, mode, record=True, record_expert=False, max_ticks=150)
     argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--mode={mode}", "--residual.type=noisy_expert",
-            "--realtime=false", "--max_ticks=150", f"--log.dir={tmp_path}", "--log.name=run", "--governor.delta=1e-3"]
+            "--realtime=false", "--max_ticks=150", f"--log.dir={tmp_path}", "--log.name=run", "--governor.delta=1e-3",
+            f"--robot.perception={perception}"]
     if mode == "cerevla":
         argv.append(f"--h5={h5_path}")
     assert main(argv) == 0
