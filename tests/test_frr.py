@@ -3,6 +3,7 @@ non-finite fallback, the residual-source protocol and the `train-frr` command.""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -17,8 +18,10 @@ from cerevla_data.sim.policies import ScriptedNominal
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_models.cli import main
-from cerevla_models.frr import (FRRConfig, FRRModel, FRRResidual, FRRTrainConfig, config_for_frames,
-                                frames_to_data, propose, train)
+from cerevla_models.frr import (FRRConfig, FRRModel, FRRResidual, FRRTrainConfig, config_for_frames, decide,
+                                draw_noise, frames_to_data, propose, train)
+from cerevla_models.frr.dataset import compute_stats
+from synthetic_perception import synthetic_perception
 
 TRAIN_SEEDS, HELD_OUT_SEEDS = (0, 2, 3, 5), (4,)
 # Small enough to train in seconds on two CPU cores; same architecture as the default.
@@ -214,3 +217,204 @@ def test_cli_bad_input_exits_2(tmp_path, split, problem, capsys):
                 "missing_file": "no such file"}[problem]
     assert expected in err
     assert not (tmp_path / "out" / "model.safetensors").exists()
+
+
+# -- the paper's pieces: selection, candidate set, 4 x 4, mask M, velocity regulariser ------------
+def _random_model(cfg: FRRConfig, data=None, seed: int = 0) -> FRRModel:
+    """Every weight drawn at random (also the zero-initialised ones), so candidates spread and
+    the reference head points away from the nominal action; normalization from `data`."""
+    torch.manual_seed(seed)
+    model = FRRModel(cfg).eval()
+    if data is not None:
+        model.set_stats(compute_stats(data, cfg))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.2)
+    return model
+
+
+@pytest.fixture(scope="module")
+def contexts(split):
+    """48 ticks spread over the training episodes."""
+    train_frames, _ = split
+    cfg = config_for_frames(train_frames, **TINY)
+    return cfg, frames_to_data(train_frames.gather_every(train_frames.height // 48).head(48), cfg)
+
+
+def _first_actions(model: FRRModel, ctx, noise) -> torch.Tensor:
+    """The candidates' clipped first actions, (B, 1 + n, A), the zero residual first."""
+    with torch.no_grad():
+        enc = model.encode(ctx)
+        mode = model.generation_mode(model.head_outputs(enc.c, ctx))
+        r_hat = model.sample(enc, mode, noise)
+    first = (ctx.a_nominal[:, None] + r_hat[:, :, 0].clamp(-1, 1) * model.residual_scale).clamp(model.action_low, model.action_high)
+    return torch.cat([ctx.a_nominal[:, None], first], dim=1)
+
+
+def test_selection_picks_the_candidate_closest_to_the_reference(contexts):
+    cfg, data = contexts
+    model = _random_model(cfg, data)
+    ctx = data.context.index(torch.arange(1))
+    noise = draw_noise(cfg, 1, torch.Generator().manual_seed(5))
+    firsts = _first_actions(model, ctx, noise)[0]
+    for target in range(1, cfg.n_candidates + 1):  # point the reference head at each candidate in turn
+        a_n = model.to_unit(ctx.a_nominal).clamp(-0.999, 0.999)
+        want = model.to_unit(firsts[target]).clamp(-0.999, 0.999)
+        with torch.no_grad():
+            model.heads["ref"][2].weight.zero_()
+            model.heads["ref"][2].bias.copy_((torch.atanh(want) - torch.atanh(a_n))[0])
+        delta, _, choice, a_ref, _ = decide(model, ctx, noise)
+        assert torch.allclose(a_ref[0], want, atol=1e-5)
+        assert int(choice) == target
+        assert torch.allclose(delta[0], firsts[target] - ctx.a_nominal[0], atol=1e-4)
+
+
+def test_zero_residual_is_always_a_candidate(contexts):
+    cfg, data = contexts
+    model = _random_model(cfg, data)
+    with torch.no_grad():  # the reference head refers to the nominal action exactly
+        model.heads["ref"][2].weight.zero_()
+        model.heads["ref"][2].bias.zero_()
+    ctx = data.context
+    p = propose(model, ctx, torch.Generator().manual_seed(1))
+    firsts = _first_actions(model, ctx, draw_noise(cfg, len(ctx.task), torch.Generator().manual_seed(1)))
+    assert (firsts[:, 1:] - ctx.a_nominal[:, None]).abs().amax() > 1.0  # the sampled candidates do move
+    assert (p.choice == 0).all() and (p.delta == 0).all()
+
+
+def test_four_candidates_four_heun_steps(contexts, monkeypatch):
+    cfg, data = contexts
+    assert (FRRConfig().n_candidates, FRRConfig().heun_steps) == (4, 4)
+    model = _random_model(cfg, data)
+    shapes = []
+    original = model.velocity
+    monkeypatch.setattr(model, "velocity", lambda r_u, *a: shapes.append(tuple(r_u.shape)) or original(r_u, *a))
+    p = propose(model, data.context, torch.Generator().manual_seed(0))
+    B = len(data.context.task)
+    assert shapes == [(B, 4, cfg.chunk_len, cfg.action_dim)] * 8  # 4 Heun steps x 2 evaluations, 4 candidates each
+    assert p.choice.min() >= 0 and p.choice.max() <= 4 and len(set(p.choice.tolist())) > 1
+
+
+def test_flow_mask_combines_validity_and_correction_supervision(contexts):
+    cfg, data = contexts
+    model = _random_model(cfg, data)
+    model.cfg = dataclasses.replace(cfg, no_correction_weight=0.25)
+    t = model.targets(data)
+    valid = data.context.valid[..., None].expand_as(t["r_star"])
+    mode = t["mode"].bool()[:, None, None].expand_as(valid)
+    assert mode.any() and (~mode).any()
+    assert (t["mask"][~valid] == 0).all()  # padding rows never count
+    assert (t["mask"][mode & valid] == 1).all() and (t["mask"][~mode & valid] == 0.25).all()
+    # a tick outside M does not move the flow loss: change its expert on the padding rows
+    expert = data.expert.clone()
+    expert[~data.context.valid] += 30.0
+    moved = dataclasses.replace(data, expert=expert)
+    losses = [model.flow_losses(model.targets(d)["r_star"], model.targets(d)["mask"], *noise, v)
+              for d in (data, moved) for noise, v in [_flow_inputs(d, cfg)]]
+    assert torch.equal(torch.stack(losses[0]), torch.stack(losses[1]))
+
+
+def _flow_inputs(data, cfg):
+    g = torch.Generator().manual_seed(0)
+    shape = data.expert.shape
+    eps, u = torch.randn(shape, generator=g), torch.rand(shape[0], generator=g)
+    return (eps, u), torch.randn(shape, generator=g)
+
+
+def test_masked_rows_do_not_contribute_and_the_regulariser_penalises_jagged_errors(contexts):
+    cfg, data = contexts
+    model = _random_model(cfg, data)
+    g = torch.Generator().manual_seed(0)
+    B, T, A = 6, cfg.chunk_len, cfg.action_dim
+    target, eps = torch.randn(B, T, A, generator=g), torch.randn(B, T, A, generator=g)
+    u = torch.rand(B, generator=g)
+    mask = torch.ones(B, T, A)
+    mask[:, 40:] = 0  # padding
+    mask[2] = 0  # a tick without supervision
+    smooth_err = torch.linspace(0, 1, T)[None, :, None].expand(B, T, A)  # linear along the chunk: no curvature
+    v = (target - eps) + smooth_err
+    flow, smooth = model.flow_losses(target, mask, eps, u, v)
+    assert smooth < 1e-10 and flow > 0
+    junk = v.clone()
+    junk[:, 41:] += 100.0  # rows outside M (and their neighbour's curvature outside M)
+    junk[2] -= 50.0
+    assert torch.equal(torch.stack(model.flow_losses(target, mask, eps, u, junk)), torch.stack((flow, smooth)))
+    zigzag = v + 0.1 * (-1.0) ** torch.arange(T)[None, :, None]
+    flow_z, smooth_z = model.flow_losses(target, mask, eps, u, zigzag)
+    assert smooth_z > 0.01
+
+
+def test_the_regulariser_enters_the_loss_with_its_weight(contexts):
+    cfg, data = contexts
+    model = _random_model(cfg, data)
+    totals = {}
+    for w in (0.0, 1.0):
+        model.cfg = dataclasses.replace(cfg, smooth_weight=w)
+        totals[w], parts = model.loss(data, torch.Generator().manual_seed(3))
+    assert parts["smooth"] > 0
+    assert abs(float(totals[1.0] - totals[0.0]) - parts["smooth"]) < 1e-4 * (1 + parts["smooth"])
+
+
+# -- what FRR reads: FK of the joints, perception; never the simulator's object state -------------
+def test_state_comes_from_the_joints_and_fk_and_env_state_is_never_read(split):
+    train_frames, _ = split
+    eef = np.array(train_frames["eef_pos"].to_list())
+    joints = np.array(train_frames["state"].to_list())
+    for kind, dim, grasp in (("joints", 9, slice(6, 9)), ("paper", 8, slice(0, 3))):
+        cfg = config_for_frames(train_frames, state=kind, **TINY)
+        assert cfg.state_dim == dim and cfg.visual_dim == 0 and cfg.visual_column is None
+        data = frames_to_data(train_frames, cfg)
+        s = data.context.history[:, -1].numpy()
+        assert np.abs(s[:, grasp] - eef).max() < 1e-4  # FK grasp point = the twin's recorded one
+        if kind == "paper":
+            angle = np.linalg.norm(s[:, 3:6], axis=1)  # axis-angle of the gripper frame: away from the wrap at pi
+            assert angle.min() > 0.5 and angle.max() < 2.5, (angle.min(), angle.max())
+        else:
+            assert np.array_equal(s[:, :6], joints.astype(np.float32))
+        scrambled = train_frames.with_columns(pl.col("env_state").shuffle(seed=1), pl.col("eef_pos").shuffle(seed=2))
+        again = frames_to_data(scrambled, cfg)
+        assert all(torch.equal(a, b) for a, b in zip(data.context, again.context))
+
+
+@pytest.fixture(scope="module")
+def perceived(split):
+    """Training frames with the SYNTHETIC perception column (truth + noise; tests/synthetic_perception.py)."""
+    return synthetic_perception(split[0])
+
+
+def test_visual_model_trains_on_a_perception_table_and_reads_it(perceived):
+    cfg = config_for_frames(perceived, **TINY)
+    assert (cfg.visual_column, cfg.visual_dim, cfg.visual_features) == ("perception", 9, 19)
+    data = frames_to_data(perceived, cfg)
+    res = train(data, cfg, FRRTrainConfig(steps=30, batch_size=64, seed=0), progress=False)
+    assert np.isfinite(res.losses).all()
+    model = _random_model(cfg, data)
+    ctx = data.context.index(torch.arange(64))
+    moved = ctx._replace(visual=ctx.visual + torch.tensor([0.05, 0, 0, 0, 0.05, 0, 0, 0, 0]))
+    a, b = (propose(model, c, torch.Generator().manual_seed(0)) for c in (ctx, moved))
+    assert not torch.equal(a.a_ref, b.a_ref)  # the perception vector is an input
+    no_visual = config_for_frames(perceived, visual_column=None, **TINY)
+    assert no_visual.visual_dim == 0 and no_visual.visual_features == 0
+
+
+def test_per_tick_api_takes_perception_explicitly(twin, perceived):
+    cfg = config_for_frames(perceived, **TINY)
+    source = FRRResidual(_random_model(cfg, frames_to_data(perceived, cfg)))
+    obs, chunk, age = _ticks(twin, 1)[0]
+    with pytest.raises(ValueError, match="perception"):
+        source.step(obs.joints, chunk, age)
+    vec = np.array(perceived["perception"][0].to_list())
+    d1, a1 = source.step(obs.joints, chunk, age, perception=vec)
+    source.reset(0)
+    d2, a2 = source.propose(obs, chunk, age, None, perception=vec)
+    assert np.array_equal(d1, d2) and a1 == a2 and np.isfinite(d1).all()
+
+
+def test_cli_trains_on_a_perception_table_deterministically(tmp_path, perceived, capsys):
+    path = tmp_path / "frames.parquet"
+    perceived.write_parquet(path)
+    s1 = _train_cli(path, tmp_path / "a", capsys)
+    _train_cli(path, tmp_path / "b", capsys)
+    assert (s1["visual_column"], s1["visual_dim"]) == ("perception", 9)
+    assert (tmp_path / "a" / "model.safetensors").read_bytes() == (tmp_path / "b" / "model.safetensors").read_bytes()
+    assert FRRModel.from_pretrained(tmp_path / "a").cfg.visual_dim == 9

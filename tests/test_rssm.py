@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -17,7 +18,8 @@ from cerevla_data.sim.twin import Twin
 
 import cerevla_models.rssm as rssm
 from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMModel, RSSMTrainConfig
-from cerevla_models.rssm.training import prepare, train
+from cerevla_models.rssm.training import prepare, train, visual_config
+from synthetic_perception import synthetic_perception
 
 SMALL = RSSMConfig(hidden_dim=32, latent_dim=8, embed_dim=32, mlp_dim=64)
 TINY_TRAIN = RSSMTrainConfig(steps=40, batch_size=8, window=12, seed=3)
@@ -160,3 +162,58 @@ def test_rssm_ranks_actions_on_held_out_replays():
     print(f"\nsign(q_H1) == sign(delta_u) on {n} non-neutral held-out anchors: RSSM {rate:.3f}, geometric {geo:.3f}")
     assert n > 50
     assert rate > 0.5
+
+
+# -- visual context: the perception vector replaces the true relation ---------------------------
+@pytest.fixture(scope="module")
+def perceived(frames) -> pl.DataFrame:
+    """frames with the SYNTHETIC perception column (truth + noise; tests/synthetic_perception.py)."""
+    return synthetic_perception(frames)
+
+
+@pytest.fixture(scope="module")
+def visual(perceived):
+    cfg = dataclasses.replace(SMALL, **visual_config(perceived))
+    assert (cfg.visual_column, cfg.visual_dim, cfg.visual_features) == ("perception", 9, 19)
+    return train(prepare(perceived, cfg), cfg, TINY_TRAIN, progress=False).model
+
+
+def test_rssm_reads_perception_and_no_true_relation(perceived, visual):
+    provider = RSSMH1(visual)
+    assert "perception" in provider.requires and "env_state" not in provider.requires and "stage" not in provider.requires
+    base = provider.relation_change(perceived)
+    truth_scrambled = perceived.with_columns(pl.col("env_state").shuffle(seed=0), pl.col("stage").shuffle(seed=1))
+    for other in (truth_scrambled, perceived.drop("env_state", "stage")):
+        d_n, d_s = provider.relation_change(other)
+        assert np.array_equal(d_n, base[0]) and np.array_equal(d_s, base[1])
+    d_n, _ = provider.relation_change(perceived.with_columns(pl.col("perception").shuffle(seed=0)))
+    assert np.abs(d_n - base[0]).max() > 1e-6  # the perception vector is an input
+    # per tick: a row without env_state scores like the batch path
+    provider.reset()
+    row = {k: v for k, v in perceived.row(0, named=True).items() if k not in ("env_state", "action")}
+    np.testing.assert_allclose(provider.relation_change_tick(row)[0], base[0][0], atol=1e-6)
+    with pytest.raises(InputError, match="perception"):
+        provider.relation_change(perceived.drop("perception"))
+
+
+def test_relation_change_is_still_supervised_from_the_recorded_relation(perceived):
+    cfg = dataclasses.replace(SMALL, **visual_config(perceived))
+    data = prepare(perceived, cfg)
+    r = relations(column_matrix(perceived, "eef_pos"), column_matrix(perceived, "env_state"))
+    nxt = data.has_next
+    np.testing.assert_allclose(data.d_rel[nxt], (r[1:] - r[:-1])[nxt[:-1]], atol=1e-12)
+    with pytest.raises(InputError, match="env_state"):
+        prepare(perceived.drop("env_state"), cfg)
+
+
+def test_cli_train_rssm_on_a_perception_table(perceived, tmp_path, capsys):
+    from cerevla_models.cli import main
+
+    path = tmp_path / "frames.parquet"
+    perceived.write_parquet(path)
+    args = ["train-rssm", str(path), "--steps", "3", "--hidden-dim", "16", "--latent-dim", "4", "--json"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (summary["visual_column"], summary["visual_dim"]) == ("perception", 9)
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert (tmp_path / "a" / "model.safetensors").read_bytes() == (tmp_path / "b" / "model.safetensors").read_bytes()

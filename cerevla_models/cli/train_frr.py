@@ -1,7 +1,8 @@
 """`cerevla-models train-frr frames.parquet --out DIR`: train FRR -> DIR/model.safetensors + config.json.
 
 The frames table needs the `expert_chunk` and `nominal_chunk` columns (`cerevla-data collect`
-writes them). Seeded: the same table, seed, device and threads give identical weights.
+writes them). A `perception` column (the orange estimator's 9 values per tick) becomes the
+visual context z_vis. Seeded: the same table, seed, device and threads give identical weights.
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ def handle(args: argparse.Namespace) -> dict:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(None, f"--device {args.device}: no CUDA device here")
     frames = read_table(args.frames)
-    overrides = {"visual_column": args.visual_column} if args.visual_column else {}
-    cfg = config_for_frames(frames, args.frames, **overrides)
+    visual = None if args.visual_column == "none" else args.visual_column
+    cfg = config_for_frames(frames, args.frames, visual_column=visual)
     data = frames_to_data(frames, cfg, args.frames)
     tcfg = FRRTrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
                           device=args.device, threads=args.threads)
@@ -39,6 +40,7 @@ def handle(args: argparse.Namespace) -> dict:
         "out": str(args.out),
         "source": str(args.frames),
         "rows": len(data),
+        "visual_column": cfg.visual_column, "visual_dim": cfg.visual_dim,
         "episodes": int(len(set(data.episode.tolist()))),
         "params": result.params,
         "paper_params": PAPER_PARAMS,
@@ -64,8 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="weight init, batch order and flow noise")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument("--threads", type=int, default=1, help="torch threads; bit-exact reruns need the same number")
-    p.add_argument("--visual-column", default=None,
-                   help="frames column used as the visual context z_vis (default: none, as for the state-only twin)")
+    p.add_argument("--visual-column", default="auto",
+                   help="frames column read as the visual context z_vis: auto (`perception` if the table has it), "
+                        "none, or a column name")
     p.add_argument("--quiet", action="store_true", help="no progress bar or closing line")
     add_common(p)
     p.set_defaults(func=handle)

@@ -1,8 +1,9 @@
 """`cerevla-models train-rssm frames.parquet --out DIR`: train the RSSM behind H1 (eq:belief).
 
 Writes DIR/model.safetensors, DIR/config.json and DIR/normalization.json (no pickle); the
-folder is then an H1 provider: `cerevla-data label ... --h1 rssm:DIR`. Same input and seed ->
-identical weights.
+folder is then an H1 provider: `cerevla-data label ... --h1 rssm:DIR`. A `perception` column
+(the orange estimator's 9 values per tick) becomes the RSSM's visual input; the recorded
+`env_state` and `stage` are training targets only. Same input and seed -> identical weights.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
 from cerevla_data.tables_io import read_table
 from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
-from cerevla_models.rssm.training import count_params, prepare, train
+from cerevla_models.rssm.training import count_params, prepare, train, visual_config
 
 
 def handle(args: argparse.Namespace) -> dict:
@@ -27,13 +28,15 @@ def handle(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     frames = read_table(args.frames)
     n_tasks = int(frames.get_column("task_index").max()) + 1 if "task_index" in frames.columns and frames.height else 1
-    cfg = RSSMConfig(n_tasks=max(n_tasks, 1), hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
+    cfg = RSSMConfig(n_tasks=max(n_tasks, 1), hidden_dim=args.hidden_dim, latent_dim=args.latent_dim,
+                     **visual_config(frames))
     data = prepare(frames, cfg, str(args.frames))
     tcfg = RSSMTrainConfig(steps=args.steps, batch_size=args.batch_size, window=args.window, lr=args.lr, seed=args.seed)
     result = train(data, cfg, tcfg, progress=not args.json)
     result.model.save_pretrained(args.out)
     summary = {
         "out": str(args.out), "rows": len(data), "episodes": int(len(data.starts)), "steps": tcfg.steps, "seed": tcfg.seed,
+        "visual_column": cfg.visual_column, "visual_dim": cfg.visual_dim,
         "params": count_params(result.model), "initial_loss": round(result.initial_loss, 4),
         "final_loss": round(result.final_loss, 4), "final_parts": {k: round(v, 4) for k, v in result.parts.items()},
         "seconds": round(time.perf_counter() - t0, 2),

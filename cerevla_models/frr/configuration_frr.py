@@ -7,6 +7,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from cerevla_models.perception import DERIVED_DIM, PERCEPTION_COLUMN, PERCEPTION_DIM
+
 # SO-101 follower action bounds: arm joints [-100, 100], gripper [0, 100].
 SO101_ACTION_LOW = (-100.0,) * 5 + (0.0,)
 SO101_ACTION_HIGH = (100.0,) * 6
@@ -17,11 +19,12 @@ class FRRConfig:
     # -- shapes (set from the frames table at training time) -------------------------------
     chunk_len: int = 50
     action_dim: int = 6
-    state_dim: int = 9  # twin: joint positions (6) + EEF position (3); the paper's s_t is 8-d
+    state: str = "joints"  # s_t layout (frr/arm_state.py): "joints" (q + FK grasp point) or "paper" (8-d)
+    state_dim: int = 9  # 9 for "joints", 8 for "paper"
     history: int = 8  # s_{t-7:t}
     n_tasks: int = 1
-    visual_dim: int = 0  # z_vis; 0 for the state-only twin
-    visual_column: str | None = None  # frames column / Observation field read as z_vis, if any
+    visual_dim: int = 0  # z_vis width: 9 for the `perception` column, 0 without visual context
+    visual_column: str | None = None  # frames column read as z_vis ("perception"), if any
     replan_every: int = 5  # R: plan age is divided by R - 1
     action_low: tuple[float, ...] = SO101_ACTION_LOW
     action_high: tuple[float, ...] = SO101_ACTION_HIGH
@@ -37,9 +40,21 @@ class FRRConfig:
     gripper_phase_units: float = 25.0  # expert/nominal gripper disagreement that is a phase error
     value_discount: float = 0.99
     aux_weight: float = 0.1  # weight of each auxiliary head's loss (flow and reference: 1)
+    no_correction_weight: float = 0.5  # correction supervision: flow-loss weight of the m_t = 0 ticks
+    smooth_weight: float = 0.1  # weight of the flow-velocity regulariser (curvature along the chunk)
     # -- inference -------------------------------------------------------------------------
     n_candidates: int = 4
     heun_steps: int = 4
+
+    @property
+    def perception(self) -> bool:
+        """z_vis is the perception vector: the model adds the inputs derived from it."""
+        return self.visual_column == PERCEPTION_COLUMN and self.visual_dim == PERCEPTION_DIM
+
+    @property
+    def visual_features(self) -> int:
+        """Width of the visual block the encoder reads (z_vis plus what it derives from it)."""
+        return self.visual_dim + (DERIVED_DIM if self.perception else 0)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

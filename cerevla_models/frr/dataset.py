@@ -1,7 +1,10 @@
 """frames table -> FRR training tensors (context c_t of eq:frr_context, targets, normalization stats).
 
-One row per tick. The state history is built inside each episode with the first frame repeated
-at the start; the next-state target exists only where the episode has a next frame.
+One row per tick. s_t comes from the `state` joints and their forward kinematics
+(frr/arm_state.py, layout `FRRConfig.state`); its history is built inside each episode with the first frame repeated at the
+start; the next-state target exists only where the episode has a next frame. z_vis is the
+`perception` column when the table has one (cerevla_models/perception.py), else empty. Nothing here reads
+`env_state` or `eef_pos`: what the real arm has (joints, FK, perception) is all FRR sees.
 """
 
 from __future__ import annotations
@@ -15,20 +18,24 @@ import polars as pl
 import torch
 
 from cerevla_data.errors import InputError
+from cerevla_models.frr.arm_state import ArmState, layout
 from cerevla_models.frr.configuration_frr import FRRConfig
+from cerevla_models.perception import PERCEPTION_COLUMN, derived_features
 
-REQUIRED = ("episode_index", "frame_index", "state", "eef_pos", "plan_age", "expert_chunk", "nominal_chunk")
+REQUIRED = ("episode_index", "frame_index", "state", "plan_age", "expert_chunk", "nominal_chunk")
+AUTO = "auto"  # visual_column: the `perception` column if the table has one
 
 
 class Context(NamedTuple):
     """Raw (unnormalized) FRR context; the model normalizes with the stats in its checkpoint."""
 
-    history: torch.Tensor  # (B, H, state_dim) s_{t-H+1:t}, follower units and m
+    history: torch.Tensor  # (B, H, state_dim) s_{t-H+1:t}
+    joints: torch.Tensor  # (B, action_dim) q_t, follower units: the plan relative to it
     plan: torch.Tensor  # (B, chunk, action_dim) shifted, zero-padded nominal plan
     valid: torch.Tensor  # (B, chunk) bool: rows of the plan that are not padding
     task: torch.Tensor  # (B,) long
     age: torch.Tensor  # (B,) plan age / (R - 1)
-    visual: torch.Tensor  # (B, visual_dim)
+    visual: torch.Tensor  # (B, visual_dim) z_vis
 
     @property
     def a_nominal(self) -> torch.Tensor:
@@ -107,10 +114,25 @@ def _require(frames: pl.DataFrame, columns: tuple[str, ...], path: Path | None) 
         raise InputError(path, f"null values in column(s): {', '.join(nulls)}")
 
 
-def config_for_frames(frames: pl.DataFrame, path: Path | None = None, **overrides) -> FRRConfig:
+def visual_block(ctx: Context, cfg: FRRConfig) -> torch.Tensor:
+    """The visual inputs the encoder reads: z_vis, plus the inputs derived from it when z_vis is
+    the perception vector (the orange relative to the grasp point of s_t)."""
+    if not cfg.perception:
+        return ctx.visual
+    eef = layout(cfg.state)[1]
+    return torch.cat([ctx.visual, derived_features(ctx.visual, ctx.history[:, -1, eef])], dim=-1)
+
+
+def config_for_frames(frames: pl.DataFrame, path: Path | None = None, visual_column: str | None = AUTO,
+                      **overrides) -> FRRConfig:
     """An FRRConfig whose shapes match the table: action = joint-position targets (the width of
-    `state`), chunk length from `expert_chunk`, tasks from `task_index`."""
+    `state`), chunk length from `expert_chunk`, tasks from `task_index`, z_vis from
+    `visual_column` ("auto": `perception` if the table has it; None: no visual context)."""
     _require(frames, REQUIRED, path)
+    if visual_column == AUTO:
+        visual_column = PERCEPTION_COLUMN if PERCEPTION_COLUMN in frames.columns else None
+    if visual_column and visual_column not in frames.columns:
+        raise InputError(path, f"missing column(s): {visual_column}")
 
     def width(col: str) -> int:
         return int(_list_column(frames, col, path).list.len().max() or 0)
@@ -119,11 +141,11 @@ def config_for_frames(frames: pl.DataFrame, path: Path | None = None, **override
     chunk_values = width("expert_chunk")
     if chunk_values % action_dim:
         raise InputError(path, f"expert_chunk has {chunk_values} values, not a multiple of the action size {action_dim}")
-    cfg = dict(action_dim=action_dim, state_dim=action_dim + width("eef_pos"), chunk_len=chunk_values // action_dim)
+    state = overrides.get("state", FRRConfig.state)
+    cfg = dict(action_dim=action_dim, state_dim=layout(state)[0], chunk_len=chunk_values // action_dim,
+               visual_column=visual_column or None, visual_dim=width(visual_column) if visual_column else 0)
     if "task_index" in frames.columns:
         cfg["n_tasks"] = int(frames.get_column("task_index").max()) + 1
-    if overrides.get("visual_column"):
-        cfg["visual_dim"] = width(overrides["visual_column"]) if overrides["visual_column"] in frames.columns else 0
     return FRRConfig(**{**cfg, **overrides})
 
 
@@ -131,9 +153,10 @@ def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = Non
     """Check a frames table and build the tensors; `cfg` supplies history, R and the chunk shape."""
     _require(frames, REQUIRED + ((cfg.visual_column,) if cfg.visual_column else ()), path)
     frames = frames.sort("episode_index", "frame_index")
-    state = np.concatenate([_matrix(frames, "state", path), _matrix(frames, "eef_pos", path)], axis=1)
-    if state.shape[1] != cfg.state_dim:
-        raise InputError(path, f"state + eef_pos have {state.shape[1]} values, config expects {cfg.state_dim}")
+    joints = _matrix(frames, "state", path)
+    if joints.shape[1] != cfg.action_dim or cfg.state_dim != layout(cfg.state)[0]:
+        raise InputError(path, f"state has {joints.shape[1]} joints, config expects {cfg.action_dim}")
+    state = ArmState().state(joints, cfg.state).astype(np.float32)
     shape = (frames.height, cfg.chunk_len, cfg.action_dim)
     chunks = {}
     for col in ("expert_chunk", "nominal_chunk"):
@@ -173,6 +196,7 @@ def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = Non
     f32 = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     ctx = Context(
         history=f32(state[hist_idx]),
+        joints=f32(joints),
         plan=f32(chunks["nominal_chunk"]),
         valid=torch.from_numpy(np.arange(cfg.chunk_len)[None, :] < (cfg.chunk_len - age)[:, None]),
         task=torch.from_numpy(task.astype(np.int64)),
@@ -195,7 +219,8 @@ def compute_stats(data: FRRData, cfg: FRRConfig) -> dict[str, torch.Tensor]:
     state = ctx.history[:, -1]
     valid = ctx.valid
     plan = ctx.plan[valid]  # (n_valid, action_dim)
-    rel = (ctx.plan - state[:, None, : cfg.action_dim])[valid]
+    rel = (ctx.plan - ctx.joints[:, None])[valid]
+    visual = visual_block(ctx, cfg)
     # s_Delta from the replan interval's rows: only row 0 ever executes, and the far rows, where
     # expert and plan trajectories drift apart, would inflate the scale and drown the near-term
     # residual in it.
@@ -207,7 +232,7 @@ def compute_stats(data: FRRData, cfg: FRRConfig) -> dict[str, torch.Tensor]:
         "delta_std": _std(delta, 1e-4),
         "action_mean": plan.mean(0), "action_std": _std(plan, 1e-3),
         "plan_rel_std": _std(rel, 1e-3),
-        "visual_mean": ctx.visual.mean(0), "visual_std": _std(ctx.visual, 1e-3),
+        "visual_mean": visual.mean(0), "visual_std": _std(visual, 1e-3),
         # numpy: torch.quantile refuses inputs over 2^24 values
         "residual_scale": torch.from_numpy(np.percentile(residual, cfg.residual_percentile, axis=0)).float().clamp_min(0.1),
     }

@@ -7,17 +7,20 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from cerevla_models.perception import DERIVED_DIM, PERCEPTION_COLUMN, PERCEPTION_DIM
+
 
 @dataclass
 class RSSMConfig:
     # -- shapes (set from the frames table at training time) -------------------------------
     action_dim: int = 6  # SO-101: 5 arm joints + gripper, follower units
     robot_dim: int = 9  # robot state: joint positions (6) + grasp point (3, m)
-    relation_dim: int = 7  # r_t (eq:h1_score), metres
+    relation_dim: int = 7  # dr_t predicted (eq:h1_score), metres; r_t itself is never an input
     plan_window: int = 5  # nominal-plan window (nominal_chunk[:5], else a_N repeated)
     replan_every: int = 5  # R: plan phase = plan_age mod R (one-hot), age = plan_age / (R - 1)
     n_tasks: int = 1
-    visual_dim: int = 0  # visual context: 0 for the state-only twin
+    visual_dim: int = 0  # visual context width: 9 for the `perception` column, 0 without it
+    visual_column: str | None = None  # frames column / tick field read as visual context
     # -- network ---------------------------------------------------------------------------
     embed_dim: int = 64  # e_t = E(x_t)
     hidden_dim: int = 128  # GRU belief h_t
@@ -41,9 +44,18 @@ class RSSMConfig:
         return self.replan_every
 
     @property
+    def perception(self) -> bool:
+        """The visual context is the perception vector: x_t adds the inputs derived from it."""
+        return self.visual_column == PERCEPTION_COLUMN and self.visual_dim == PERCEPTION_DIM
+
+    @property
+    def visual_features(self) -> int:
+        return self.visual_dim + (DERIVED_DIM if self.perception else 0)
+
+    @property
     def continuous_dim(self) -> int:
-        """Normalized part of x_t: robot state, r_t, a_prev, a_N, plan window, visual."""
-        return self.robot_dim + self.relation_dim + self.action_dim * (2 + self.plan_window) + self.visual_dim
+        """Normalized part of x_t: robot state, a_prev, a_N, plan window, visual."""
+        return self.robot_dim + self.action_dim * (2 + self.plan_window) + self.visual_features
 
     @property
     def obs_dim(self) -> int:

@@ -1,13 +1,18 @@
 """The RSSM behind H1 (paper, "Task Relations and One-Step Consequences").
 
-x_t = [robot state (joints, grasp point), r_t, previous executed action, nominal action a_N,
-nominal-plan window, plan age, plan phase (one-hot), task code (one-hot), visual (dim 0)].
+x_t = [robot state (joints, grasp point), previous executed action, nominal action a_N,
+nominal-plan window, visual context, plan age, plan phase (one-hot), task code (one-hot)]. The
+visual context is the perception vector (cerevla_models/perception.py) plus the inputs derived
+from it (the orange relative to the grasp point), in place of the true relation r_t: nothing
+x_t holds is simulator truth. r_t is a training target only (its change), never an input.
 e_t = E(x_t); posterior q(z | h, e) and prior p(z | h) are diagonal Gaussians; the belief
 advances as h_{t+1} = GRU([e_t, z_t, a_t], h_t) (eq:belief; filtering uses z_t = mu_q).
 For a candidate action a the one-step consequence is decoded from the imagined next belief:
 h' = GRU([e_t, z_t, a], h_t), z' ~ p(z | h'), heads(h', z') -> (robot-state change, relation
 change). H1 evaluates a_N and a_S from the same h_t, e_t, z_t with the same fixed prior-noise
-draws, and averages the relation changes in metres.
+draws, and averages the relation changes in metres. The imagined h' of the branch that is then
+executed is the filtered belief h_{t+1} itself (same GRU input), so a tick whose executed action
+is a_N or a_S needs no further GRU step (`tick` / `advance`, what `cerevla-models export` traces).
 
 Normalization statistics travel in `normalization.json`, weights (and the fixed noise draws)
 in `model.safetensors`, the config in `config.json`: no pickle.
@@ -21,13 +26,14 @@ from typing import Any, Mapping
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn import functional as F
 
 from cerevla_data.atomic import atomic_path, write_json
 from cerevla_data.errors import InputError
-from cerevla_data.labels.h1 import relations
+from cerevla_models.perception import derived_features
 from cerevla_models.rssm.configuration_rssm import RSSMConfig
 
 WEIGHTS_NAME = "model.safetensors"
@@ -52,14 +58,19 @@ def plan_window(a_nominal: np.ndarray, chunk: np.ndarray | None, cfg: RSSMConfig
     return np.concatenate([chunk, pad], axis=1).reshape(n, -1)
 
 
-def observation(cfg: RSSMConfig, state, eef_pos, env_state, a_prev, a_nominal, plan, plan_age, task_index,
+def observation(cfg: RSSMConfig, state, eef_pos, a_prev, a_nominal, plan, plan_age, task_index,
                 visual=None) -> np.ndarray:
     """Raw x_t (n, obs_dim) float64: continuous block (normalized later) + age + phase + task."""
     n = len(state)
-    r = relations(eef_pos, env_state)
-    parts = [state, eef_pos, r, a_prev, a_nominal, plan]
+    parts = [state, eef_pos, a_prev, a_nominal, plan]
     if cfg.visual_dim:
-        parts.append(np.zeros((n, cfg.visual_dim)) if visual is None else visual)
+        if visual is None:
+            raise InputError(None, f"this RSSM reads the visual context {cfg.visual_column!r} ({cfg.visual_dim} values)")
+        visual = np.asarray(visual, np.float64).reshape(n, cfg.visual_dim)
+        parts.append(visual)
+        if cfg.perception:
+            eef = torch.from_numpy(np.asarray(eef_pos, np.float64).reshape(n, 3))
+            parts.append(derived_features(torch.from_numpy(visual), eef).numpy())
     age = np.asarray(plan_age, np.float64).reshape(n, 1)
     phase = np.zeros((n, cfg.phase_dim))
     phase[np.arange(n), np.mod(age[:, 0].astype(np.int64), cfg.phase_dim)] = 1.0
@@ -123,10 +134,10 @@ class RSSMModel(nn.Module):
     # -- inference ------------------------------------------------------------------------------
     @torch.no_grad()
     def filter_and_predict(self, h: torch.Tensor, e: torch.Tensor, act_n: torch.Tensor, act_s: torch.Tensor):
-        """One tick for a batch of beliefs: (z_bar, d_r^N, d_r^S) with d_r in metres (float32 tensors).
+        """One tick for a batch of beliefs: (z_bar, d_r^N, d_r^S, h'^N, h'^S) with d_r in metres.
 
         Both branches share h, e, z_bar and the fixed noise draws; the prediction is the mean of
-        the denormalized relation changes over the draws.
+        the denormalized relation changes over the draws. h'^B is the belief after action B.
         """
         b, k = h.shape[0], self.cfg.n_samples
         z_bar, _ = self.post(h, e)
@@ -136,7 +147,17 @@ class RSSMModel(nn.Module):
         out = self.change(torch.cat([h2[:, None].expand(-1, k, -1), z2], dim=-1))
         rel = out[..., self.cfg.robot_dim :] * self.stats["drel_std"] + self.stats["drel_mean"]
         rel = rel.mean(dim=1)
-        return z_bar, rel[:b], rel[b:]
+        return z_bar, rel[:b], rel[b:], h2[:b], h2[b:]
+
+    def tick(self, obs: torch.Tensor, h: torch.Tensor, q: torch.Tensor, a_n: torch.Tensor, a_s: torch.Tensor):
+        """One scored tick from raw inputs: (e_t, z_t, d_r^N, d_r^S, h'^N, h'^S) for raw x_t `obs`,
+        belief h_t, joints q_t and the two candidate actions (follower units)."""
+        e = self.encoder(self.norm_obs(obs))
+        return (e, *self.filter_and_predict(h, e, self.action_features(a_n, q), self.action_features(a_s, q)))
+
+    def advance(self, h: torch.Tensor, e: torch.Tensor, z: torch.Tensor, q: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """h_{t+1} = GRU([e_t, z_t, a_t^exec], h_t) (eq:belief) for an executed action a (follower units)."""
+        return self.step(h, e, z, self.action_features(a, q))
 
     # -- persistence ----------------------------------------------------------------------------
     def save_pretrained(self, out: Path) -> None:
@@ -160,16 +181,19 @@ class RSSMModel(nn.Module):
             model = cls(cfg)
             model.load_state_dict(load_file(str(path / WEIGHTS_NAME)))
             model.set_stats(stats)
-        except (ValueError, KeyError, RuntimeError, TypeError, json.JSONDecodeError) as err:
+        except (ValueError, KeyError, RuntimeError, TypeError, json.JSONDecodeError, SafetensorError) as err:
             raise InputError(path, f"unreadable RSSM checkpoint ({err.__class__.__name__}: {str(err)[:120]})") from None
         return model.eval()
 
 
 def row_observation(cfg: RSSMConfig, row: Mapping[str, Any], a_prev: np.ndarray | None) -> np.ndarray:
-    """x_t (1, obs_dim) for one tick of the deploy loop (`row` as in H1Provider.relation_change_tick)."""
+    """x_t (1, obs_dim) for one tick of the deploy loop (`row` as in H1Provider.relation_change_tick;
+    a visual RSSM reads `row[cfg.visual_column]`, the perception vector the caller hands in)."""
     vec = lambda name: np.asarray(row[name], np.float64).reshape(1, -1)  # noqa: E731
     state = vec("state")
     a_nom = vec("action_nominal")
     chunk = vec("nominal_chunk") if row.get("nominal_chunk") is not None else None
-    return observation(cfg, state, vec("eef_pos"), vec("env_state"), state if a_prev is None else a_prev.reshape(1, -1),
-                       a_nom, plan_window(a_nom, chunk, cfg), [row.get("plan_age", 0) or 0], [row.get("task_index", 0) or 0])
+    visual = vec(cfg.visual_column) if cfg.visual_dim and row.get(cfg.visual_column) is not None else None
+    return observation(cfg, state, vec("eef_pos"), state if a_prev is None else a_prev.reshape(1, -1),
+                       a_nom, plan_window(a_nom, chunk, cfg), [row.get("plan_age", 0) or 0], [row.get("task_index", 0) or 0],
+                       visual)

@@ -1,7 +1,11 @@
 """frames table -> RSSM training arrays, normalization stats, and the seeded training loop.
 
-Targets per tick t (where the episode has t + 1): robot-state change s_{t+1} - s_t (joints and
-grasp point) and relation change r_{t+1} - r_t (metres) for the executed action a_t.
+Inputs (`build_inputs`, shared with the H1 provider's batch path) are what the real arm has:
+joints, grasp point, actions, the nominal plan and, when the table has it, the `perception`
+column; they never read `env_state` or `stage`. Training targets (`prepare`) read the recorded
+truth: per tick t (where the episode has t + 1) the robot-state change s_{t+1} - s_t (joints and
+grasp point) and the relation change r_{t+1} - r_t (metres, r from `env_state`) for the executed
+action a_t.
 Predicates: stage (the frames column) and grasp := stage == place and |obj - eef| <
 cfg.grasp_distance (the twin's stage is "place" when the jaws hold the orange or the orange is
 in the basket; the distance test drops the in-basket-released ticks).
@@ -23,10 +27,20 @@ from cerevla_data.errors import InputError
 from cerevla_data.labels.h1 import column_matrix, relations
 from cerevla_data.sim.tasks.base import PLACE
 from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
+from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM
 from cerevla_models.rssm.modeling_rssm import STAT_KEYS, RSSMModel, observation, plan_window
 
-REQUIRED = ("episode_index", "frame_index", "state", "eef_pos", "env_state", "action", "action_nominal", "stage")
-VECTOR_DIMS = {"state": None, "eef_pos": 3, "env_state": 6, "action": None, "action_nominal": None}
+INPUTS = ("episode_index", "frame_index", "state", "eef_pos", "action", "action_nominal")
+TARGETS = ("env_state", "stage")  # recorded truth: training targets only
+VECTOR_DIMS = {"state": None, "eef_pos": 3, "env_state": 6, "action": None, "action_nominal": None,
+               PERCEPTION_COLUMN: PERCEPTION_DIM}
+
+
+def visual_config(frames: pl.DataFrame) -> dict:
+    """RSSMConfig visual fields for a table: the `perception` column if it has one, else none."""
+    if PERCEPTION_COLUMN in frames.columns:
+        return {"visual_column": PERCEPTION_COLUMN, "visual_dim": PERCEPTION_DIM}
+    return {"visual_column": None, "visual_dim": 0}
 
 
 @dataclass
@@ -55,48 +69,66 @@ def _episode_shift(x: np.ndarray, starts: np.ndarray, first: np.ndarray) -> np.n
     return prev
 
 
-def build_inputs(frames: pl.DataFrame, cfg: RSSMConfig, path: str | None = None) -> dict[str, np.ndarray]:
-    """Raw per-tick arrays from whole episodes sorted by (episode_index, frame_index)."""
-    missing = [c for c in REQUIRED if c not in frames.columns]
-    if missing:
-        raise InputError(path, f"RSSM needs frames column(s) {', '.join(missing)}")
-    if frames.height == 0:
-        raise InputError(path, "frames table is empty")
-    frames = frames.sort("episode_index", "frame_index")
+def _vectors(frames: pl.DataFrame, names: tuple[str, ...], path: str | None) -> dict[str, np.ndarray]:
     cols = {}
-    for c in ("state", "eef_pos", "env_state", "action", "action_nominal"):
+    for c in names:
         try:
             m = column_matrix(frames, c)
         except (pl.exceptions.PolarsError, TypeError, ValueError) as err:
             raise InputError(path, f"column {c!r} is not a numeric vector column ({err.__class__.__name__})") from None
         if not np.isfinite(m).all():
             raise InputError(path, f"column {c!r} holds NaN or infinite values")
+        expected = VECTOR_DIMS.get(c)
+        if expected is not None and m.shape[1] != expected:
+            raise InputError(path, f"column {c!r} has {m.shape[1]} components, expected {expected}")
         cols[c] = m
+    return cols
+
+
+def _missing(frames: pl.DataFrame, names, path: str | None) -> None:
+    missing = [c for c in names if c not in frames.columns]
+    if missing:
+        raise InputError(path, f"RSSM needs frames column(s) {', '.join(missing)}")
+    if frames.height == 0:
+        raise InputError(path, "frames table is empty")
+
+
+def build_inputs(frames: pl.DataFrame, cfg: RSSMConfig, path: str | None = None) -> dict[str, np.ndarray]:
+    """Raw per-tick inputs from whole episodes sorted by (episode_index, frame_index); reads no
+    simulator truth (no `env_state`, no `stage`)."""
+    visual = (cfg.visual_column,) if cfg.visual_dim else ()
+    _missing(frames, INPUTS + visual, path)
+    frames = frames.sort("episode_index", "frame_index")
+    cols = _vectors(frames, ("state", "eef_pos", "action", "action_nominal") + visual, path)
     d = cfg.action_dim
     for c in ("state", "action", "action_nominal"):
         if cols[c].shape[1] != d:
             raise InputError(path, f"column {c!r} has {cols[c].shape[1]} components, expected {d}")
-    for c in ("eef_pos", "env_state"):
-        if cols[c].shape[1] != VECTOR_DIMS[c]:
-            raise InputError(path, f"column {c!r} has {cols[c].shape[1]} components, expected {VECTOR_DIMS[c]}")
+    if cfg.visual_dim and cols[cfg.visual_column].shape[1] != cfg.visual_dim:
+        raise InputError(path, f"column {cfg.visual_column!r} has {cols[cfg.visual_column].shape[1]} components, "
+                               f"expected {cfg.visual_dim}")
     ep = frames.get_column("episode_index").to_numpy()
     starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
     chunk = column_matrix(frames, "nominal_chunk") if "nominal_chunk" in frames.columns else None
     age = frames.get_column("plan_age").to_numpy() if "plan_age" in frames.columns else np.zeros(frames.height)
     task = frames.get_column("task_index").to_numpy() if "task_index" in frames.columns else np.zeros(frames.height, np.int64)
-    stage = frames.get_column("stage").to_numpy().astype(np.int64)
     a_prev = _episode_shift(cols["action"], starts, cols["state"])
-    obs = observation(cfg, cols["state"], cols["eef_pos"], cols["env_state"], a_prev, cols["action_nominal"],
-                      plan_window(cols["action_nominal"], chunk, cfg), age, task)
-    return {**cols, "obs": obs, "starts": starts, "episode": ep, "stage": stage}
+    obs = observation(cfg, cols["state"], cols["eef_pos"], a_prev, cols["action_nominal"],
+                      plan_window(cols["action_nominal"], chunk, cfg), age, task, cols.get(cfg.visual_column))
+    return {**cols, "obs": obs, "starts": starts, "episode": ep}
 
 
 def prepare(frames: pl.DataFrame, cfg: RSSMConfig, path: str | None = None) -> RSSMData:
+    """Inputs plus the training targets, which read the recorded relation and stage."""
+    _missing(frames, INPUTS + TARGETS, path)
     x = build_inputs(frames, cfg, path)
+    frames = frames.sort("episode_index", "frame_index")
+    env_state = _vectors(frames, ("env_state",), path)["env_state"]
+    stage = frames.get_column("stage").to_numpy().astype(np.int64)
     starts, n = x["starts"], len(x["obs"])
     lengths = np.diff(np.r_[starts, n])
     robot = np.concatenate([x["state"], x["eef_pos"]], axis=1)
-    rel = relations(x["eef_pos"], x["env_state"])
+    rel = relations(x["eef_pos"], env_state)
     has_next = np.ones(n, bool)
     has_next[starts + lengths - 1] = False
     nxt = np.minimum(np.arange(n) + 1, n - 1)
@@ -105,8 +137,8 @@ def prepare(frames: pl.DataFrame, cfg: RSSMConfig, path: str | None = None) -> R
     if not has_next.any():
         raise InputError(path, "no episode has two or more ticks: nothing to learn a one-step change from")
     dist = np.linalg.norm(rel[:, 0:3], axis=1)
-    grasp = ((x["stage"] == PLACE) & (dist < cfg.grasp_distance)).astype(np.float64)
-    return RSSMData(x["obs"], x["state"], x["action"], d_robot, d_rel, has_next, np.clip(x["stage"], 0, 2), grasp,
+    grasp = ((stage == PLACE) & (dist < cfg.grasp_distance)).astype(np.float64)
+    return RSSMData(x["obs"], x["state"], x["action"], d_robot, d_rel, has_next, np.clip(stage, 0, 2), grasp,
                     starts, lengths, x["episode"])
 
 

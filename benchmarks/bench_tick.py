@@ -1,0 +1,259 @@
+"""The whole per-tick decision layer on one CPU core: torch eager and the exported graphs side by side.
+
+    .venv/bin/python benchmarks/bench_tick.py [--checkpoint FRR_DIR] [--rssm RSSM_DIR] [--episodes 3]
+                                              [--threads 1] [--repeats 2]
+
+Ticks come from twin episodes (`Runner`, mode `frr`, `NoisyExpertResidual`); every recorded tick
+is replayed through the parts below in order, once per backend, interleaved tick by tick so
+machine load hits both alike. Parts (a list of named parts: the orange estimator becomes one
+more entry in `PARTS`, before `frr`, writing `tick["perception"]`):
+
+    kinematics   grasp point of the joint reading (FK), for H1 and the features
+    frr          FRRResidual.step: s_t (FK), context, 4 candidates x 4 Heun steps, selection, alpha
+    h1           RSSMH1.relation_change_tick + score (eq:h1_score) + record_executed
+    features     OnlineFeatures.push (21-d xi_t)
+    h5_governor  H5Scorer.score + Governor.decide
+
+Until the estimator lands, the perception vector is a SYNTHETIC stand-in (the twin's orange
+position + 5 mm noise; the value does not change the cost). Without --checkpoint / --rssm the
+models are untrained ones of the trained size (default configs, visual context = perception);
+H5 is fitted on synthetic labels. Excluded: rendering, the VLA, the robot I/O. Prints median and
+p99 per part and in total for each backend; the last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic labels table
+from synthetic_labels import synthetic_labels  # noqa: E402
+
+from cerevla_data.labels.h1 import relations  # noqa: E402
+from cerevla_data.sim.residual import NoisyExpertResidual  # noqa: E402
+from cerevla_data.sim.rollout import Runner, as_recorded, shifted_plan  # noqa: E402
+from cerevla_data.sim.tasks.base import APPROACH, PLACE, utility  # noqa: E402
+from cerevla_data.sim.twin import Twin  # noqa: E402
+from cerevla_data.sim.units import clip_units  # noqa: E402
+from cerevla_data.tables import FEATURE_NAMES  # noqa: E402
+from cerevla_deploy.online_features import OnlineFeatures  # noqa: E402
+from cerevla_models.frr import ArmState, FRRConfig, FRRModel, FRRResidual  # noqa: E402
+from cerevla_models.governor import Governor, GovernorConfig  # noqa: E402
+from cerevla_models.h5 import H5Classifier, h5_sample_weights  # noqa: E402
+from cerevla_models.h5_artifact import H5Scorer, save_h5  # noqa: E402
+from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM  # noqa: E402
+from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMModel  # noqa: E402
+
+BACKENDS = ("torch", "onnx")
+
+
+class Recorded(NamedTuple):
+    joints: np.ndarray
+    chunk: np.ndarray  # the whole cached nominal chunk
+    age: int
+    goal: np.ndarray  # basket position: a fixed scene calibration, not a perception output
+    perception: np.ndarray  # SYNTHETIC stand-in for the estimator's output
+
+
+class Recorder:
+    """A residual source that passes through the stand-in and keeps what the layer sees per tick."""
+
+    def __init__(self, seed: int):
+        self.inner, self.ticks = NoisyExpertResidual(), []
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, seed: int) -> None:
+        self.inner.reset(seed)
+
+    def propose(self, obs, chunk, age, expert_chunk):
+        orange = obs.env_state[:3] + self.rng.normal(0.0, 0.005, 3)
+        vec = np.zeros(PERCEPTION_DIM)
+        vec[0:4] = (*orange, 0.9)
+        vec[8] = float(obs.grasped)
+        self.ticks.append(Recorded(obs.joints, np.array(chunk), age, obs.env_state[3:6].copy(), vec))
+        return self.inner.propose(obs, chunk, age, expert_chunk)
+
+
+def record_ticks(episodes: int, seed: int) -> list[list[Recorded]]:
+    twin, out = Twin(), []
+    for e in range(episodes):
+        rec = Recorder(seed + e)
+        Runner(twin, rec).run(seed + e, "frr")
+        out.append(rec.ticks)
+    return out
+
+
+class Layer:
+    """One backend's models and per-episode state; `PARTS` act on it and on the tick's dict."""
+
+    def __init__(self, frr: FRRResidual, h1: RSSMH1, h5: H5Scorer):
+        self.arm, self.frr, self.h1, self.h5 = ArmState(), frr, h1, h5
+        self.features = OnlineFeatures()
+        self.governor = Governor(GovernorConfig(tau1=0.0, tauK=0.0, delta=1e-3, d_min=1e-3))
+
+    def reset(self, seed: int) -> None:
+        self.frr.reset(seed)
+        self.h1.reset()
+        self.features.reset()
+
+
+def part_kinematics(layer: Layer, t: dict) -> None:
+    t["eef"] = layer.arm(t["rec"].joints)[:3]
+
+
+def part_frr(layer: Layer, t: dict) -> None:
+    rec = t["rec"]
+    delta, alpha = layer.frr.step(rec.joints, rec.chunk, rec.age, perception=t[PERCEPTION_COLUMN])
+    t["a_n"] = as_recorded(rec.chunk[rec.age])
+    t["a_s"] = as_recorded(clip_units(t["a_n"] + alpha * delta))
+    t["alpha"] = alpha
+
+
+def part_h1(layer: Layer, t: dict) -> None:
+    rec, p = t["rec"], t[PERCEPTION_COLUMN]
+    t["env"] = np.r_[p[0:3], rec.goal]  # the perceived orange (front camera), the calibrated basket
+    t["stage"] = PLACE if p[8] > 0.5 else APPROACH
+    row = {"state": rec.joints, "eef_pos": t["eef"], "action_nominal": t["a_n"], "action_native": t["a_s"],
+           "plan_age": rec.age, "nominal_chunk": shifted_plan(rec.chunk, rec.age)[:5], PERCEPTION_COLUMN: p}
+    d_n, d_s = layer.h1.relation_change_tick(row)
+    r = relations(t["eef"], t["env"])
+    t["q1"] = float(utility(r + d_s, t["stage"]) - utility(r + d_n, t["stage"]))
+    t["cf"] = d_s - d_n
+
+
+def part_features(layer: Layer, t: dict) -> None:
+    t["xi"] = layer.features.push(t["frame"], t["rec"].joints, t["a_n"], t["a_s"], t["alpha"], t["eef"], t["env"],
+                                  t["stage"], t["q1"], float(np.sqrt(t["cf"] @ t["cf"])))
+
+
+def part_h5_governor(layer: Layer, t: dict) -> None:
+    decision = layer.governor.decide(t["a_n"], t["a_s"], t["q1"], layer.h5.score(t["xi"]), t["cf"])
+    t["action"] = decision.action
+
+
+def part_record(layer: Layer, t: dict) -> None:
+    layer.h1.record_executed(t["action"])  # the RSSM belief advances on the executed action
+
+
+# (name, function); the `h1_record` step is reported inside h1. The orange estimator goes first.
+PARTS: list[tuple[str, Callable[[Layer, dict], None]]] = [
+    ("kinematics", part_kinematics),
+    ("frr", part_frr),
+    ("h1", part_h1),
+    ("features", part_features),
+    ("h5_governor", part_h5_governor),
+    ("h1_record", part_record),
+]
+REPORTED = ("kinematics", "frr", "h1", "features", "h5_governor")
+
+
+def untrained(tmp: Path, frr_dir: str | None, rssm_dir: str | None) -> tuple[Path, Path]:
+    """Checkpoint folders: the given ones, or untrained models of the trained size."""
+    if frr_dir is None:
+        frr_dir = tmp / "frr"
+        FRRModel(FRRConfig(visual_column=PERCEPTION_COLUMN, visual_dim=PERCEPTION_DIM)).save_pretrained(frr_dir)
+    if rssm_dir is None:
+        rssm_dir = tmp / "rssm"
+        model = RSSMModel(RSSMConfig(visual_column=PERCEPTION_COLUMN, visual_dim=PERCEPTION_DIM))
+        c = model.cfg
+        ones = {"obs": c.continuous_dim, "act": c.action_dim, "inc": c.action_dim, "drobot": c.robot_dim,
+                "drel": c.relation_dim}
+        model.set_stats({f"{k}_{s}": np.full(d, 1.0 if s == "std" else 0.0) for k, d in ones.items() for s in ("mean", "std")})
+        model.save_pretrained(rssm_dir)
+    return Path(frr_dir), Path(rssm_dir)
+
+
+def fitted_h5(tmp: Path) -> H5Scorer:
+    table = synthetic_labels(seed=0)
+    model = H5Classifier().fit(table.select(FEATURE_NAMES).to_numpy(), table.get_column("label").to_numpy(),
+                               h5_sample_weights(table))
+    return H5Scorer.load(save_h5(model, tmp / "h5.json"))
+
+
+def summarize(times: dict[str, list[float]]) -> dict[str, tuple[float, float]]:
+    out = {}
+    for name, ts in times.items():
+        ms = np.asarray(ts) * 1e3
+        out[name] = (float(np.median(ms)), float(np.percentile(ms, 99)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", help="a train-frr folder (default: an untrained FRR of the trained size)")
+    ap.add_argument("--rssm", help="a train-rssm folder (default: an untrained RSSM of the trained size)")
+    ap.add_argument("--episodes", type=int, default=3, help="twin episodes whose ticks are replayed")
+    ap.add_argument("--seed", type=int, default=100, help="first episode seed")
+    ap.add_argument("--repeats", type=int, default=2, help="passes over the recorded ticks (the first warms up)")
+    ap.add_argument("--threads", type=int, default=1, help="intra-op threads of torch and onnxruntime")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    episodes = record_ticks(args.episodes, args.seed)
+    n_ticks = sum(map(len, episodes))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        frr_dir, rssm_dir = untrained(tmp, args.checkpoint, args.rssm)
+        from cerevla_models.frr import export as frr_export
+        from cerevla_models.rssm import export as rssm_export
+
+        for mod, d, given in ((frr_export, frr_dir, args.checkpoint), (rssm_export, rssm_dir, args.rssm)):
+            if not mod.usable(d):
+                if given:
+                    sys.exit(f"{d}: no up-to-date ONNX export; run `cerevla-models export {d}` first")
+                mod.export(d)
+        h5 = fitted_h5(tmp)
+        layers = {b: Layer(FRRResidual.load(frr_dir, backend=b, threads=args.threads),
+                           RSSMH1.from_dir(rssm_dir, backend=b, threads=args.threads), h5)
+                  for b in BACKENDS}
+        times = {b: {name: [] for name in REPORTED + ("total",)} for b in BACKENDS}
+        choices = {b: [] for b in BACKENDS}
+        for rep in range(args.repeats):
+            for e, ticks in enumerate(episodes):
+                for layer in layers.values():
+                    layer.reset(args.seed + e)
+                for frame, rec in enumerate(ticks):
+                    for b, layer in layers.items():
+                        t = {"rec": rec, "frame": frame, PERCEPTION_COLUMN: rec.perception}
+                        spent = dict.fromkeys(REPORTED, 0.0)
+                        start = time.perf_counter()
+                        for name, fn in PARTS:
+                            t0 = time.perf_counter()
+                            fn(layer, t)
+                            spent["h1" if name == "h1_record" else name] += time.perf_counter() - t0
+                        total = time.perf_counter() - start
+                        if rep == args.repeats - 1:
+                            for name, s in spent.items():
+                                times[b][name].append(s)
+                            times[b]["total"].append(total)
+                            choices[b].append(int(layer.frr.last.choice[0]))
+    stats = {b: summarize(times[b]) for b in BACKENDS}
+    print(f"per-tick decision layer, {n_ticks} ticks of {args.episodes} twin episodes, {args.threads} thread(s), "
+          f"last of {args.repeats} passes; ms median / p99")
+    print(f"{'part':12s} | {'torch eager':>17s} | {'exported (onnx)':>17s} | eager / exported")
+    for name in REPORTED + ("total",):
+        (tm, tp), (om, op) = stats["torch"][name], stats["onnx"][name]
+        print(f"{name:12s} | {tm:7.3f} / {tp:7.3f} | {om:7.3f} / {op:7.3f} | {tm / max(om, 1e-9):6.2f}")
+    same = float(np.mean(np.array(choices["torch"]) == np.array(choices["onnx"])))
+    print(f"same FRR candidate on {100 * same:.1f} % of ticks; targets: total <= 3 ms median, <= 5 ms p99 (exported)")
+    o, t = stats["onnx"], stats["torch"]
+    summary = {
+        "ticks": n_ticks, "threads": args.threads, "same_choice": same,
+        "total_median_ms": round(o["total"][0], 4), "total_p99_ms": round(o["total"][1], 4),
+        "eager_total_median_ms": round(t["total"][0], 4), "eager_total_p99_ms": round(t["total"][1], 4),
+        "frr_median_ms": round(o["frr"][0], 4), "h1_median_ms": round(o["h1"][0], 4),
+        "eager_frr_median_ms": round(t["frr"][0], 4), "eager_h1_median_ms": round(t["h1"][0], 4),
+        "parts": {b: {k: [round(v[0], 4), round(v[1], 4)] for k, v in stats[b].items()} for b in BACKENDS},
+    }
+    print(json.dumps(summary, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""`cerevla-models export DIR`: the checkpoint's inference path as ONNX graphs, next to it.
+
+DIR is a `train-frr` folder (-> DIR/frr.onnx: the whole per-tick proposal) or a `train-rssm`
+folder (-> DIR/rssm_tick.onnx, DIR/rssm_advance.onnx: the H1 provider's per-tick computation).
+`FRRResidual.load(DIR)` and `RSSMH1.from_dir(DIR)` then run the graphs with onnxruntime on one
+CPU thread (backend "auto"); a graph older than its checkpoint is not used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from cerevla_data.cli.runner import add_common
+from cerevla_data.errors import InputError
+
+
+def checkpoint_kind(path: Path) -> str:
+    """"frr" or "rssm", from the files the training commands write."""
+    if not path.is_dir():
+        raise InputError(path, "no such checkpoint folder")
+    if not (path / "model.safetensors").is_file() or not (path / "config.json").is_file():
+        raise InputError(path, "not a checkpoint folder: needs model.safetensors and config.json")
+    return "rssm" if (path / "normalization.json").is_file() else "frr"
+
+
+def handle(args: argparse.Namespace) -> dict:
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError as err:
+        raise InputError(None, f"export needs onnx and onnxruntime (pip install -e .[models]): {err}") from None
+    kind = checkpoint_kind(args.checkpoint)
+    t0 = time.perf_counter()
+    if kind == "frr":
+        from cerevla_models.frr.export import export
+        from cerevla_models.frr.modeling_frr import FRRModel as load
+    else:
+        from cerevla_models.rssm.export import export
+        from cerevla_models.rssm.modeling_rssm import RSSMModel as load
+    try:
+        load.from_pretrained(args.checkpoint)
+    except (OSError, ValueError, KeyError, RuntimeError, TypeError) as err:
+        raise InputError(args.checkpoint, f"unreadable {kind.upper()} checkpoint ({type(err).__name__}: "
+                                          f"{' '.join(str(err).split())[:200]})") from None
+    written = export(args.checkpoint)
+    graphs = [str(p) for p in (written if isinstance(written, list) else [written])]
+    summary = {"checkpoint": str(args.checkpoint), "kind": kind, "graphs": graphs,
+               "seconds": round(time.perf_counter() - t0, 2)}
+    if not args.json:
+        print(f"exported {kind.upper()} -> {', '.join(graphs)} in {summary['seconds']} s")
+    return summary
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export an FRR or RSSM checkpoint to ONNX for low-latency CPU inference",
+                       description=__doc__)
+    p.add_argument("checkpoint", type=Path, help="a train-frr or train-rssm output folder")
+    add_common(p)
+    p.set_defaults(func=handle)

@@ -1,0 +1,40 @@
+"""The perception vector both models read as visual context (issue #11's contract) and the
+inputs derived from it.
+
+The orange estimator writes, per tick, a frames column `perception` (list[float32], 9 values in
+`PERCEPTION_FIELDS` order): the orange position in the robot base frame (m) as seen from the
+front and from the wrist camera, each with a confidence in [0, 1] (zeros with confidence 0 where
+a camera does not see it), and a held flag. At run time the caller hands the same 9 values in per
+tick. Nothing here reads simulator truth.
+"""
+
+from __future__ import annotations
+
+import torch
+
+PERCEPTION_COLUMN = "perception"
+PERCEPTION_FIELDS = ("front.x", "front.y", "front.z", "front.conf",
+                     "wrist.x", "wrist.y", "wrist.z", "wrist.conf", "held")
+PERCEPTION_DIM = len(PERCEPTION_FIELDS)
+CAMERAS = ((0, 3), (4, 7))  # (first position index, confidence index) per camera
+DERIVED_DIM = 10  # orange - grasp point per camera (2 x 3), fused (3), its distance (1)
+
+
+def derived_features(perception: torch.Tensor, eef: torch.Tensor) -> torch.Tensor:
+    """(..., DERIVED_DIM) from perception (..., 9) and the grasp point (..., 3), m.
+
+    Per camera: the orange relative to the grasp point, zero where the camera does not see it
+    (confidence 0). Fused: the confidence-weighted mean of the two estimates relative to the
+    grasp point, zero when neither sees it, and its length. The grasp point comes from forward
+    kinematics of the joints, so every input is something the real arm has.
+    """
+    rel, weights = [], []
+    for p, c in CAMERAS:
+        conf = perception[..., c : c + 1]
+        seen = (conf > 0).to(perception.dtype)
+        rel.append((perception[..., p : p + 3] - eef) * seen)
+        weights.append(conf * seen)
+    total = weights[0] + weights[1]
+    fused = (weights[0] * rel[0] + weights[1] * rel[1]) / torch.clamp(total, min=1e-6)
+    dist = torch.sqrt((fused * fused).sum(-1, keepdim=True) + 1e-12)
+    return torch.cat([rel[0], rel[1], fused, dist], dim=-1)
