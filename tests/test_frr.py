@@ -352,7 +352,7 @@ def test_the_regulariser_enters_the_loss_with_its_weight(contexts):
         model.cfg = dataclasses.replace(cfg, smooth_weight=w)
         totals[w], parts = model.loss(data, torch.Generator().manual_seed(3))
     assert parts["smooth"] > 0
-    assert abs(float(totals[1.0] - totals[0.0]) - parts["smooth"]) < 1e-4 * (1 + parts["smooth"])
+    assert abs(float((totals[1.0] - totals[0.0]).detach()) - parts["smooth"]) < 1e-4 * (1 + parts["smooth"])
 
 
 # -- what FRR reads: FK of the joints, perception; never the simulator's object state -------------

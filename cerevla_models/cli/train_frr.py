@@ -30,7 +30,10 @@ def handle(args: argparse.Namespace) -> dict:
         raise InputError(None, f"--device {args.device}: no CUDA device here")
     frames = read_table(args.frames)
     visual = None if args.visual_column == "none" else args.visual_column
-    cfg = config_for_frames(frames, args.frames, visual_column=visual)
+    if args.flow_width is not None and args.flow_width < 1:
+        raise InputError(None, f"--flow-width must be at least 1, got {args.flow_width}")
+    width = {"flow_width": args.flow_width} if args.flow_width else {}
+    cfg = config_for_frames(frames, args.frames, visual_column=visual, **width)
     data = frames_to_data(frames, cfg, args.frames)
     tcfg = FRRTrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
                           device=args.device, threads=args.threads)
@@ -66,6 +69,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="weight init, batch order and flow noise")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument("--threads", type=int, default=1, help="torch threads; bit-exact reruns need the same number")
+    p.add_argument("--flow-width", type=int, default=None,
+                   help="channels per flow token (default: FRRConfig.flow_width = 64; 128 was a little closer to "
+                        "the expert at 1.6x the latency on one core)")
     p.add_argument("--visual-column", default="auto",
                    help="frames column read as the visual context z_vis: auto (`perception` if the table has it), "
                         "none, or a column name")

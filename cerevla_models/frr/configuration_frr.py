@@ -30,7 +30,7 @@ class FRRConfig:
     action_high: tuple[float, ...] = SO101_ACTION_HIGH
     # -- network ---------------------------------------------------------------------------
     hidden_dim: int = 256  # context embedding
-    flow_width: int = 128  # channels per token
+    flow_width: int = 64  # channels per token; 128 was 5 % closer to the expert at 1.6x the latency (benchmarks/README.md)
     flow_blocks: int = 3
     rows_per_token: int = 5  # chunk rows per flow token (one replan interval)
     time_embed_dim: int = 64

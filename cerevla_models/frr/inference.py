@@ -154,16 +154,18 @@ class FRRResidual:
         while len(self.history) < cfg.history - 1:  # episode start: repeat the first frame
             self.history.append(s)
         self.history.append(s)
-        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)[None]  # noqa: E731
         chunk = np.asarray(nominal_chunk, dtype=np.float32).reshape(cfg.chunk_len, cfg.action_dim)
+        visual = perception if cfg.visual_dim else np.zeros(0)
+        # numpy first, then zero-copy into torch: a tick's context is a handful of small arrays
+        to = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)[None]  # noqa: E731
         return Context(
-            history=t(np.stack(self.history)),
-            joints=t(joints),
-            plan=t(shifted_plan(chunk, plan_age)),
-            valid=(torch.arange(cfg.chunk_len, device=self.device) < cfg.chunk_len - plan_age)[None],
+            history=to(np.stack(self.history)),
+            joints=to(joints),
+            plan=to(shifted_plan(chunk, plan_age)),
+            valid=torch.from_numpy(np.arange(cfg.chunk_len) < cfg.chunk_len - plan_age).to(self.device)[None],
             task=self.task,
-            age=t(plan_age / max(cfg.replan_every - 1, 1)),
-            visual=t(perception if cfg.visual_dim else np.zeros(0)),
+            age=torch.tensor([plan_age / max(cfg.replan_every - 1, 1)], dtype=torch.float32, device=self.device),
+            visual=to(visual),
         )
 
     def step(self, joints: np.ndarray, nominal_chunk: np.ndarray, plan_age: int,

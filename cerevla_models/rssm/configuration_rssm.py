@@ -53,12 +53,23 @@ class RSSMConfig:
         return self.visual_dim + (DERIVED_DIM if self.perception else 0)
 
     @property
+    def raw_continuous_dim(self) -> int:
+        """Continuous part of the raw x_t: robot state, a_prev, a_N, plan window, visual."""
+        return self.robot_dim + self.action_dim * (2 + self.plan_window) + self.visual_dim
+
+    @property
     def continuous_dim(self) -> int:
-        """Normalized part of x_t: robot state, a_prev, a_N, plan window, visual."""
-        return self.robot_dim + self.action_dim * (2 + self.plan_window) + self.visual_features
+        """Normalized part of x_t as the encoder reads it: the raw one plus the derived visual inputs."""
+        return self.raw_continuous_dim + self.visual_features - self.visual_dim
+
+    @property
+    def raw_obs_dim(self) -> int:
+        """Raw x_t as built from a row (`modeling_rssm.observation`)."""
+        return self.raw_continuous_dim + 1 + self.phase_dim + self.n_tasks
 
     @property
     def obs_dim(self) -> int:
+        """x_t as the encoder reads it (`RSSMModel.expand`)."""
         return self.continuous_dim + 1 + self.phase_dim + self.n_tasks
 
     @property

@@ -43,7 +43,7 @@ def export(path: str | Path) -> list[Path]:
     model = RSSMModel.from_pretrained(path)
     c = model.cfg
     row = lambda d: torch.zeros(1, d)  # noqa: E731
-    tick_in = (row(c.obs_dim), row(c.hidden_dim), row(c.action_dim), row(c.action_dim), row(c.action_dim))
+    tick_in = (row(c.raw_obs_dim), row(c.hidden_dim), row(c.action_dim), row(c.action_dim), row(c.action_dim))
     advance_in = (row(c.hidden_dim), row(c.embed_dim), row(c.latent_dim), row(c.action_dim), row(c.action_dim))
     digest = source_digest(_sources(path))
     return [save_graph(_Method(model, "tick"), tick_in, *TICK_IO, path / TICK_NAME, digest),

@@ -60,23 +60,32 @@ def plan_window(a_nominal: np.ndarray, chunk: np.ndarray | None, cfg: RSSMConfig
 
 def observation(cfg: RSSMConfig, state, eef_pos, a_prev, a_nominal, plan, plan_age, task_index,
                 visual=None) -> np.ndarray:
-    """Raw x_t (n, obs_dim) float64: continuous block (normalized later) + age + phase + task."""
+    """Raw x_t (n, raw_obs_dim) float64: continuous block (normalized later) + age + phase + task;
+    the model adds the inputs derived from the perception vector itself (`RSSMModel.expand`)."""
     n = len(state)
     parts = [state, eef_pos, a_prev, a_nominal, plan]
     if cfg.visual_dim:
         if visual is None:
             raise InputError(None, f"this RSSM reads the visual context {cfg.visual_column!r} ({cfg.visual_dim} values)")
-        visual = np.asarray(visual, np.float64).reshape(n, cfg.visual_dim)
-        parts.append(visual)
-        if cfg.perception:
-            eef = torch.from_numpy(np.asarray(eef_pos, np.float64).reshape(n, 3))
-            parts.append(derived_features(torch.from_numpy(visual), eef).numpy())
+        parts.append(np.asarray(visual, np.float64).reshape(n, cfg.visual_dim))
     age = np.asarray(plan_age, np.float64).reshape(n, 1)
     phase = np.zeros((n, cfg.phase_dim))
     phase[np.arange(n), np.mod(age[:, 0].astype(np.int64), cfg.phase_dim)] = 1.0
     task = np.zeros((n, cfg.n_tasks))
     task[np.arange(n), np.clip(np.asarray(task_index, np.int64), 0, cfg.n_tasks - 1)] = 1.0
     return np.concatenate([*[np.asarray(p, np.float64) for p in parts], age / max(cfg.replan_every - 1, 1), phase, task], axis=1)
+
+
+def expand(cfg: RSSMConfig, obs: torch.Tensor) -> torch.Tensor:
+    """Raw x_t (..., raw_obs_dim) -> (..., obs_dim): with a perception vector, the inputs derived
+    from it and the grasp point (cerevla_models/perception.py) follow it. Inside the model, so
+    the exported graph computes them too."""
+    if not cfg.perception:
+        return obs
+    k = cfg.raw_continuous_dim
+    eef = obs[..., cfg.robot_dim - 3 : cfg.robot_dim]
+    derived = derived_features(obs[..., k - cfg.visual_dim : k], eef)
+    return torch.cat([obs[..., :k], derived, obs[..., k:]], dim=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -106,6 +115,8 @@ class RSSMModel(nn.Module):
         self.stats = {k: torch.as_tensor(np.asarray(stats[k], np.float32)) for k in STAT_KEYS}
 
     def norm_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Raw x_t -> the encoder's input: derived inputs added, continuous block normalized."""
+        obs = expand(self.cfg, obs)
         k = self.cfg.continuous_dim
         s = self.stats
         return torch.cat([(obs[..., :k] - s["obs_mean"]) / s["obs_std"], obs[..., k:]], dim=-1)
@@ -187,7 +198,7 @@ class RSSMModel(nn.Module):
 
 
 def row_observation(cfg: RSSMConfig, row: Mapping[str, Any], a_prev: np.ndarray | None) -> np.ndarray:
-    """x_t (1, obs_dim) for one tick of the deploy loop (`row` as in H1Provider.relation_change_tick;
+    """Raw x_t (1, raw_obs_dim) for one tick of the deploy loop (`row` as in H1Provider.relation_change_tick;
     a visual RSSM reads `row[cfg.visual_column]`, the perception vector the caller hands in)."""
     vec = lambda name: np.asarray(row[name], np.float64).reshape(1, -1)  # noqa: E731
     state = vec("state")

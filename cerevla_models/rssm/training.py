@@ -28,7 +28,7 @@ from cerevla_data.labels.h1 import column_matrix, relations
 from cerevla_data.sim.tasks.base import PLACE
 from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
 from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM
-from cerevla_models.rssm.modeling_rssm import STAT_KEYS, RSSMModel, observation, plan_window
+from cerevla_models.rssm.modeling_rssm import STAT_KEYS, RSSMModel, expand, observation, plan_window
 
 INPUTS = ("episode_index", "frame_index", "state", "eef_pos", "action", "action_nominal")
 TARGETS = ("env_state", "stage")  # recorded truth: training targets only
@@ -45,7 +45,7 @@ def visual_config(frames: pl.DataFrame) -> dict:
 
 @dataclass
 class RSSMData:
-    obs: np.ndarray  # (N, obs_dim) raw x_t
+    obs: np.ndarray  # (N, raw_obs_dim) raw x_t
     joints: np.ndarray  # (N, action_dim) q_t, follower units
     action: np.ndarray  # (N, action_dim) executed a_t
     d_robot: np.ndarray  # (N, robot_dim)
@@ -149,10 +149,11 @@ def _std(x: np.ndarray) -> np.ndarray:
 
 def compute_stats(data: RSSMData, cfg: RSSMConfig) -> dict[str, np.ndarray]:
     k = cfg.continuous_dim
+    obs = expand(cfg, torch.from_numpy(data.obs)).numpy()[:, :k]
     v = data.has_next
     inc = data.action - data.joints
     stats = {
-        "obs_mean": data.obs[:, :k].mean(0), "obs_std": _std(data.obs[:, :k]),
+        "obs_mean": obs.mean(0), "obs_std": _std(obs),
         "act_mean": data.action.mean(0), "act_std": _std(data.action),
         "inc_mean": inc.mean(0), "inc_std": _std(inc),
         "drobot_mean": data.d_robot[v].mean(0), "drobot_std": _std(data.d_robot[v]),
