@@ -18,7 +18,8 @@ Until the estimator lands, the perception vector is a SYNTHETIC stand-in (the tw
 position + 5 mm noise; the value does not change the cost). Without --checkpoint / --rssm the
 models are untrained ones of the trained size (default configs, visual context = perception);
 H5 is fitted on synthetic labels. Excluded: rendering, the VLA, the robot I/O. Prints median and
-p99 per part and in total for each backend; the last line is one JSON object.
+p99 per part and in total for each backend, in wall time and in this thread's CPU time (on a
+shared machine the wall time includes waiting for a core); the last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -214,6 +215,7 @@ def main() -> None:
                            RSSMH1.from_dir(rssm_dir, backend=b, threads=args.threads), h5)
                   for b in BACKENDS}
         times = {b: {name: [] for name in REPORTED + ("total",)} for b in BACKENDS}
+        cpu = {b: {name: [] for name in REPORTED + ("total",)} for b in BACKENDS}  # this thread's CPU time
         choices = {b: [] for b in BACKENDS}
         for rep in range(args.repeats):
             for e, ticks in enumerate(episodes):
@@ -223,24 +225,33 @@ def main() -> None:
                     for b, layer in layers.items():
                         t = {"rec": rec, "frame": frame, PERCEPTION_COLUMN: rec.perception}
                         spent = dict.fromkeys(REPORTED, 0.0)
-                        start = time.perf_counter()
+                        busy = dict.fromkeys(REPORTED, 0.0)
+                        start, cpu_start = time.perf_counter(), time.thread_time()
                         for name, fn in PARTS:
-                            t0 = time.perf_counter()
+                            t0, c0 = time.perf_counter(), time.thread_time()
                             fn(layer, t)
-                            spent["h1" if name == "h1_record" else name] += time.perf_counter() - t0
-                        total = time.perf_counter() - start
+                            key = "h1" if name == "h1_record" else name
+                            spent[key] += time.perf_counter() - t0
+                            busy[key] += time.thread_time() - c0
+                        total, cpu_total = time.perf_counter() - start, time.thread_time() - cpu_start
                         if rep == args.repeats - 1:
-                            for name, s in spent.items():
-                                times[b][name].append(s)
+                            for name in REPORTED:
+                                times[b][name].append(spent[name])
+                                cpu[b][name].append(busy[name])
                             times[b]["total"].append(total)
+                            cpu[b]["total"].append(cpu_total)
                             choices[b].append(int(layer.frr.last.choice[0]))
     stats = {b: summarize(times[b]) for b in BACKENDS}
+    busy = {b: summarize(cpu[b]) for b in BACKENDS}
     print(f"per-tick decision layer, {n_ticks} ticks of {args.episodes} twin episodes, {args.threads} thread(s), "
-          f"last of {args.repeats} passes; ms median / p99")
-    print(f"{'part':12s} | {'torch eager':>17s} | {'exported (onnx)':>17s} | eager / exported")
+          f"last of {args.repeats} passes; wall ms median / p99, and this thread's CPU ms median (the cost on an "
+          f"otherwise idle core when the machine is shared; one intra-op thread only)")
+    print(f"{'part':12s} | {'torch eager':>25s} | {'exported (onnx)':>25s} | eager / exported")
     for name in REPORTED + ("total",):
         (tm, tp), (om, op) = stats["torch"][name], stats["onnx"][name]
-        print(f"{name:12s} | {tm:7.3f} / {tp:7.3f} | {om:7.3f} / {op:7.3f} | {tm / max(om, 1e-9):6.2f}")
+        tc, oc = busy["torch"][name][0], busy["onnx"][name][0]
+        print(f"{name:12s} | {tm:7.3f} / {tp:7.3f} cpu {tc:6.3f} | {om:7.3f} / {op:7.3f} cpu {oc:6.3f} | "
+              f"{tm / max(om, 1e-9):6.2f}")
     same = float(np.mean(np.array(choices["torch"]) == np.array(choices["onnx"])))
     print(f"same FRR candidate on {100 * same:.1f} % of ticks; targets: total <= 3 ms median, <= 5 ms p99 (exported)")
     o, t = stats["onnx"], stats["torch"]
@@ -250,7 +261,10 @@ def main() -> None:
         "eager_total_median_ms": round(t["total"][0], 4), "eager_total_p99_ms": round(t["total"][1], 4),
         "frr_median_ms": round(o["frr"][0], 4), "h1_median_ms": round(o["h1"][0], 4),
         "eager_frr_median_ms": round(t["frr"][0], 4), "eager_h1_median_ms": round(t["h1"][0], 4),
+        "total_cpu_median_ms": round(busy["onnx"]["total"][0], 4), "total_cpu_p99_ms": round(busy["onnx"]["total"][1], 4),
+        "eager_total_cpu_median_ms": round(busy["torch"]["total"][0], 4),
         "parts": {b: {k: [round(v[0], 4), round(v[1], 4)] for k, v in stats[b].items()} for b in BACKENDS},
+        "parts_cpu": {b: {k: [round(v[0], 4), round(v[1], 4)] for k, v in busy[b].items()} for b in BACKENDS},
     }
     print(json.dumps(summary, sort_keys=True))
 
