@@ -189,7 +189,8 @@ def _train_cli(frames_path: Path, out: Path, capsys) -> dict:
 def test_cli_trains_saves_and_is_seeded(tmp_path, frames_path, capsys):
     s1 = _train_cli(frames_path, tmp_path / "a", capsys)
     s2 = _train_cli(frames_path, tmp_path / "b", capsys)
-    assert s1["params"] == sum(p.numel() for p in FRRModel(FRRConfig()).parameters())
+    cfg = config_for_frames(pl.read_parquet(frames_path))  # the sample records the perception column
+    assert cfg.visual_dim == 9 and s1["params"] == sum(p.numel() for p in FRRModel(cfg).parameters())
     assert np.isfinite(s1["final_loss"]) and s1["seconds"] >= 0 and s1["paper_params"] == 8.06e6
     files = {p.name for p in (tmp_path / "a").iterdir()}
     assert {"model.safetensors", "config.json", "training.json"} <= files
@@ -359,7 +360,7 @@ def test_the_regulariser_enters_the_loss_with_its_weight(contexts):
 
 # -- what FRR reads: FK of the joints, perception; never the simulator's object state -------------
 def test_state_comes_from_the_joints_and_fk_and_env_state_is_never_read(split):
-    train_frames, _ = split
+    train_frames = split[0].drop("perception")  # the state-only model (the visual one is tested above)
     eef = np.array(train_frames["eef_pos"].to_list())
     joints = np.array(train_frames["state"].to_list())
     for kind, dim, grasp in (("joints", 9, slice(6, 9)), ("paper", 8, slice(0, 3))):
