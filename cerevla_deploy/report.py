@@ -177,6 +177,12 @@ def _save(fig, target: Path) -> Path:
     return target
 
 
+def _rates(row: dict) -> dict:
+    """A Table I row for JSON: success and its interval as fractions (0-1); R/H/Net in percent of
+    paired episodes, as the paper reports them."""
+    return {**row, **{k: row[k] / 100 for k in ("success", "low", "high")}}
+
+
 def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str], setup: list[str],
                  local: LocalMetrics | None, evaluator: str) -> dict:
     """report.md (+ plots) in `out`; returns the JSON-able summary."""
@@ -210,5 +216,5 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text("\n".join(lines))
     return {"report": str(out / "report.md"), "plots": [str(p) for p in plots],
-            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov,
+            "modes": {r.pop("mode"): _rates(r) for r in table.to_dicts()}, GOVERNED: gov,
             "motion": {r.pop("mode"): r for r in motion.to_dicts()}}

@@ -70,8 +70,14 @@ def test_paired_counts_match_a_hand_count(run):
         n10 = sum(base[s] and not other[s] for s in base)
         got = run["summary"]["modes"][mode]
         assert (got["n01"], got["n10"], got["n"]) == (n01, n10, 3)
+        assert got["success"] == pytest.approx(sum(other.values()) / 3)  # a fraction, as --json promises
         r, h = 100 * n01 / 3, 100 * n10 / 3
         assert f"| {r:.2f}/{h:.2f}/{r - h:+.2f} |" in report
+
+
+def test_json_names_the_perception_and_residual_that_ran(run):
+    s = run["summary"]
+    assert s["perception"] == "truth" and s["residual"] == "noisy_expert" and s["residual_stand_in"] is True
 
 
 def test_report_tables(run):
