@@ -9,7 +9,7 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[$(EXTRAS)]"
 	touch $@
 
-.PHONY: install demo test
+.PHONY: install demo test paper-table
 install: $(VENV)/.installed
 
 # The main job on the sample dataset shipped in datasets/.
@@ -19,3 +19,8 @@ demo: $(VENV)/.installed
 # The test suite (CI runs exactly this).
 test: $(VENV)/.installed
 	HF_HUB_OFFLINE=1 $(VENV)/bin/python -m pytest -q
+
+# The paper's paired table from nothing (scripts/paper_table.sh): QUICK=1 for the small size.
+OUT ?= out/paper_table
+paper-table: $(VENV)/.installed
+	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" bash scripts/paper_table.sh $(if $(QUICK),--quick) --out $(OUT)
