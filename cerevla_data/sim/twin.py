@@ -24,6 +24,7 @@ class Observation:
     env_state: np.ndarray  # (6,) orange xyz, basket goal xyz, m
     stage: int
     grasped: bool
+    closure_error: float = 0.0  # articulated-joint error of the task's relation map (0: none)
 
     def as_dict(self) -> dict[str, float]:
         """LeRobot-style flat observation: `<motor>.pos` keys plus the twin's extras."""

@@ -1,0 +1,100 @@
+"""A LIBERO task as an environment with the twin's surface (`cerevla_data.sim.twin.Twin`).
+
+`LiberoEnv("libero_goal/put_the_bowl_on_the_plate")`: `reset(seed)`, `step(action)` with LIBERO's
+7-d OSC action (position and axis-angle deltas in [-1, 1], gripper -1 open / +1 close),
+`observe()`, `snapshot()` / `restore()` (exact), `relation()`, `is_success()` (LIBERO's checker),
+`time_up()` (LIBERO's evaluation step cap: 300 for LIBERO-GOAL, 520 for LIBERO-10).
+
+Observations use the twin's `Observation`: `joints` holds LIBERO's robot state as LeRobot's
+LIBERO processor builds it (EEF position, EEF axis-angle, the two finger joints: 8 values),
+`env_state` the active subgoal's object and goal points, `closure_error` its joint error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cerevla_data.sim.libero.physics import ACTION_DIM, LiberoPhysics
+from cerevla_data.sim.libero.task import LiberoTask
+from cerevla_data.sim.physics import Snapshot
+from cerevla_data.sim.twin import Observation
+
+ACTION_NAMES = ("x", "y", "z", "ax", "ay", "az", "gripper")  # OSC_POSE deltas + gripper
+STATE_NAMES = ("eef.x", "eef.y", "eef.z", "eef.ax", "eef.ay", "eef.az", "gripper.left", "gripper.right")
+ROBOT_TYPE = "panda"
+
+
+def quat_to_axisangle(q_xyzw: np.ndarray) -> np.ndarray:
+    """robosuite's `quat2axisangle` (what LeRobot's LIBERO processor applies to `robot0_eef_quat`)."""
+    w = float(np.clip(q_xyzw[3], -1.0, 1.0))
+    den = np.sqrt(1.0 - w * w)
+    if np.isclose(den, 0.0):
+        return np.zeros(3)
+    return q_xyzw[:3] * 2.0 * np.arccos(w) / den
+
+
+class LiberoEnv:
+    action_dim = ACTION_DIM
+    action_names = ACTION_NAMES
+    state_names = STATE_NAMES
+    robot_type = ROBOT_TYPE
+    action_low, action_high = -1.0, 1.0
+
+    def __init__(self, task: LiberoTask | str, cameras: tuple[str, ...] = (), image_size: int = 128):
+        self.task = LiberoTask(task) if isinstance(task, str) else task
+        self.physics = LiberoPhysics(self.task.files, cameras=cameras, image_size=image_size)
+        self.task.bind(self.physics)
+        self.control_dt = self.physics.control_dt
+        self.fps = round(1.0 / self.control_dt)
+
+    @property
+    def tick(self) -> int:
+        return int(self.physics.env.timestep)
+
+    @staticmethod
+    def clip_action(action: np.ndarray) -> np.ndarray:
+        return np.clip(action, LiberoEnv.action_low, LiberoEnv.action_high)
+
+    def reset(self, seed: int) -> Observation:
+        self.task.initialize_episode(self.physics, seed)
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> Observation:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be {ACTION_DIM} finite OSC values, got {action!r}")
+        self.physics.step(self.clip_action(action))
+        return self.observe()
+
+    def robot_state(self) -> np.ndarray:
+        p = self.physics
+        d, robot = p.data, p.robot
+        quat_wxyz = d.xquat[p.model.body(robot.robot_model.eef_name).id]
+        quat_xyzw = np.array([quat_wxyz[1], quat_wxyz[2], quat_wxyz[3], quat_wxyz[0]])
+        fingers = d.qpos[robot._ref_gripper_joint_pos_indexes]
+        return np.concatenate([d.site_xpos[robot.eef_site_id], quat_to_axisangle(quat_xyzw), fingers])
+
+    def observe(self) -> Observation:
+        p, t = self.physics, self.task
+        obj, eef, goal, closure = t.positions(p)
+        return Observation(joints=self.robot_state(), eef_pos=eef, env_state=np.concatenate([obj, goal]),
+                           stage=t.stage(p), grasped=t.is_grasped(p), closure_error=closure)
+
+    def images(self) -> dict[str, np.ndarray]:
+        """Camera frames (H, W, 3) uint8, upright, for the cameras this env was built with."""
+        return {cam: self.physics.render(cam) for cam in self.physics.cameras}
+
+    def relation(self) -> np.ndarray:
+        return self.task.relation(self.physics)
+
+    def is_success(self) -> bool:
+        return self.task.is_success(self.physics)
+
+    def time_up(self) -> bool:
+        return self.tick >= self.task.time_limit_ticks
+
+    def snapshot(self) -> Snapshot:
+        return Snapshot(self.physics.get_state(), self.tick)
+
+    def restore(self, snap: Snapshot) -> None:
+        self.physics.set_state(snap.physics)

@@ -1,0 +1,189 @@
+"""The BDDL goal of a LIBERO task as an ordered list of subgoals, each with its relation map.
+
+LIBERO's goal is a conjunction of predicates (`env.parsed_problem["goal_state"]`):
+`On/In(object, target)` -> a *place* subgoal (pick and place, or a push for objects too wide to
+grasp); `Open/Close(region or fixture)`, `Turnon/Turnoff(fixture)` -> an *articulate* subgoal on
+that fixture's joint. `In(object, drawer region)` implies opening that drawer first. Order:
+opening first, then the goal's own order, closing last ("put the bowl in the drawer and close it").
+The active subgoal is the first one LIBERO's own predicate says is not yet satisfied.
+
+Per subgoal (paper's Phi_k, metres and radians):
+- object point: the object's body origin (place) or the handle of the joint's moving part;
+- goal point: where that point should end: on/in the target's surface, found by a ray cast, above
+  the target's centre (place), or the handle moved to the joint's goal value (articulate);
+- closure error: joint value minus the nearest value inside the goal range, shrunk by a margin
+  (0 for place subgoals).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from cerevla_data.sim.libero.geometry import collision_geoms, handle_geom, rotate_about, surface_below, world_box
+
+PLACE_KINDS = ("pick", "push")
+ARTICULATE = {"open": "default_open_ranges", "close": "default_close_ranges",
+              "turnon": "default_turnon_ranges", "turnoff": "default_turnoff_ranges"}
+MAX_GRASP_WIDTH = 0.075  # m: the Panda opens to 0.08; wider objects are taken by the rim or pushed
+FLAT = 0.03  # m: objects too wide to grasp and lower than this (plates) are pushed
+RANGE_MARGIN = 0.2  # fraction of a goal range kept clear at each end
+
+
+@dataclass(frozen=True)
+class Subgoal:
+    predicate: tuple[str, ...]  # LIBERO's, lower case: ("on", "akita_black_bowl_1", "plate_1")
+    kind: str  # pick | push | open | close | turnon | turnoff
+    obj: str  # the object moved, or the region / fixture articulated
+    target: str | None = None  # place target (object or region site)
+    joint: int = -1  # articulate: MuJoCo joint id
+    goal_range: tuple[float, float] = (0.0, 0.0)  # articulate: joint values that satisfy the goal
+    implied: bool = False  # not in the BDDL goal, needed to reach it (open a drawer first)
+
+
+def _joint_goal(env, name: str, kind: str) -> tuple[int, tuple[float, float]]:
+    """The joint and goal range of an articulate predicate on a region site or a fixture."""
+    site = env.object_sites_dict.get(name)
+    if site is not None:
+        joints, owner = site.joints, env.get_object(site.parent_name)
+    else:
+        owner = env.get_object(name)
+        joints = owner.joints
+    if not joints:
+        raise ValueError(f"{name!r} has no joint to {kind}")
+    ranges = owner.object_properties["articulation"][ARTICULATE[kind]]
+    return env.sim.model.joint_name2id(joints[0]), (float(min(ranges)), float(max(ranges)))
+
+
+def _drawer_of(env, target: str) -> str | None:
+    site = env.object_sites_dict.get(target)
+    return target if site is not None and site.joints else None
+
+
+def subgoals(env) -> list[Subgoal]:
+    """Ordered subgoals of the task's BDDL goal (see the module docstring)."""
+    model, out = env.sim.model._model, []
+    for pred in env.parsed_problem["goal_state"]:
+        pred = tuple(p.lower() for p in pred)
+        op = pred[0]
+        if op in ("on", "in"):
+            obj, target = pred[1], pred[2]
+            drawer = _drawer_of(env, target) if op == "in" else None
+            if drawer and not any(s.kind == "open" and s.obj == drawer for s in out):
+                joint, rng = _joint_goal(env, drawer, "open")
+                out.append(Subgoal(("open", drawer), "open", drawer, joint=joint, goal_range=rng, implied=True))
+            body = env.obj_body_id[obj]
+            lo, hi = world_box(model, env.sim.data._data, collision_geoms(model, body))
+            size = hi - lo
+            kind = "push" if min(size[:2]) > MAX_GRASP_WIDTH and size[2] < FLAT else "pick"
+            out.append(Subgoal(pred, kind, obj, target))
+        elif op in ARTICULATE:
+            joint, rng = _joint_goal(env, pred[1], op)
+            out.append(Subgoal(pred, op, pred[1], joint=joint, goal_range=rng))
+        else:
+            raise ValueError(f"BDDL goal predicate {pred!r} is not supported by the relation map")
+    rank = {"open": 0, "close": 2}
+    return sorted(out, key=lambda s: rank.get(s.kind, 1))  # stable: the goal's own order otherwise
+
+
+class GoalMap:
+    """Relation terms, satisfaction and contacts for the subgoals of one task's env."""
+
+    def __init__(self, env):
+        self.env = env
+        self.subgoals = subgoals(env)
+        m = self.model
+        names = [m.body(b).name for b in range(m.nbody)]
+        self._hand = np.array([b for b, n in enumerate(names) if n.startswith("gripper0_")])
+        self._robot = np.array([b for b, n in enumerate(names) if n.startswith(("gripper0_", "robot0_", "mount0_"))])
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self.env.sim.model._model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self.env.sim.data._data
+
+    # -- which subgoal -------------------------------------------------------------------
+    def satisfied(self, sg: Subgoal) -> bool:
+        return bool(self.env._eval_predicate(list(sg.predicate)))
+
+    def active(self) -> int:
+        """Index of the first unsatisfied subgoal (the last one once all hold)."""
+        for i, sg in enumerate(self.subgoals):
+            if not self.satisfied(sg):
+                return i
+        return len(self.subgoals) - 1
+
+    # -- points --------------------------------------------------------------------------
+    def object_point(self, sg: Subgoal) -> np.ndarray:
+        if sg.kind in PLACE_KINDS:
+            return self.data.xpos[self.env.obj_body_id[sg.obj]].copy()
+        return self.data.geom_xpos[self._handle(sg)].copy()
+
+    def goal_point(self, sg: Subgoal) -> np.ndarray:
+        m, d = self.model, self.data
+        if sg.kind in PLACE_KINDS:
+            body = self.env.obj_body_id[sg.obj]
+            lo, _ = world_box(m, d, collision_geoms(m, body))
+            bottom = d.xpos[body][2] - lo[2]  # origin height above the object's lowest point
+            centre = self._target_centre(sg.target)
+            return np.array([centre[0], centre[1], surface_below(m, d, centre, body, self._robot) + bottom])
+        handle = self.object_point(sg)
+        q = self.joint_value(sg)
+        goal = q - self.closure_error(sg)
+        axis = d.xaxis[sg.joint]
+        if m.jnt_type[sg.joint] == mujoco.mjtJoint.mjJNT_SLIDE:
+            return handle + axis * (goal - q)
+        return rotate_about(handle, d.xanchor[sg.joint], axis, goal - q)
+
+    def _target_centre(self, target: str) -> np.ndarray:
+        d = self.data
+        if target in self.env.object_sites_dict:
+            return d.site_xpos[self.model.site(target).id].copy()
+        body = self.env.obj_body_id[target]
+        lo, hi = world_box(self.model, d, collision_geoms(self.model, body))
+        return np.array([d.xpos[body][0], d.xpos[body][1], hi[2]])
+
+    def _handle(self, sg: Subgoal) -> int:
+        d = self.data
+        art = self.env.get_object(self._owner(sg)).object_properties["articulation"]
+        # A drawer's handle is at its front: furthest along the opening direction.
+        opens = np.mean(art.get("default_open_ranges") or [1.0]) - np.mean(art.get("default_close_ranges") or [0.0])
+        return handle_geom(self.model, d, sg.joint, d.xaxis[sg.joint] * (np.sign(opens) or 1.0))
+
+    def _owner(self, sg: Subgoal) -> str:
+        site = self.env.object_sites_dict.get(sg.obj)
+        return site.parent_name if site is not None else sg.obj
+
+    # -- joint ---------------------------------------------------------------------------
+    def joint_value(self, sg: Subgoal) -> float:
+        return float(self.data.qpos[self.model.jnt_qposadr[sg.joint]])
+
+    def closure_error(self, sg: Subgoal) -> float:
+        """Joint value minus the nearest value in the goal range shrunk by RANGE_MARGIN (0 inside)."""
+        if sg.kind in PLACE_KINDS:
+            return 0.0
+        lo, hi = sg.goal_range
+        pad = RANGE_MARGIN * (hi - lo)
+        q = self.joint_value(sg)
+        return q - float(np.clip(q, lo + pad, hi - pad))
+
+    # -- contacts ------------------------------------------------------------------------
+    def grasped(self, sg: Subgoal) -> bool:
+        if sg.kind in PLACE_KINDS:
+            return bool(self.env._check_grasp(self.env.robots[0].gripper, self.env.get_object(sg.obj)))
+        return False
+
+    def touching(self, sg: Subgoal) -> bool:
+        """Any gripper geom in contact with the moved object or the articulated part."""
+        m, d = self.model, self.data
+        body = self.env.obj_body_id[sg.obj] if sg.kind in PLACE_KINDS else int(m.jnt_bodyid[sg.joint])
+        g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
+        b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+        hand = self._hand
+        return bool(np.any((b1 == body) & np.isin(b2, hand)) or np.any((b2 == body) & np.isin(b1, hand)))
+

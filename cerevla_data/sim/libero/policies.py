@@ -1,0 +1,145 @@
+"""Chunked policies for LIBERO: the privileged expert and the nominal "VLA" stand-in.
+
+Both turn the skills' poses (`skills.plan`) into a chunk of CHUNK OSC actions by rolling a
+simple model of the OSC response forward: in steady state robosuite's OSC (kp 150, critically
+damped, output scale 0.05 m / 0.5 rad) moves the EEF about `POS_RATE` m and turns it about
+`ROT_RATE` rad per 20 Hz tick per unit action; the gripper ramps 0.25 of its range per tick.
+The expert reads the true state and replans every tick. The nominal is built like the twin's
+(`cerevla_data.sim.policies.nominal`): it sees the object through a stale (lag ticks), biased
+(per episode) and noisy (per replan) estimate, runs its chunks open loop and replans every R = 5.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from cerevla_data.sim.libero.env import LiberoEnv
+from cerevla_data.sim.libero.geometry import collision_geoms
+from cerevla_data.sim.libero.goals import PLACE_KINDS
+from cerevla_data.sim.libero.skills import Pose, View, plan
+from cerevla_data.sim.policies.base import CHUNK
+from cerevla_data.sim.policies.nominal import NominalConfig
+from cerevla_data.sim.twin import Observation
+
+POS_RATE = 0.0153  # m per tick per unit action (OSC steady state: kp * 0.05 / kd * dt)
+ROT_RATE = 0.153  # rad per tick per unit action
+GRIP_RATE = 0.25  # gripper command per tick (robosuite: 0.01 per 2 ms substep)
+K_POS = 12.0  # 1/m: action per metre of position error
+K_ROT = 2.0  # 1/rad
+ROT_TOL = 0.08  # rad: orientation close enough for a pose to count as reached
+
+
+def rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-9:
+        return np.zeros(3)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if np.pi - angle < 1e-6:  # 180 degrees: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        return axis * angle
+    return w / (2.0 * np.sin(angle)) * angle
+
+
+def exp_rot(v: np.ndarray) -> np.ndarray:
+    angle = np.linalg.norm(v)
+    if angle < 1e-12:
+        return np.eye(3)
+    k = v / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+def actions_for(poses: list[Pose], eef: np.ndarray, rot: np.ndarray, grip: float, n: int = CHUNK) -> np.ndarray:
+    """(n, 7) actions that follow `poses` under the OSC response model, holding the last pose."""
+    p, r, g, i = eef.copy(), rot.copy(), grip, 0
+    out = np.empty((n, 7))
+    for k in range(n):
+        pose = poses[i]
+        d = K_POS * (pose.pos - p)
+        d /= max(1.0, np.abs(d).max())
+        rv = rotvec(pose.rot @ r.T)
+        dr = np.clip(K_ROT * rv, -1.0, 1.0)
+        out[k, :3], out[k, 3:6], out[k, 6] = d, dr, pose.grip
+        p = p + POS_RATE * d
+        r = exp_rot(ROT_RATE * dr) @ r
+        g = float(np.clip(g + GRIP_RATE * np.sign(pose.grip), -1.0, 1.0))
+        reached = (np.linalg.norm(pose.pos - p) < pose.tol and np.linalg.norm(rotvec(pose.rot @ r.T)) < ROT_TOL
+                   and abs(g - pose.grip) < 1e-6)
+        if reached and i < len(poses) - 1:
+            i += 1
+    return out
+
+
+def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
+    """The active subgoal as the skills read it; `obj_shift` moves the object (an estimate's error)."""
+    p, task = env.physics, env.task
+    gm, sg = task.active(p)
+    m, d = p.model, p.data
+    shift = np.zeros(3) if obj_shift is None else obj_shift
+    if sg.kind in PLACE_KINDS:
+        corners = _corners(m, d, collision_geoms(m, p.env.obj_body_id[sg.obj]))
+        axis = anchor = None
+        slide = True
+    else:
+        corners = np.zeros((0, 3))
+        axis, anchor = d.xaxis[sg.joint].copy(), d.xanchor[sg.joint].copy()
+        slide = m.jnt_type[sg.joint] == 2  # mjJNT_SLIDE
+    eef = task.eef_position(p)
+    return View(
+        kind=sg.kind, eef=eef, rot=d.site_xmat[p.robot.eef_site_id].reshape(3, 3).copy(),
+        grip=float(np.broadcast_to(p.robot.gripper.current_action, 2)[1]), grasped=gm.grasped(sg),
+        touching=gm.touching(sg), obj=gm.object_point(sg) + shift, goal=gm.goal_point(sg),
+        corners=corners + shift, axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
+    )
+
+
+def _corners(m, d, geoms: np.ndarray) -> np.ndarray:
+    """World corners (8 per geom) of the geoms' bounding boxes."""
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    mat = d.geom_xmat[geoms].reshape(-1, 3, 3)
+    local = m.geom_aabb[geoms, None, :3] + signs[None] * m.geom_aabb[geoms, None, 3:]  # (g, 8, 3)
+    return (d.geom_xpos[geoms, None, :] + np.einsum("gij,gcj->gci", mat, local)).reshape(-1, 3)
+
+
+class LiberoExpert:
+    """Privileged: the true state, closed loop (replans every tick)."""
+
+    replan_every = 1
+
+    def __init__(self, env: LiberoEnv):
+        self.env = env
+
+    def reset(self, seed: int) -> None:
+        """Stateless."""
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        v = view(self.env)
+        return actions_for(plan(v), v.eef, v.rot, v.grip)
+
+
+class LiberoNominal:
+    """The scripted nominal "VLA" stand-in: stale, biased, noisy object estimate; chunks of 50; R = 5."""
+
+    def __init__(self, env: LiberoEnv, cfg: NominalConfig = NominalConfig()):
+        self.env, self.cfg = env, cfg
+        self.replan_every = cfg.replan_every
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        # A stream of its own, as the twin's nominal: its noise never depends on the env's seeding.
+        self.rng = np.random.default_rng([seed, 0x4E4F4D])
+        self.bias = np.zeros(3)
+        self.bias[:2] = self.rng.normal(0.0, self.cfg.bias_std * self.cfg.imperfection, 2)
+        self.history: deque[np.ndarray] = deque(maxlen=self.cfg.lag + 1)
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        truth = view(self.env)
+        self.history.append(truth.obj.copy())
+        noise = np.zeros(3)
+        noise[:2] = self.rng.normal(0.0, self.cfg.noise_std * self.cfg.imperfection, 2)
+        v = view(self.env, obj_shift=self.history[0] + self.bias + noise - truth.obj)
+        return actions_for(plan(v), v.eef, v.rot, v.grip)

@@ -1,0 +1,181 @@
+"""Scripted skills for LIBERO's Panda: the poses that finish the active subgoal, read off a view.
+
+A skill is memoryless, like the twin's planner: each call reads where things are (`View`) and
+returns the remaining plan as EEF poses (position, orientation, gripper command). The expert
+gives it the true state; the nominal stand-in a stale, biased, noisy estimate of the object.
+Families: `pick` (top-down; by the rim for objects wider than the hand), `push` (flat objects
+pushed along the line to the goal), `articulate` (grasp a drawer handle from the front and pull
+or push it along the slide; push a knob's tab around its axis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+OPEN, CLOSE = -1.0, 1.0
+DOWN = np.array([0.0, 0.0, -1.0])
+TRAVEL_Z = 1.12  # m: EEF height for carrying between places (clears the scene's objects)
+CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
+HAND_WIDTH = 0.075  # widest grasp, m
+RIM_DEPTH = 0.015  # m below a rim the fingertips close
+PUSH_GAP = 0.02  # m between a pushed object's edge and the fingers before the push
+
+
+def frame(approach: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """EEF orientation with its z-axis along `approach` and the fingers closing along `fingers`
+    (robosuite's Panda EEF frame: columns [fingers, approach x fingers, approach])."""
+    a = approach / np.linalg.norm(approach)
+    f = fingers - a * (fingers @ a)
+    f /= np.linalg.norm(f)
+    return np.column_stack([f, np.cross(a, f), a])
+
+
+def closest_fingers(rot: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """The hand is symmetric: of +-fingers, the one nearer the present finger axis."""
+    return fingers if fingers @ rot[:, 0] >= 0 else -fingers
+
+
+@dataclass(frozen=True)
+class Pose:
+    pos: np.ndarray
+    rot: np.ndarray
+    grip: float
+    tol: float = 0.01  # m: reached once within this (the plan moves on)
+
+
+@dataclass(frozen=True)
+class View:
+    """What a skill reads about the active subgoal (true state, or an estimate of it)."""
+
+    kind: str
+    eef: np.ndarray
+    rot: np.ndarray  # EEF orientation (3, 3)
+    grip: float  # the gripper's own command state: -1 open ... +1 closed
+    grasped: bool
+    touching: bool
+    obj: np.ndarray  # object origin, or the handle of the articulated part
+    goal: np.ndarray  # where `obj` should end
+    corners: np.ndarray  # (n, 3) corners of the object's collision boxes (place subgoals)
+    axis: np.ndarray | None = None  # articulated joint axis (world)
+    anchor: np.ndarray | None = None  # a point on that axis
+    slide: bool = True
+    closure: float = 0.0  # joint error (joint value minus goal)
+
+
+def plan(v: View) -> list[Pose]:
+    if v.kind == "pick":
+        return pick(v)
+    if v.kind == "push":
+        return push(v)
+    return articulate(v) if v.slide else turn(v)
+
+
+def _rise(v: View, to: np.ndarray, z: float) -> list[Pose]:
+    """Go up first when the EEF is low and the next pose is elsewhere (no dragging through things)."""
+    if v.eef[2] < z - 0.03 and np.linalg.norm(to[:2] - v.eef[:2]) > 0.03:
+        return [Pose(np.array([v.eef[0], v.eef[1], z]), v.rot, v.grip, tol=0.03)]
+    return []
+
+
+# -- pick and place ----------------------------------------------------------------------
+def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
+    """(EEF position, orientation) that grasps the object: across its narrowest horizontal width,
+    or, wider than the hand, by the rim on the side facing the robot."""
+    c = v.corners
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    angles = np.linspace(0.0, np.pi, 12, endpoint=False)
+    dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+    widths = np.ptp(c @ dirs.T, axis=0)
+    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
+    if widths.min() <= HAND_WIDTH - 0.01:
+        fingers = dirs[np.argmin(widths)]
+        pos = centre - [0, 0, min(0.02, 0.5 * (hi[2] - lo[2]))]
+    else:  # by the rim: the edge towards the robot (-x), fingers across the wall
+        fingers = np.array([-1.0, 0.0, 0.0])
+        pos = np.array([c[:, 0].min() + 0.004, centre[1], hi[2] - RIM_DEPTH])
+    return pos, frame(DOWN, closest_fingers(v.rot, fingers))
+
+
+def pick(v: View) -> list[Pose]:
+    height = np.ptp(v.corners[:, 2])
+    if v.grasped:
+        offset = v.eef - v.obj  # carry: the EEF keeps its offset to the object
+        place = v.goal + offset + [0, 0, 0.01]
+        travel = max(TRAVEL_Z, place[2] + CLEARANCE)
+        above = np.array([place[0], place[1], travel])
+        if np.linalg.norm(v.obj[:2] - v.goal[:2]) < 0.012:
+            if v.obj[2] - v.goal[2] < 0.02:
+                return [Pose(v.eef, v.rot, OPEN)]  # set down: release
+            return [Pose(place, v.rot, CLOSE, tol=0.006), Pose(place, v.rot, OPEN)]
+        return _rise(v, above, travel) + [Pose(above, v.rot, CLOSE, tol=0.015), Pose(place, v.rot, CLOSE, tol=0.006),
+                                          Pose(place, v.rot, OPEN)]
+    pos, rot = grasp_pose(v)
+    above = pos + [0, 0, max(CLEARANCE, height)]
+    if v.grip > 0.0 and np.linalg.norm(v.eef - pos) > 0.012 or v.grip > 0.95:
+        up = v.eef + [0, 0, 0.02]
+        return [Pose(up, v.rot, OPEN, tol=0.02)]  # closed on nothing, or missed: open up and retry
+    near = np.linalg.norm(v.eef - pos)
+    if near < 0.008:
+        return [Pose(pos, rot, CLOSE)]
+    xy = np.linalg.norm(v.eef[:2] - pos[:2])
+    if xy < 0.01 and v.eef[2] < above[2] + 0.01:
+        return [Pose(pos, rot, OPEN, tol=0.006), Pose(pos, rot, CLOSE)]
+    return _rise(v, above, max(above[2], TRAVEL_Z)) + [Pose(above, rot, OPEN, tol=0.008), Pose(pos, rot, OPEN, tol=0.006),
+                                                        Pose(pos, rot, CLOSE)]
+
+
+# -- push --------------------------------------------------------------------------------
+def push(v: View) -> list[Pose]:
+    """Closed hand behind the object on the line to the goal, then along that line."""
+    to_goal = v.goal[:2] - v.obj[:2]
+    dist = np.linalg.norm(to_goal)
+    u = np.append(to_goal / max(dist, 1e-9), 0.0)
+    reach = np.max(v.corners[:, :2] @ u[:2]) - v.obj[:2] @ u[:2]  # object edge beyond its origin, along u
+    z = v.corners[:, 2].max() + 0.005
+    behind = np.array([*(v.obj[:2] - u[:2] * (reach + PUSH_GAP)), z])
+    rot = frame(DOWN, closest_fingers(v.rot, np.array([-u[1], u[0], 0.0])))
+    rel = v.eef - behind
+    along, across = rel @ u, np.linalg.norm(rel[:2] - (rel @ u) * u[:2])
+    if across < 0.015 and -0.03 < along < PUSH_GAP + 0.01 and abs(rel[2]) < 0.02:
+        return [Pose(behind + u * (PUSH_GAP + min(dist, 0.04)), rot, CLOSE, tol=0.004)]
+    above = behind + [0, 0, CLEARANCE]
+    return _rise(v, above, above[2]) + [Pose(above, rot, CLOSE, tol=0.01), Pose(behind, rot, CLOSE, tol=0.006)]
+
+
+# -- articulated -------------------------------------------------------------------------
+def articulate(v: View) -> list[Pose]:
+    """A drawer: grasp its handle from the front (fingers closing vertically), move it to the goal."""
+    out = v.goal - v.obj
+    opening = v.axis if out @ v.axis >= 0 else -v.axis  # direction the handle must go
+    face = opening if v.kind == "open" else -opening  # the handle's front, away from the cabinet
+    rot = frame(-face, closest_fingers(v.rot, np.array([0.0, 0.0, 1.0])))
+    pre = v.obj + face * 0.08
+    if abs(v.closure) < 1e-9:  # done: let go and back off
+        return [Pose(v.eef, v.rot, OPEN), Pose(v.eef + face * 0.06, v.rot, OPEN)]
+    if v.touching and v.grip > 0.9:  # holding the handle: take it to the goal
+        return [Pose(v.goal + out / max(np.linalg.norm(out), 1e-9) * 0.01, rot, CLOSE, tol=0.004)]
+    near = np.linalg.norm(v.eef - v.obj)
+    if near < 0.008:
+        return [Pose(v.obj, rot, CLOSE)]
+    lateral = v.eef - v.obj
+    in_front = lateral @ face > 0.02 and np.linalg.norm(lateral - (lateral @ face) * face) < 0.01
+    if in_front and v.grip < 0.0:
+        return [Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
+    return [Pose(pre, rot, OPEN, tol=0.008), Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
+
+
+def turn(v: View) -> list[Pose]:
+    """A knob: the closed hand pushes a tab tangentially around the axis until the goal angle."""
+    radial = v.obj - v.anchor
+    radial -= v.axis * (radial @ v.axis)
+    r = np.linalg.norm(radial)
+    tangent = np.cross(v.axis, radial / r) * (-np.sign(v.closure) or 1.0)  # where the tab must go
+    contact = v.obj - tangent * 0.02 + [0, 0, 0.005]
+    rot = frame(DOWN, closest_fingers(v.rot, tangent))
+    rel = v.eef - contact
+    if np.linalg.norm(rel) < 0.012 or (v.touching and rel @ tangent > -0.01):
+        return [Pose(contact + tangent * 0.03, rot, CLOSE, tol=0.004)]
+    above = contact + [0, 0, CLEARANCE]
+    return _rise(v, above, above[2]) + [Pose(above, rot, CLOSE, tol=0.01), Pose(contact, rot, CLOSE, tol=0.006)]

@@ -1,0 +1,76 @@
+"""LIBERO suites and task names, found without importing LIBERO (which imports torch).
+
+A task is named `<suite>/<bddl file stem>`, e.g. `libero_goal/put_the_bowl_on_the_plate` or
+`libero_10/KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it`. The files come from the
+installed `hf-libero` package (the `libero` extra); without it no LIBERO task is known.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+# Episode step caps as LIBERO's evaluation uses them (LeRobot's LIBERO env: max steps per suite).
+STEP_CAPS = {"libero_goal": 300, "libero_10": 520}
+SUITES = tuple(STEP_CAPS)
+INSTALL_HINT = "the LIBERO backend needs the `libero` extra: `make libero` (creates .venv-libero)"
+
+
+@dataclass(frozen=True)
+class TaskFiles:
+    suite: str
+    name: str
+    bddl: Path
+    init_states: Path
+
+    @property
+    def full_name(self) -> str:
+        return f"{self.suite}/{self.name}"
+
+    @property
+    def language(self) -> str:
+        """The instruction LIBERO's benchmark (and LeRobot's LIBERO env) gives a policy: the file
+        name in words, without LIBERO-100's scene prefix ("KITCHEN_SCENE3_")."""
+        words = self.name.split("_")
+        if self.name[0].isupper():
+            words = words[next(i for i, w in enumerate(words) if w.startswith("SCENE")) + 1 :]
+        return " ".join(words)
+
+
+def is_libero_name(name: str) -> bool:
+    return name.partition("/")[0] in SUITES
+
+
+@lru_cache(maxsize=1)
+def package_root() -> Path | None:
+    """The installed `libero/libero` folder (bddl_files, init_files, assets), or None."""
+    spec = importlib.util.find_spec("libero")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    root = Path(next(iter(spec.submodule_search_locations))) / "libero"
+    return root if (root / "bddl_files").is_dir() else None
+
+
+def task_names(suite: str | None = None) -> list[str]:
+    root = package_root()
+    if root is None:
+        return []
+    suites = SUITES if suite is None else (suite,)
+    return [f"{s}/{p.stem}" for s in suites for p in sorted((root / "bddl_files" / s).glob("*.bddl"))]
+
+
+def task_files(name: str) -> TaskFiles:
+    """The BDDL and init-state files of a task; KeyError with a one-line reason if unknown."""
+    suite, _, stem = name.partition("/")
+    if suite not in SUITES:
+        raise KeyError(f"{name!r} is not a LIBERO task name (<suite>/<task>, suites: {', '.join(SUITES)})")
+    root = package_root()
+    if root is None:
+        raise KeyError(f"{name!r}: {INSTALL_HINT}")
+    bddl = root / "bddl_files" / suite / f"{stem}.bddl"
+    if not bddl.is_file():
+        known = ", ".join(n.partition("/")[2] for n in task_names(suite))
+        raise KeyError(f"unknown LIBERO task {name!r}; {suite} has: {known}")
+    return TaskFiles(suite, stem, bddl, root / "init_files" / suite / f"{stem}.pruned_init")
