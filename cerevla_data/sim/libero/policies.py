@@ -58,6 +58,8 @@ def actions_for(poses: list[Pose], eef: np.ndarray, rot: np.ndarray, grip: float
     p, r, g, i = eef.copy(), rot.copy(), grip, 0
     out = np.empty((n, 7))
     for k in range(n):
+        while i < len(poses) - 1 and _reached(poses[i], p, r, g):
+            i += 1
         pose = poses[i]
         d = K_POS * (pose.pos - p)
         d /= max(1.0, np.abs(d).max())
@@ -67,11 +69,12 @@ def actions_for(poses: list[Pose], eef: np.ndarray, rot: np.ndarray, grip: float
         p = p + POS_RATE * d
         r = exp_rot(ROT_RATE * dr) @ r
         g = float(np.clip(g + GRIP_RATE * np.sign(pose.grip), -1.0, 1.0))
-        reached = (np.linalg.norm(pose.pos - p) < pose.tol and np.linalg.norm(rotvec(pose.rot @ r.T)) < ROT_TOL
-                   and abs(g - pose.grip) < 1e-6)
-        if reached and i < len(poses) - 1:
-            i += 1
     return out
+
+
+def _reached(pose: Pose, p: np.ndarray, r: np.ndarray, g: float) -> bool:
+    return (np.linalg.norm(pose.pos - p) < pose.tol and np.linalg.norm(rotvec(pose.rot @ r.T)) < ROT_TOL
+            and abs(g - pose.grip) < 1e-6)
 
 
 def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
@@ -84,8 +87,8 @@ def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
         corners = _corners(m, d, collision_geoms(m, p.env.obj_body_id[sg.obj]))
         axis = anchor = None
         slide = True
-    else:
-        corners = np.zeros((0, 3))
+    else:  # the moving part's collision geom centres (a knob's tabs)
+        corners = d.geom_xpos[collision_geoms(m, int(m.jnt_bodyid[sg.joint]))].copy()
         axis, anchor = d.xaxis[sg.joint].copy(), d.xanchor[sg.joint].copy()
         slide = m.jnt_type[sg.joint] == 2  # mjJNT_SLIDE
     eef = task.eef_position(p)

@@ -21,6 +21,8 @@ CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
 HAND_WIDTH = 0.075  # widest grasp, m
 RIM_DEPTH = 0.015  # m below a rim the fingertips close
 PUSH_GAP = 0.02  # m between a pushed object's edge and the fingers before the push
+HANDLE_PITCH = np.radians(20)  # the hand meets a drawer handle from the front and this much above:
+# the Panda hand is ~0.2 m wide along its fingers, so level and upright it hits what stands below
 
 
 def frame(approach: np.ndarray, fingers: np.ndarray) -> np.ndarray:
@@ -77,6 +79,16 @@ def _rise(v: View, to: np.ndarray, z: float) -> list[Pose]:
     if v.eef[2] < z - 0.03 and np.linalg.norm(to[:2] - v.eef[:2]) > 0.03:
         return [Pose(np.array([v.eef[0], v.eef[1], z]), v.rot, v.grip, tol=0.03)]
     return []
+
+
+def _descend(v: View, pos: np.ndarray, rot: np.ndarray, grip: float, height: float = CLEARANCE,
+             travel: float = 0.0) -> list[Pose]:
+    """Travel above `pos`, then straight down to it. Once the EEF is over it, the via pose above
+    is done (memoryless: read off the state, not remembered)."""
+    above = pos + [0, 0, height]
+    if np.linalg.norm(v.eef[:2] - pos[:2]) < 0.012 and v.eef[2] < above[2] + 0.015:
+        return [Pose(pos, rot, grip, tol=0.006)]
+    return _rise(v, above, max(above[2], travel)) + [Pose(above, rot, grip, tol=0.01), Pose(pos, rot, grip, tol=0.006)]
 
 
 # -- pick and place ----------------------------------------------------------------------
@@ -140,8 +152,7 @@ def push(v: View) -> list[Pose]:
     along, across = rel @ u, np.linalg.norm(rel[:2] - (rel @ u) * u[:2])
     if across < 0.015 and -0.03 < along < PUSH_GAP + 0.01 and abs(rel[2]) < 0.02:
         return [Pose(behind + u * (PUSH_GAP + min(dist, 0.04)), rot, CLOSE, tol=0.004)]
-    above = behind + [0, 0, CLEARANCE]
-    return _rise(v, above, above[2]) + [Pose(above, rot, CLOSE, tol=0.01), Pose(behind, rot, CLOSE, tol=0.006)]
+    return _descend(v, behind, rot, CLOSE)
 
 
 # -- articulated -------------------------------------------------------------------------
@@ -150,32 +161,41 @@ def articulate(v: View) -> list[Pose]:
     out = v.goal - v.obj
     opening = v.axis if out @ v.axis >= 0 else -v.axis  # direction the handle must go
     face = opening if v.kind == "open" else -opening  # the handle's front, away from the cabinet
-    rot = frame(-face, closest_fingers(v.rot, np.array([0.0, 0.0, 1.0])))
-    pre = v.obj + face * 0.08
+    approach = -face * np.cos(HANDLE_PITCH) + DOWN * np.sin(HANDLE_PITCH)
+    bar = np.cross(face, [0.0, 0.0, 1.0])  # the handle bar's long axis (horizontal)
+    rot = frame(approach, closest_fingers(v.rot, np.cross(bar, approach)))
+    pre = v.obj - approach * 0.08
     if abs(v.closure) < 1e-9:  # done: let go and back off
         return [Pose(v.eef, v.rot, OPEN), Pose(v.eef + face * 0.06, v.rot, OPEN)]
     if v.touching and v.grip > 0.9:  # holding the handle: take it to the goal
         return [Pose(v.goal + out / max(np.linalg.norm(out), 1e-9) * 0.01, rot, CLOSE, tol=0.004)]
-    near = np.linalg.norm(v.eef - v.obj)
-    if near < 0.008:
+    rel = v.eef - v.obj
+    if np.linalg.norm(rel) < 0.008:
         return [Pose(v.obj, rot, CLOSE)]
-    lateral = v.eef - v.obj
-    in_front = lateral @ face > 0.02 and np.linalg.norm(lateral - (lateral @ face) * face) < 0.01
-    if in_front and v.grip < 0.0:
+    along = rel @ -approach  # on the approach line, between the pre-grasp pose and the handle
+    if v.grip < 0.0 and -0.01 < along < 0.09 and np.linalg.norm(rel + along * approach) < 0.012:
         return [Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
     return [Pose(pre, rot, OPEN, tol=0.008), Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
 
 
 def turn(v: View) -> list[Pose]:
-    """A knob: the closed hand pushes a tab tangentially around the axis until the goal angle."""
-    radial = v.obj - v.anchor
-    radial -= v.axis * (radial @ v.axis)
-    r = np.linalg.norm(radial)
-    tangent = np.cross(v.axis, radial / r) * (-np.sign(v.closure) or 1.0)  # where the tab must go
-    contact = v.obj - tangent * 0.02 + [0, 0, 0.005]
+    """A knob: the closed hand pushes a tab tangentially around the axis until the goal angle.
+
+    Of the knob's outer geoms (tabs) it takes the one at hand, or else the one furthest from the
+    robot (+x): the arm cannot reach low near its own base.
+    """
+    radial = v.corners - v.anchor
+    radial -= np.outer(radial @ v.axis, v.axis)
+    dist = np.linalg.norm(radial, axis=1)
+    outer = np.nonzero(dist > 0.7 * dist.max())[0]
+    near = np.linalg.norm(v.corners[outer] - v.eef, axis=1)
+    # Keep pushing the tab at hand; otherwise take the one furthest from the robot.
+    k = outer[np.argmin(near)] if near.min() < 0.04 else outer[np.argmax(v.corners[outer, 0])]
+    tab, out = v.corners[k], radial[k] / dist[k]
+    tangent = np.cross(v.axis, out) * (-np.sign(v.closure) or 1.0)  # where the tab must go
+    contact = tab - tangent * 0.02 + [0, 0, 0.005]
     rot = frame(DOWN, closest_fingers(v.rot, tangent))
     rel = v.eef - contact
     if np.linalg.norm(rel) < 0.012 or (v.touching and rel @ tangent > -0.01):
         return [Pose(contact + tangent * 0.03, rot, CLOSE, tol=0.004)]
-    above = contact + [0, 0, CLEARANCE]
-    return _rise(v, above, above[2]) + [Pose(above, rot, CLOSE, tol=0.01), Pose(contact, rot, CLOSE, tol=0.006)]
+    return _descend(v, contact, rot, CLOSE)
