@@ -13,16 +13,9 @@ from pathlib import Path
 import polars as pl
 
 from cerevla_data.atomic import atomic_path
+from cerevla_data.execution.modes import MODES
 from cerevla_models.metrics import LocalMetrics, paired_recovery_harm, success_rate
 
-MODE_NAMES = {
-    "base": "Base",
-    "frequent": "Frequent replanning",
-    "frr": "FRR",
-    "frr_mod": "FRR (modulation variant)",
-    "cerevla": "CereVLA",
-    "expert": "Expert (privileged reference)",
-}
 REFERENCE, NATIVE, GOVERNED = "base", "frr", "cerevla"
 
 
@@ -43,20 +36,31 @@ def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
     return pl.DataFrame(rows, schema_overrides={k: pl.Int64 for k in ("n01", "n10")} | {k: pl.Float64 for k in ("recovery", "harm", "net")})
 
 
+def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
+    """Seeds on which every mode of `modes` succeeded (the paper's common-success subset)."""
+    ok = episodes.filter(pl.col("mode").is_in(modes) & pl.col("success"))
+    counts = ok.group_by("seed").len()
+    return sorted(counts.filter(pl.col("len") == len(modes)).get_column("seed").to_list())
+
+
 def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | None:
-    """Table II for the governed mode: percentages; motion deltas relative to frr (null without frr)."""
+    """Table II for the governed mode: percentages; steps and motion deltas relative to frr over the
+    common-success subset of frr and cerevla (null without frr or without a common success)."""
     gov = episodes.filter(pl.col("mode") == GOVERNED)
     if gov.height == 0:
         return None
     native = episodes.filter(pl.col("mode") == NATIVE)
+    common = common_success(episodes, (NATIVE, GOVERNED)) if native.height else []
 
     def delta(column: str) -> float | None:
-        if native.height == 0:
+        if not common:
             return None
-        return 100 * (gov.get_column(column).mean() / native.get_column(column).mean() - 1)
+        g, n = (ep.filter(pl.col("seed").is_in(common)).get_column(column).mean() for ep in (gov, native))
+        return 100 * (g / n - 1)
 
     ticks = gov.get_column("ticks").sum()
     return {
+        "common_success": len(common),
         "br": None if local is None else 100 * local.br,
         "hr": None if local is None else 100 * local.hr,
         "veto_precision": None if local is None else 100 * local.veto_precision,
@@ -67,6 +71,10 @@ def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | N
         "overhead_p50_ms": float(gov.get_column("overhead_p50_ms").median()),  # robust to preemption on a busy host
         "veto_rate": 100 * gov.get_column("vetoes").sum() / ticks,
     }
+
+
+def _title(mode: str) -> str:
+    return MODES[mode].title if mode in MODES else mode
 
 
 def _fmt(value: float | None, digits: int = 2, sign: bool = False) -> str:
@@ -85,7 +93,7 @@ def table1_markdown(table: pl.DataFrame, task: str) -> str:
     for r in table.iter_rows(named=True):
         rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
         success = f"{_fmt(r['success'])} [{_fmt(r['low'], 1)}, {_fmt(r['high'], 1)}]"
-        rows.append([MODE_NAMES.get(r["mode"], r["mode"]), success, rhn, str(r["n"])])
+        rows.append([_title(r["mode"]), success, rhn, str(r["n"])])
     return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "n"], rows)
 
 
@@ -97,6 +105,31 @@ def table2_markdown(row: dict, evaluator: str) -> str:
     return _markdown(header, [[evaluator, *cells, _fmt(row["overhead_ms"], 3)]])
 
 
+MOTION = ("ticks", "span_s", "command_jerk", "accel_rms")  # Table III, over successful trials
+
+
+def motion_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
+    """Table III: success and, over each mode's successful episodes, mean and sample std of steps,
+    span, the command-jerk proxy and the acceleration RMS."""
+    stats = []
+    for c in MOTION:
+        stats += [pl.col(c).filter(pl.col("success")).mean().alias(f"{c}_mean"),
+                  pl.col(c).filter(pl.col("success")).std().alias(f"{c}_std")]
+    table = episodes.group_by("mode").agg(pl.col("success").mean().alias("success"), pl.len().alias("n"), *stats)
+    order = {m: i for i, m in enumerate(modes)}
+    return table.sort(pl.col("mode").replace_strict(order, return_dtype=pl.Int64))
+
+
+def table3_markdown(table: pl.DataFrame) -> str:
+    rows = []
+    for r in table.iter_rows(named=True):
+        cells = [f"{_fmt(r[f'{c}_mean'], 3 if c != 'ticks' else 2)} ± {_fmt(r[f'{c}_std'], 3 if c != 'ticks' else 2)}"
+                 for c in MOTION]
+        rows.append([_title(r["mode"]), f"{_fmt(100 * r['success'], 1)}%", *cells, str(r["n"])])
+    header = ["Method", "Success", "Steps", "Span (s)", "Command Jerk Proxy", "Acceleration RMS (rad/s²)", "n"]
+    return _markdown(header, rows)
+
+
 def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
     """success.png and recovery_harm.png; [] when matplotlib is not installed."""
     try:
@@ -106,7 +139,7 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         import matplotlib.pyplot as plt
     except ImportError:
         return []
-    names = [MODE_NAMES.get(m, m) for m in table["mode"]]
+    names = [_title(m) for m in table["mode"]]
     written = []
     fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
     s, lo, hi = (table[c].to_numpy() for c in ("success", "low", "high"))
@@ -125,7 +158,7 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         for i, r in enumerate(paired.iter_rows(named=True)):
             top = max(r["recovery"], r["harm"])
             ax.annotate(f"Net {r['net']:+.1f}", (i, top), xytext=(0, 3), textcoords="offset points", ha="center", fontsize=8)
-        ax.set_xticks(list(x), [MODE_NAMES.get(m, m) for m in paired["mode"]], rotation=20, ha="right")
+        ax.set_xticks(list(x), [_title(m) for m in paired["mode"]], rotation=20, ha="right")
         ax.margins(y=0.15)
         ax.set_ylabel("% of paired episodes")
         ax.set_title("Recovery / Harm vs Base (same seeds)")
@@ -149,6 +182,7 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
     """report.md (+ plots) in `out`; returns the JSON-able summary."""
     table = paired_table(episodes, modes)
     gov = governed_row(episodes, local)
+    motion = motion_table(episodes, modes)
     plots = write_plots(table, out)
     lines = ["# cerevla-eval report", "", *[f"- {s}" for s in setup], "",
              "## Table I: success and paired recovery-harm", "", table1_markdown(table, task), "",
@@ -157,7 +191,8 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
         lines.append("No `base` mode ran, so there is no paired R/H/Net.")
     if gov is not None:
         lines += ["", "## Table II: evaluator", "", table2_markdown(gov, evaluator), "",
-                  f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR; overhead: ms per "
+                  f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR over the "
+                  f"common-success subset ({gov['common_success']} seeds where both succeeded); overhead: ms per "
                   f"tick of the evaluator (H1 + features + H5 + governor; mean, median episode median "
                   f"{_fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {_fmt(gov['veto_rate'])} % of ticks."]
         if local is None:
@@ -167,8 +202,13 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
                          "labelled anchors (neutral excluded); in-sample if H5 or the thresholds were fitted on them.")
         if NATIVE not in modes:
             lines.append("No `frr` mode ran, so the relative columns are empty.")
+    lines += ["", "## Table III: steps and motion over successful episodes", "", table3_markdown(motion), "",
+              "Mean ± sample standard deviation over each mode's successful episodes. Command jerk proxy: RMS "
+              "third difference of the five arm-joint commands (follower units per tick); acceleration RMS: "
+              "time-weighted RMS of the measured arm-joint acceleration from positions and timestamps."]
     lines += ["", "Plots: " + (", ".join(p.name for p in plots) if plots else "skipped (matplotlib is not installed)"), ""]
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text("\n".join(lines))
     return {"report": str(out / "report.md"), "plots": [str(p) for p in plots],
-            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov}
+            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov,
+            "motion": {r.pop("mode"): r for r in motion.to_dicts()}}
