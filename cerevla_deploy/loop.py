@@ -27,7 +27,6 @@ from typing import Any, Callable
 import numpy as np
 
 from cerevla_data.execution.observation import RobotObs
-from cerevla_data.execution.safety import SafetyLayer
 from cerevla_data.execution.tick import Tick, TickStep
 
 NORMAL_STOPS = ("max_ticks", "success", "time_limit")
@@ -310,7 +309,7 @@ class ControlLoop:
             sd["hold_read_error"] = _one_line(err)
         if present is not None:
             try:
-                self.robot.send_action(SafetyLayer.hold(present))
+                self.robot.send_action(self.step.safety.hold(present))
                 sd["held"] = True
             except BaseException as err:  # noqa: BLE001
                 sd["held"] = False

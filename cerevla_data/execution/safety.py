@@ -14,6 +14,9 @@ Rules, in the order `SafetyLayer.filter` applies them:
 With the present position inside the limits the result satisfies both 2 and 3. Commands are
 float32 values (LeRobot records actions as float32), rounded so that they stay inside the bounds.
 `hold(present)` is the safe-stop command: the present position itself.
+
+An action space of increments (LIBERO's OSC deltas, `SafetyLayer.for_deltas`) has no present
+position to step from: rule 3 does not apply, and holding still is the zero command.
 """
 
 from __future__ import annotations
@@ -52,17 +55,28 @@ class SafetyResult:
 
 
 class SafetyLayer:
-    __slots__ = ("low", "high", "max_step", "counts")
+    __slots__ = ("low", "high", "max_step", "deltas", "counts")
 
-    def __init__(self, low: np.ndarray, high: np.ndarray, max_step: np.ndarray):
+    def __init__(self, low: np.ndarray, high: np.ndarray, max_step: np.ndarray, deltas: bool = False):
         self.low = np.asarray(low, dtype=np.float64).copy()
         self.high = np.asarray(high, dtype=np.float64).copy()
         self.max_step = np.asarray(max_step, dtype=np.float64).copy()
-        if self.low.shape != (6,) or self.high.shape != (6,) or self.max_step.shape != (6,):
-            raise ValueError("low, high and max_step need 6 values each")
+        self.deltas = deltas  # actions are increments: no step limit, hold = zero command
+        if self.low.ndim != 1 or self.high.shape != self.low.shape or self.max_step.shape != self.low.shape:
+            raise ValueError("low, high and max_step need one value per action dimension each")
         if not (np.all(self.low < self.high) and np.all(self.max_step > 0)):
             raise ValueError("need low < high and max_step > 0 per joint")
         self.counts = {"limit_clipped": 0, "step_clipped": 0, NONFINITE_GOVERNED: 0, NONFINITE_NOMINAL: 0}
+
+    @classmethod
+    def for_deltas(cls, low: np.ndarray, high: np.ndarray) -> "SafetyLayer":
+        """Limits only, for an action space of increments (present positions do not bound them)."""
+        low = np.asarray(low, dtype=np.float64)
+        return cls(low, high, np.full(low.shape, np.inf), deltas=True)
+
+    @property
+    def dim(self) -> int:
+        return len(self.low)
 
     @classmethod
     def from_config(cls, cfg, use_degrees: bool = False) -> "SafetyLayer":
@@ -92,6 +106,8 @@ class SafetyLayer:
         """Limits, then present +- max_step. `goal` and `present` must be finite. The result is
         a float32 value (what a run records) that still lies inside both bounds."""
         limited = np.clip(goal, self.low, self.high)
+        if self.deltas:
+            present = np.zeros_like(limited)  # no step limit (max_step is inf): only the limits bound it
         lo = np.maximum(self.low, present - self.max_step)
         hi = np.minimum(self.high, present + self.max_step)
         out = np.clip(limited, present - self.max_step, present + self.max_step)
@@ -108,7 +124,7 @@ class SafetyLayer:
         if not np.all(np.isfinite(goal)):
             goal, source = nominal, NONFINITE_GOVERNED
             if not np.all(np.isfinite(goal)):
-                goal, source = present, NONFINITE_NOMINAL
+                goal, source = self.hold(present), NONFINITE_NOMINAL
         if source != OK:
             self.counts[source] += 1
         out, lim, step = self.clip(np.asarray(goal, dtype=np.float64), present)
@@ -116,7 +132,8 @@ class SafetyLayer:
         self.counts["step_clipped"] += step
         return SafetyResult(out, source, lim, step)
 
-    @staticmethod
-    def hold(present: np.ndarray) -> np.ndarray:
-        """Safe-stop command: keep the present position."""
+    def hold(self, present: np.ndarray) -> np.ndarray:
+        """Safe-stop command: keep the present position (the zero increment for delta actions)."""
+        if self.deltas:
+            return np.zeros(self.dim)
         return np.array(present, dtype=np.float64)

@@ -175,8 +175,8 @@ class TickStep:
         chunk, age = self.chunk, self.age
         if replanned:
             chunk, age = np.asarray(self.nominal.chunk(obs), dtype=np.float64), 0
-            if chunk.ndim != 2 or chunk.shape[1] != len(obs.state) or len(chunk) == 0:
-                raise ValueError(f"nominal chunk must have shape (T, {len(obs.state)}), got {chunk.shape}")
+            if chunk.ndim != 2 or chunk.shape[1] != self.safety.dim or len(chunk) == 0:
+                raise ValueError(f"nominal chunk must have shape (T, {self.safety.dim}), got {chunk.shape}")
         t1 = time.perf_counter()
         delta, alpha = (None, 0.0) if self.residual is None else self.residual.propose(obs, chunk, age)
         t2 = time.perf_counter()
@@ -212,9 +212,9 @@ class TickStep:
     # ------------------------------------------------------------------------------- steps
     def _nominal_and_native(self, present: np.ndarray, p: Proposal, age: int) -> tuple[np.ndarray, np.ndarray, float]:
         a_nom = as_recorded(self.chunk[age])
-        if a_nom.shape != present.shape or not np.all(np.isfinite(a_nom)):
+        if a_nom.shape != (self.safety.dim,) or not np.all(np.isfinite(a_nom)):
             self.counts["nonfinite_nominal"] += 1
-            return SafetyLayer.hold(present), SafetyLayer.hold(present), 0.0
+            return self.safety.hold(present), self.safety.hold(present), 0.0
         if self.residual is None:
             return a_nom, a_nom, 0.0
         alpha = p.alpha if self.mode.alpha is None else self.mode.alpha

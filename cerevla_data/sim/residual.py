@@ -30,8 +30,10 @@ class NoisyExpertResidual:
     spec = "noisy_expert"
     stand_in = True
 
-    def __init__(self, expert: Expert, cfg: NoisyExpertConfig = NoisyExpertConfig()):
-        self.expert, self.cfg = expert, cfg
+    def __init__(self, expert: Expert, cfg: NoisyExpertConfig | None = None):
+        # Noise is in the expert's action units: a backend's expert may carry its own scale.
+        self.expert = expert
+        self.cfg = cfg or getattr(expert, "stand_in", NoisyExpertConfig())
         self.reset(0)
 
     def describe(self) -> dict:
@@ -39,10 +41,12 @@ class NoisyExpertResidual:
 
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng([seed, 0x524553])
-        self.bias = self.rng.normal(0.0, self.cfg.bias_std, 6)
+        self.bias = None  # drawn at the first proposal, in the action's dimension (the stream order is unchanged)
 
     def propose(self, obs: RobotObs, chunk: np.ndarray, plan_age: int) -> tuple[np.ndarray, float]:
         correction = self.expert.chunk(obs)[0] - chunk[plan_age]
-        c = self.cfg
-        delta = np.clip(correction, -c.max_delta, c.max_delta) + self.bias + self.rng.normal(0.0, c.noise_std, 6)
+        c, dim = self.cfg, len(correction)
+        if self.bias is None:
+            self.bias = self.rng.normal(0.0, c.bias_std, dim)
+        delta = np.clip(correction, -c.max_delta, c.max_delta) + self.bias + self.rng.normal(0.0, c.noise_std, dim)
         return delta, c.alpha

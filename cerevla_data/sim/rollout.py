@@ -17,7 +17,8 @@ from cerevla_data.execution.modes import get_mode
 from cerevla_data.execution.safety import SafetyLayer
 from cerevla_data.execution.sources import make_residual
 from cerevla_data.execution.tick import Evaluator, ResidualSource, Tick, TickStep, shifted_plan
-from cerevla_data.sim.policies import ChunkPolicy, Expert, ScriptedNominal
+from cerevla_data.sim.backends import parts
+from cerevla_data.sim.policies import ChunkPolicy
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.view import TwinView
 
@@ -58,13 +59,14 @@ class Runner:
     def __init__(self, twin: Twin, residual: ResidualSource | str | None = None, nominal: ChunkPolicy | None = None,
                  evaluator: Evaluator | None = None, safety: SafetyLayer | None = None, view: TwinView | None = None,
                  shadow: bool = False):
-        self.twin = twin
-        self.expert = Expert(twin)
-        self.nominal = nominal or ScriptedNominal(twin)
+        self.twin = twin  # the twin or another backend's env (`cerevla_data.sim.backends`)
+        default = parts(twin)
+        self.expert = default.expert
+        self.nominal = nominal or default.nominal
         self.residual = make_residual(residual, self.expert) if isinstance(residual, str) else residual
         self.evaluator = evaluator
-        self.safety = safety or SafetyLayer.default()
-        self.view = view or TwinView()
+        self.safety = safety or default.safety
+        self.view = view or default.view
         self.shadow = shadow
 
     def step_for(self, mode: str) -> TickStep:
@@ -110,6 +112,8 @@ class Runner:
         )
         if obs.perception is not None:
             columns["perception"] = obs.perception
+        if obs.sim is not None:
+            columns["closure_error"] = obs.sim.closure_error
         if record_expert:
             columns["expert_chunk"] = self.expert.chunk(obs).reshape(-1)
         log.add(**columns)

@@ -84,6 +84,17 @@ class LiberoEnv:
         """Camera frames (H, W, 3) uint8, upright, for the cameras this env was built with."""
         return {cam: self.physics.render(cam) for cam in self.physics.cameras}
 
+    def parts(self):
+        """Expert, nominal stand-in, view and safety layer of this env (`cerevla_data.sim.backends`)."""
+        from cerevla_data.execution.safety import SafetyLayer
+        from cerevla_data.sim.backends import EnvParts
+        from cerevla_data.sim.libero.policies import LiberoExpert, LiberoNominal
+        from cerevla_data.sim.libero.view import LiberoView
+
+        low = np.full(ACTION_DIM, self.action_low)
+        return EnvParts(LiberoExpert(self), LiberoNominal(self), LiberoView(self),
+                        SafetyLayer.for_deltas(low, -low))
+
     def relation(self) -> np.ndarray:
         return self.task.relation(self.physics)
 

@@ -15,13 +15,14 @@ from collections import deque
 
 import numpy as np
 
+from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.libero.env import LiberoEnv
 from cerevla_data.sim.libero.geometry import collision_geoms
 from cerevla_data.sim.libero.goals import PLACE_KINDS
 from cerevla_data.sim.libero.skills import Pose, View, plan
-from cerevla_data.sim.policies.base import CHUNK
+from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
 from cerevla_data.sim.policies.nominal import NominalConfig
-from cerevla_data.sim.twin import Observation
+from cerevla_data.sim.residual import NoisyExpertConfig
 
 POS_RATE = 0.0153  # m per tick per unit action (OSC steady state: kp * 0.05 / kd * dt)
 ROT_RATE = 0.153  # rad per tick per unit action
@@ -108,24 +109,40 @@ def _corners(m, d, geoms: np.ndarray) -> np.ndarray:
     return (d.geom_xpos[geoms, None, :] + np.einsum("gij,gcj->gci", mat, local)).reshape(-1, 3)
 
 
-class LiberoExpert:
+class LiberoExpert(ChunkPolicy):
     """Privileged: the true state, closed loop (replans every tick)."""
 
+    name = "expert"
     replan_every = 1
+    # The stand-in residual's noise in this action space (OSC deltas in [-1, 1], not follower units).
+    stand_in = NoisyExpertConfig(bias_std=0.05, noise_std=0.05, max_delta=1.0, alpha=0.7)
 
     def __init__(self, env: LiberoEnv):
         self.env = env
+        self._last: tuple[object, np.ndarray] | None = None
 
     def reset(self, seed: int) -> None:
-        """Stateless."""
+        self._last = None
 
-    def plan(self, obs: Observation) -> np.ndarray:
-        v = view(self.env)
-        return actions_for(plan(v), v.eef, v.rot, v.grip)
+    def chunk(self, obs: RobotObs) -> np.ndarray:
+        """Planned once per true observation: the recorder and the stand-in residual ask for the same tick."""
+        if obs.sim is None:
+            raise RuntimeError("the expert reads the simulator's true state; this observation has none")
+        if self._last is None or self._last[0] is not obs.sim:
+            v = view(self.env)
+            self._last = (obs.sim, actions_for(plan(v), v.eef, v.rot, v.grip))
+        return self._last[1]
 
 
-class LiberoNominal:
-    """The scripted nominal "VLA" stand-in: stale, biased, noisy object estimate; chunks of 50; R = 5."""
+class LiberoNominal(ChunkPolicy):
+    """The scripted nominal "VLA" stand-in: stale, biased, noisy object estimate; chunks of 50; R = 5.
+
+    Its object position comes from what the robot perceives (`RobotObs.env_state`, truth as a named
+    perception stand-in), degraded as the twin's nominal degrades it; the rest of the scene it reads
+    as a policy that learned the scene would know it (shapes, the joint's axis), from the simulator.
+    """
+
+    name = "scripted"
 
     def __init__(self, env: LiberoEnv, cfg: NominalConfig = NominalConfig()):
         self.env, self.cfg = env, cfg
@@ -139,10 +156,10 @@ class LiberoNominal:
         self.bias[:2] = self.rng.normal(0.0, self.cfg.bias_std * self.cfg.imperfection, 2)
         self.history: deque[np.ndarray] = deque(maxlen=self.cfg.lag + 1)
 
-    def plan(self, obs: Observation) -> np.ndarray:
-        truth = view(self.env)
-        self.history.append(truth.obj.copy())
+    def chunk(self, obs: RobotObs) -> np.ndarray:
+        seen = obs.env_state[:3]
+        self.history.append(seen.copy() if np.all(np.isfinite(seen)) or not self.history else self.history[-1].copy())
         noise = np.zeros(3)
         noise[:2] = self.rng.normal(0.0, self.cfg.noise_std * self.cfg.imperfection, 2)
-        v = view(self.env, obj_shift=self.history[0] + self.bias + noise - truth.obj)
+        v = view(self.env, obj_shift=self.history[0] + self.bias + noise - seen)
         return actions_for(plan(v), v.eef, v.rot, v.grip)

@@ -1,0 +1,72 @@
+"""Which environment runs a task, and the parts an episode needs there.
+
+`so101_orange_basket` runs on the SO-101 twin (raw MuJoCo, this package). `libero_goal/<task>`
+and `libero_10/<task>` run on LIBERO (robosuite, `cerevla_data.sim.libero`, imported only when
+such a task is asked for: it needs the `libero` extra and its own venv, DESIGN.md "Replay
+backends"). Both environments have the twin's surface (reset, step, observe, snapshot/restore,
+relation, is_success, time_up, tick, control_dt); `parts(env)` gives the privileged expert, the
+nominal stand-in, the robot's view and the safety layer of its action space.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from cerevla_data.errors import InputError
+from cerevla_data.sim.libero.suites import INSTALL_HINT, SUITES, is_libero_name, task_names
+from cerevla_data.sim.tasks import TASKS
+
+
+@dataclass
+class EnvParts:
+    expert: Any  # privileged ChunkPolicy (closed loop)
+    nominal: Any  # the scripted nominal "VLA" stand-in
+    view: Any  # truth Observation -> RobotObs
+    safety: Any  # SafetyLayer of the env's action space
+
+
+def known_tasks() -> list[str]:
+    return sorted(TASKS) + task_names()
+
+
+def describe_tasks() -> str:
+    return f"{', '.join(sorted(TASKS))}, or {' / '.join(f'{s}/<task>' for s in SUITES)} (LIBERO)"
+
+
+def check_task(task: str, flag: str = "--task") -> None:
+    """One line naming the problem for an unknown task (or LIBERO without its extra)."""
+    if task in TASKS:
+        return
+    if is_libero_name(task):
+        from cerevla_data.sim.libero.suites import task_files
+
+        try:
+            task_files(task)
+        except KeyError as err:
+            raise InputError(None, f"{flag}: {err.args[0]}") from None
+        return
+    raise InputError(None, f"{flag}: unknown task {task!r}; known: {describe_tasks()}")
+
+
+def make_env(task: str, **options):
+    """The environment of a task: the twin, or a LIBERO env (`options`: cameras=, image_size=)."""
+    if is_libero_name(task):
+        try:
+            from cerevla_data.sim.libero.env import LiberoEnv
+        except ImportError as err:
+            raise InputError(None, f"task {task!r}: cannot import LIBERO ({err}); {INSTALL_HINT}") from None
+        return LiberoEnv(task, **options)
+    from cerevla_data.sim.twin import Twin
+
+    return Twin(task)
+
+
+def parts(env) -> EnvParts:
+    if hasattr(env, "parts"):
+        return env.parts()
+    from cerevla_data.execution.safety import SafetyLayer
+    from cerevla_data.sim.policies import Expert, ScriptedNominal
+    from cerevla_data.sim.view import TwinView
+
+    return EnvParts(Expert(env), ScriptedNominal(env), TwinView(), SafetyLayer.default())

@@ -1,0 +1,46 @@
+"""The robot's view of a LIBERO env, as `RobotObs` (`cerevla_data.execution.observation`).
+
+`state` is LIBERO's robot state as LeRobot's LIBERO processor builds it (EEF position, EEF
+axis-angle, finger joints: 8 values); `env_state` the active subgoal's object and goal points
+(the simulator's: the `truth` perception stand-in, named wherever it is used). `raw` holds the
+observation in the layout of LeRobot's `LiberoEnv` (`pixels` of the env's cameras as robosuite
+renders them, `robot_state` with the EEF pose and the gripper), which LeRobot's own
+`preprocess_observation` and `LiberoProcessorStep` turn into a LIBERO policy's inputs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cerevla_data.execution.observation import RobotObs
+from cerevla_data.sim.twin import Observation
+
+# LeRobot's names of LIBERO's two cameras (lerobot.envs.libero: camera_name_mapping).
+LEROBOT_CAMERAS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
+
+
+class LiberoView:
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, seed: int) -> None:
+        """Stateless."""
+
+    def raw(self) -> dict:
+        p = self.env.physics
+        d, robot = p.data, p.robot
+        q = d.xquat[p.model.body(robot.robot_model.eef_name).id]
+        fingers = robot._ref_gripper_joint_pos_indexes
+        out = {"robot_state": {
+            "eef": {"pos": d.site_xpos[robot.eef_site_id].copy(), "quat": np.array([q[1], q[2], q[3], q[0]]),
+                    "mat": d.site_xmat[robot.eef_site_id].reshape(3, 3).copy()},
+            "gripper": {"qpos": d.qpos[fingers].copy(), "qvel": d.qvel[robot._ref_gripper_joint_vel_indexes].copy()},
+            "joints": {"pos": d.qpos[robot._ref_joint_pos_indexes].copy(), "vel": d.qvel[robot._ref_joint_vel_indexes].copy()},
+        }}
+        if p.cameras:  # robosuite's offscreen frames are bottom-up; LeRobot's LIBERO processor flips them
+            out["pixels"] = {LEROBOT_CAMERAS.get(c, c): p.render(c)[::-1].copy() for c in p.cameras}
+        return out
+
+    def __call__(self, o: Observation) -> RobotObs:
+        return RobotObs(o.joints.copy(), self.raw(), o.eef_pos.copy(), o.env_state.copy(), int(o.stage),
+                        bool(o.grasped), None, o)
