@@ -33,6 +33,7 @@ FEATURE_CANDIDATES: dict[str, tuple[str, ...]] = {
     "plan_age": ("plan_age",),
     "chunk_id": ("chunk_id",),
     "stage": ("stage",),
+    "closure_error": ("observation.closure_error", "closure_error"),
     "eef_pos": ("observation.eef_pos", "eef_pos"),
     "env_state": ("observation.environment_state", "environment_state"),
     "sim_state": ("sim_state",),
@@ -48,6 +49,7 @@ FRAMES_SCALARS: dict[str, pa.DataType] = {
     "plan_age": pa.int32(),
     "chunk_id": pa.int32(),
     "stage": pa.int8(),
+    "closure_error": pa.float32(),  # the relation's articulated-joint error (LIBERO drawers, doors, knobs)
     "seed": pa.int64(),
     "success": pa.bool_(),  # per episode: any frame's next.success
 }

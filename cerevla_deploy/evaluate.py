@@ -29,8 +29,7 @@ from cerevla_data.execution.modes import MODES
 from cerevla_data.execution.sources import STAND_IN, describe, make_residual
 from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.rollout import Runner
-from cerevla_data.sim.tasks import TASKS
-from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.backends import check_task, make_env, parts
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.report import GOVERNED, write_report
@@ -62,8 +61,8 @@ class _Worker:
     """One twin and runner (the tick step of `cerevla-deploy run`) per process."""
 
     def __init__(self, cfg: EvalConfig):
-        self.twin = Twin(cfg.task)
-        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
+        self.twin = make_env(cfg.task)
+        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor, task=cfg.task) if cfg.h5 else None
         if evaluator is not None:
             evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
         self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator)
@@ -80,10 +79,17 @@ class _Worker:
             "eef_jerk": eef_jerk_rms(log["eef_pos"], self.twin.control_dt),
             "span_s": execution_span(stamps),
             "command_jerk": command_jerk_proxy(log["action"]),
-            "accel_rms": acceleration_rms(self.twin.units.to_radians(log["state"]), stamps),
+            "accel_rms": acceleration_rms(_trajectory(self.twin, log["state"]), stamps),
             "overhead_ms": float(np.mean(overhead)) if overhead else None,
             "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
         }
+
+
+def _trajectory(env, states: np.ndarray) -> np.ndarray:
+    """What Table III's acceleration RMS differentiates: the twin's joints in radians; where the
+    state is an EEF pose (LIBERO), the EEF position in metres."""
+    units = getattr(env, "units", None)
+    return units.to_radians(states) if units is not None else states[:, :3]
 
 
 _worker: _Worker | None = None
@@ -145,17 +151,14 @@ def _modes(text: str) -> list[str]:
 
 def handle(args: argparse.Namespace) -> dict:
     modes = _modes(args.modes)
-    if args.task not in TASKS:
-        raise InputError(None, f"--task: unknown task {args.task!r}; known: {', '.join(sorted(TASKS))}")
+    check_task(args.task)
     if args.episodes < 1 or args.workers < 1:
         raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
     residual = None
     if any(MODES[m].residual for m in modes):
         if not args.residual:
             raise InputError(None, f"--modes {args.modes} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
-        from cerevla_data.sim.policies import Expert
-
-        residual = describe(make_residual(args.residual, Expert(Twin(args.task))))  # one line here, not in a worker
+        residual = describe(make_residual(args.residual, parts(make_env(args.task)).expert))  # one line here, not in a worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     if GOVERNED in modes and h5 is None:
         raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
@@ -167,7 +170,7 @@ def handle(args: argparse.Namespace) -> dict:
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
     cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config)
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
-        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config).h1_spec)
+        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config, task=cfg.task).h1_spec)
     local = anchor_metrics(args.labels, cfg.h5, config, thresholds) if args.labels is not None else None
 
     seeds = range(args.seed, args.seed + args.episodes)
@@ -176,7 +179,7 @@ def handle(args: argparse.Namespace) -> dict:
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
-        "nominal: the scripted VLA stand-in (`cerevla_data.sim.policies.ScriptedNominal`)",
+        "nominal: the scripted VLA stand-in (stale, biased, noisy object estimate; chunks of 50, R = 5)",
     ]
     if residual is not None:
         setup.append(f"residual `{residual['source']}`" + (" (a privileged STAND-IN for FRR: the expert's correction plus "
@@ -184,6 +187,8 @@ def handle(args: argparse.Namespace) -> dict:
     if cfg.h5:
         setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}")
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5")
+    rates = episodes.group_by("mode").agg(pl.col("success").mean()).sort("mode")
+    summary.update(success=dict(rates.iter_rows()))  # per mode, 0-1 (the Table I columns are percent)
     summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
                    governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None

@@ -74,20 +74,21 @@ class GovernedEvaluator:
     """One per control loop; holds the rolling feature history and the H1 provider's belief."""
 
     def __init__(self, h5: H5Scorer, h1: H1Provider, config: GovernorConfig = GovernorConfig(),
-                 time_limit: int = TIME_LIMIT_TICKS):
+                 time_limit: int = TIME_LIMIT_TICKS, delta_actions: bool = False):
         self.h5, self.h1, self.config = h5, h1, config
         self.h1_spec = h1.name  # the spec it was made from, when `load` made it
         self.governor = Governor(config)
-        self.features = OnlineFeatures(time_limit)
+        self.features = OnlineFeatures(time_limit, delta_actions)
 
     @classmethod
     def load(cls, h5_path: str | Path, h1: str | H1Provider | None = None, config: GovernorConfig = GovernorConfig(),
-             time_limit: int | None = None, perception: str | None = None) -> GovernedEvaluator:
+             time_limit: int | None = None, perception: str | None = None, task: str | None = None) -> GovernedEvaluator:
         """From an `h5.json` (raises InputError naming the file) and an H1 spec or provider.
 
         The artifact's feature contract (`cerevla_models.contract`) fills what is not given (the
         H1 provider, the time limit) and refuses a run whose features would be made differently
-        (another H1 spec, time limit or perception source)."""
+        (another H1 spec, time limit or perception source). `task` picks its backend's geometric H1
+        and action space (LIBERO's OSC deltas)."""
         h5 = H5Scorer.load(h5_path)
         spec = h1 if isinstance(h1, str) or h1 is None else None
         run = check(h5.meta.get("contract"), h5_path, h1=spec, time_limit=time_limit, perception=perception)
@@ -95,8 +96,11 @@ class GovernedEvaluator:
             provider = h1
         else:
             spec = run["h1"] or "geometric"
-            provider = make_h1(spec)
-        evaluator = cls(h5, provider, config, run["time_limit"] or TIME_LIMIT_TICKS)
+            provider = make_h1(spec, task)
+        from cerevla_data.sim.backends import delta_actions
+
+        evaluator = cls(h5, provider, config, run["time_limit"] or TIME_LIMIT_TICKS,
+                        task is not None and delta_actions(task))
         evaluator.h1_spec = spec or provider.name
         return evaluator
 
@@ -129,11 +133,12 @@ class GovernedEvaluator:
                    "action_native": proposal, "alpha": alpha, "plan_age": tick.plan_age, "stage": stage,
                    "eef_pos": eef, "env_state": env}
             d_n, d_s = self.h1.relation_change_tick(row)
-            r = relations(eef, env)
+            r = relations(eef, env, tick.extra.get("closure_error"))
             q1, cf = float(utility(r + d_s, stage) - utility(r + d_n, stage)), d_s - d_n  # eq:h1_score
         cf_norm = math.sqrt(float(cf @ cf))
         t2 = time.perf_counter()
-        xi = self.features.push(tick.frame_index, state, a_n, proposal, alpha, eef, env, stage, q1, cf_norm)
+        xi = self.features.push(tick.frame_index, state, a_n, proposal, alpha, eef, env, stage, q1, cf_norm,
+                                float(tick.extra.get("closure_error", 0.0)))
         t3 = time.perf_counter()
         qK = self.h5.score(xi)
         t4 = time.perf_counter()

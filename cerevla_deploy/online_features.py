@@ -32,12 +32,13 @@ _MOTION, _DIST = slice(0, 3), slice(3, 6)  # buffer columns: residual, cos, alph
 class OnlineFeatures:
     """Push one tick, get xi_t (21,). `reset()` at every episode start."""
 
-    __slots__ = ("time_limit", "_buf", "_n", "_p", "_first")
+    __slots__ = ("time_limit", "delta_actions", "_buf", "_n", "_p", "_first")
 
-    def __init__(self, time_limit: int = TIME_LIMIT_TICKS):
+    def __init__(self, time_limit: int = TIME_LIMIT_TICKS, delta_actions: bool = False):
         if time_limit <= 0:
             raise ValueError(f"time_limit must be positive, got {time_limit}")
         self.time_limit = time_limit
+        self.delta_actions = delta_actions  # actions are increments already (LIBERO): cosine of the actions
         self._buf = np.empty((_CAPACITY, 6))
         self.reset()
 
@@ -58,6 +59,7 @@ class OnlineFeatures:
         stage: int | None,
         q1: float,
         cf_norm: float,
+        closure_error: float = 0.0,
     ) -> np.ndarray:
         """xi_t for this tick. Inputs as float64 arrays; q1 / cf_norm NaN when H1 had no evidence."""
         if self._p == _CAPACITY:  # keep the rows the next tick's windows can reach
@@ -65,11 +67,14 @@ class OnlineFeatures:
             self._p = _SPAN - 1
         row = self._buf[self._p]
         residual = action_native - action_nominal
-        inc_s, inc_n = action_native - state, action_nominal - state
+        if self.delta_actions:
+            inc_s, inc_n = action_native, action_nominal
+        else:
+            inc_s, inc_n = action_native - state, action_nominal - state
         norm_s, norm_n = math.sqrt(inc_s @ inc_s), math.sqrt(inc_n @ inc_n)
         cos = (inc_s @ inc_n) / (norm_s * norm_n) if norm_s > COS_EPS and norm_n > COS_EPS else 0.0
         row[0], row[1], row[2] = math.sqrt(residual @ residual), cos, alpha
-        row[_DIST] = _distances(eef_pos, env_state)
+        row[_DIST] = _distances(eef_pos, env_state, closure_error)
         if self._n == 0:
             self._first[:] = row[_DIST]
         self._p += 1
@@ -92,14 +97,14 @@ class OnlineFeatures:
         return xi
 
 
-def _distances(eef_pos: np.ndarray | None, env_state: np.ndarray | None) -> tuple[float, float, float]:
-    """dist_obj_eef, dist_obj_goal, closure_error (0: the twin's task has no articulated object)."""
+def _distances(eef_pos: np.ndarray | None, env_state: np.ndarray | None, closure_error: float = 0.0) -> tuple[float, float, float]:
+    """dist_obj_eef, dist_obj_goal, |closure_error| (0 on the twin: its task has no articulated object)."""
     if env_state is None:
         return math.nan, math.nan, math.nan
     obj = env_state[0:3]
     to_goal = obj - env_state[3:6]
     to_eef = math.nan if eef_pos is None else math.sqrt(_sq(obj - eef_pos))
-    return to_eef, math.sqrt(_sq(to_goal)), 0.0
+    return to_eef, math.sqrt(_sq(to_goal)), abs(float(np.float32(closure_error)))
 
 
 def _sq(v: np.ndarray) -> float:

@@ -41,10 +41,20 @@ def contract_from_labels(labels_path: Path) -> dict[str, Any]:
         "h1": config.get("h1"),
         "k": label.get("k"),
         "eps": label.get("eps"),
-        "time_limit": TIME_LIMIT_TICKS,
+        "time_limit": _time_limit(label.get("task")),
         "perception": source.get("cerevla.perception"),
         "frames": prov.get("frames"),  # fingerprint of the frames table the anchors come from
     }
+
+
+def _time_limit(task: str | None) -> int:
+    """The episode limit the labels' features used: their task's (the twin's when unnamed or unknown)."""
+    from cerevla_data.sim.backends import time_limit_of
+
+    try:
+        return time_limit_of(task) if task else TIME_LIMIT_TICKS
+    except KeyError:
+        return TIME_LIMIT_TICKS
 
 
 def check(contract: dict[str, Any] | None, path: str | Path, **run: Any) -> dict[str, Any]:

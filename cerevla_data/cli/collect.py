@@ -8,7 +8,7 @@ from typing import Any
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.execution.modes import SOURCE_MODES
-from cerevla_data.sim.tasks import TASKS
+from cerevla_data.sim.backends import describe_tasks
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "meta/cerevla.json). Needs the `deploy` extra.",
     )
     # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
-    p.add_argument("--task", default="so101_orange_basket", help=f"twin task ({', '.join(sorted(TASKS))})")
+    p.add_argument("--task", default="so101_orange_basket", help=f"task: {describe_tasks()}")
     p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(SOURCE_MODES)})")
     p.add_argument("--residual", metavar="SPEC",
                    help="residual of the frr modes: frr:DIR (a `cerevla-models train-frr` checkpoint: native FRR "
@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue a dataset collected with the same task, mode and seed up to N episodes")
     p.add_argument("--commit-every", type=int, default=50, metavar="K",
                    help="finalize and commit the dataset every K episodes (what a killed run keeps; default 50)")
+    p.add_argument("--cameras", default="", metavar="CAMS",
+                   help="record these camera frames as observation.images.<cam> (LIBERO: agentview,eye_in_hand)")
     add_common(p)
     p.set_defaults(func=handle)
 
@@ -39,7 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def handle(args: argparse.Namespace) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
-    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual)
+    cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
+    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual,
+                cameras)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

@@ -25,14 +25,13 @@ from tqdm import tqdm
 
 import cerevla_data
 from cerevla_data.atomic import write_json
-from cerevla_data.collect.writer import FPS, EpisodeWriter, features, lerobot_version
+from cerevla_data.collect.writer import EpisodeWriter, features, layout_of, lerobot_version
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
 from cerevla_data.execution.modes import MODES, SOURCE_MODES
 from cerevla_data.execution.sources import describe
+from cerevla_data.sim.backends import check_task, make_env
 from cerevla_data.sim.rollout import Runner
-from cerevla_data.sim.tasks import TASKS
-from cerevla_data.sim.twin import Twin
 
 SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
@@ -46,8 +45,7 @@ def _spec(task: str, mode: str, seed: int, runner: Runner) -> dict[str, Any]:
 
 
 def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int, residual: str | None) -> None:
-    if task not in TASKS:
-        raise InputError(None, f"unknown --task {task!r}; known: {', '.join(sorted(TASKS))}")
+    check_task(task)
     if mode not in SOURCE_MODES:
         raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(SOURCE_MODES)}")
     if MODES[mode].residual and not residual:
@@ -128,12 +126,12 @@ def _load_existing(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
     return meta
 
 
-def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[dict[str, Any]]) -> dict[str, Any]:
+def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[dict[str, Any]], fps: int) -> dict[str, Any]:
     return {
         **spec,
         "repo_id": repo_id,
         "instruction": instruction,
-        "fps": FPS,
+        "fps": fps,
         "episode_seed": "seed + episode_index",
         "action_precision": "float32 (executed as recorded)",
         "versions": {"cerevla": cerevla_data.__version__, "lerobot": lerobot_version(), "mujoco": version("mujoco")},
@@ -142,9 +140,10 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
-            commit_every: int = 50, residual: str | None = None) -> dict[str, Any]:
+            commit_every: int = 50, residual: str | None = None, cameras: tuple[str, ...] = ()) -> dict[str, Any]:
     """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
-    residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes."""
+    residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes; `cameras` records those
+    camera frames (LIBERO: agentview, eye_in_hand)."""
     started = time.perf_counter()
     _check_args(task, mode, episodes, seed, commit_every, residual)
     out = Path(out)
@@ -152,7 +151,10 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     _recover(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
-    twin = Twin(task)
+    twin = make_env(task, **({"cameras": tuple(cameras)} if cameras else {}))
+    layout = layout_of(twin)
+    if cameras and tuple(cameras) != layout.cameras:
+        raise InputError(None, f"--cameras: task {task!r} records {', '.join(layout.cameras) or 'no cameras'}")
     runner = Runner(twin, residual if MODES[mode].residual else None)
     spec = _spec(task, mode, seed, runner)
     has_dataset = out.is_dir() and any(out.iterdir())
@@ -164,13 +166,13 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     repo_id = meta["repo_id"] if meta else f"cerevla/{out.name}"
 
     instruction = twin.task.instruction
-    feats = features(twin.physics.state_size, CHUNK * 6)
+    feats = features(twin.physics.state_size, CHUNK * layout.action_dim, layout)
     new_frames = 0
     with tqdm(total=episodes, initial=min(len(done), episodes), unit="episode", desc=f"collect {mode}",
               disable=None) as bar:
         for start in range(len(done), episodes, commit_every):
             with _staged(out, copy_existing=has_dataset) as root:
-                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats)
+                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats, layout)
                 for i in range(start, min(start + commit_every, episodes)):
                     result = runner.run(seed + i, mode, record=True)
                     frames = writer.write(result, instruction)
@@ -179,7 +181,7 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
                     bar.update()
                     bar.set_postfix(success=f"{np.mean([e['success'] for e in done]):.2f}")
                 writer.finalize()
-                write_json(_sidecar(spec, repo_id, instruction, done), root / SIDECAR)
+                write_json(_sidecar(spec, repo_id, instruction, done, layout.fps), root / SIDECAR)
             has_dataset = True
 
     seconds = time.perf_counter() - started

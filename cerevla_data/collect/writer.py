@@ -8,6 +8,7 @@ it, and only `collect` needs it. Feature names are the first candidates of
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterator
@@ -24,24 +25,48 @@ ROBOT_TYPE = "so101_follower"
 XYZ = ["x", "y", "z"]
 
 
-def features(sim_state_size: int, expert_chunk_size: int) -> dict[str, dict[str, Any]]:
+@dataclass(frozen=True)
+class Layout:
+    """What a backend's episodes record; the defaults are the SO-101 twin's."""
+
+    fps: int = FPS
+    robot_type: str = ROBOT_TYPE
+    action_names: tuple[str, ...] = ACTION_NAMES
+    state_names: tuple[str, ...] = ACTION_NAMES
+    env_state_names: tuple[str, ...] = tuple([f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ])
+    closure: bool = False  # record the relation's articulated-joint error (`observation.closure_error`)
+    cameras: tuple[str, ...] = ()  # `observation.images.<camera>` image features
+    image_size: int = 0
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+
+def layout_of(env) -> Layout:
+    """The env's layout (a backend may define `dataset_layout()`), the twin's otherwise."""
+    make = getattr(env, "dataset_layout", None)
+    return make() if make is not None else Layout()
+
+
+def features(sim_state_size: int, expert_chunk_size: int, layout: Layout = Layout()) -> dict[str, dict[str, Any]]:
     """The LeRobot features dict: shapes are tuples, as LeRobot compares them with `==`."""
 
     def f(dtype: str, size: int, names: list[str] | None = None) -> dict[str, Any]:
         return {"dtype": dtype, "shape": (size,), "names": names}
 
-    joints = list(ACTION_NAMES)
-    return {
-        "observation.state": f("float32", 6, joints),
-        "action": f("float32", 6, joints),
-        "action_nominal": f("float32", 6, joints),
-        "action_native": f("float32", 6, joints),
+    actions, dim = list(layout.action_names), layout.action_dim
+    feats = {
+        "observation.state": f("float32", len(layout.state_names), list(layout.state_names)),
+        "action": f("float32", dim, actions),
+        "action_nominal": f("float32", dim, actions),
+        "action_native": f("float32", dim, actions),
         "alpha": f("float32", 1),
         "plan_age": f("int64", 1),
         "chunk_id": f("int64", 1),
         "stage": f("int64", 1),
         "observation.eef_pos": f("float32", 3, XYZ),
-        "observation.environment_state": f("float32", 6, [f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ]),
+        "observation.environment_state": f("float32", len(layout.env_state_names), list(layout.env_state_names)),
         # float64 on purpose: the labeller restores this exact mjSTATE_INTEGRATION vector.
         "sim_state": f("float64", sim_state_size),
         "expert_chunk": f("float32", expert_chunk_size),
@@ -49,9 +74,15 @@ def features(sim_state_size: int, expert_chunk_size: int) -> dict[str, dict[str,
         "seed": f("int64", 1),
         "next.success": f("bool", 1),
     }
+    if layout.closure:
+        feats["observation.closure_error"] = f("float32", 1)
+    for cam in layout.cameras:
+        feats[f"observation.images.{cam}"] = {"dtype": "image", "shape": (layout.image_size, layout.image_size, 3),
+                                              "names": ["height", "width", "channels"]}
+    return feats
 
 
-def episode_frames(result: EpisodeResult, instruction: str) -> Iterator[dict[str, Any]]:
+def episode_frames(result: EpisodeResult, instruction: str, layout: Layout = Layout()) -> Iterator[dict[str, Any]]:
     """`add_frame` dicts of one recorded episode, in the dtypes and shapes of `features`."""
     cols = result.log.arrays()
     n = len(cols["action"])
@@ -77,6 +108,10 @@ def episode_frames(result: EpisodeResult, instruction: str) -> Iterator[dict[str
         "expert_chunk": vec("expert_chunk", np.float32),
         "nominal_chunk": vec("nominal_chunk", np.float32),
     }
+    if layout.closure:
+        per_frame["observation.closure_error"] = one("closure_error", np.float32)
+    for cam in layout.cameras:
+        per_frame[f"observation.images.{cam}"] = cols[f"image.{cam}"]
     seed = np.array([result.seed], np.int64)
     for t in range(n):
         frame = {k: v[t] for k, v in per_frame.items()}
@@ -102,14 +137,15 @@ def lerobot_version() -> str:
 class EpisodeWriter:
     """A write-mode LeRobotDataset: new (`create`) or appending to a finalized one (`resume`)."""
 
-    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None):
+    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None, layout: Layout = Layout()):
         cls = _lerobot_dataset()
+        self.layout = layout
         # State-only: naming the video backend skips LeRobot's torchcodec probe and its warning.
         if feats is None:
             self.ds = cls.resume(repo_id, root=root, video_backend="pyav")
         else:
-            self.ds = cls.create(repo_id, fps=FPS, root=root, robot_type=ROBOT_TYPE, features=feats, use_videos=False,
-                                 video_backend="pyav")
+            self.ds = cls.create(repo_id, fps=layout.fps, root=root, robot_type=layout.robot_type, features=feats,
+                                 use_videos=False, video_backend="pyav")
         # LeRobot's per-episode "Map" bars would clutter our episode bar; silenced after
         # construction, since loading metadata (resume) turns them back on.
         import datasets
@@ -118,7 +154,7 @@ class EpisodeWriter:
 
     def write(self, result: EpisodeResult, instruction: str) -> int:
         frames = 0
-        for frame in episode_frames(result, instruction):
+        for frame in episode_frames(result, instruction, self.layout):
             self.ds.add_frame(frame)
             frames += 1
         self.ds.save_episode()

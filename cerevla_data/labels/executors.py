@@ -11,14 +11,14 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Iterator
 
 from cerevla_data.errors import InputError
-from cerevla_data.labels.replay import LabelConfig, Replayer, label_episode
+from cerevla_data.labels.replay import EnvReplayer, LabelConfig, Replayer, label_episode, make_replayer
 
-_REPLAYER: dict[str, Replayer] = {}
+_REPLAYER: dict[str, Replayer | EnvReplayer] = {}
 
 
-def _replayer(task: str) -> Replayer:
+def _replayer(task: str) -> Replayer | EnvReplayer:
     if task not in _REPLAYER:
-        _REPLAYER[task] = Replayer(task)
+        _REPLAYER[task] = make_replayer(task)
     return _REPLAYER[task]
 
 

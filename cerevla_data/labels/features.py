@@ -7,15 +7,17 @@ Rows are ticks: a window of w is the last w rows of the episode (fewer at its st
 Definitions (U_t, r_t as in eq:h1_score; stage frozen at t):
 - h1_score: U_t(r_t + d_r^S) - U_t(r_t + d_r^N) from the H1 provider.
 - log_cf_relation_norm: log(||d_r^S - d_r^N||_2 + 1e-6) (eq:cf_relation).
-- dist_obj_eef, dist_obj_goal: ||obj - eef||, ||obj - goal|| (m); closure_error: |r_t[6]|, 0 here
-  (the orange task has no articulated object).
+- dist_obj_eef, dist_obj_goal: ||obj - eef||, ||obj - goal|| (m); closure_error: |r_t[6]|, the
+  articulated-joint error, read from the frames' `closure_error` column (LIBERO's drawers, doors and
+  knobs); 0 where there is none (the orange task has no articulated object).
 - episode_progress: frame_index / time_limit; not / episode length, which would leak the future.
 - stage_progress_w: U_t(r_t) - U_t(r_{t-w}), the decrease of the current stage's distance over the
   last w ticks (from the episode's first tick while t < w).
 - residual_norm_mean_w: mean of ||a_native - a_nominal||_2 over the last w ticks.
 - cos_nominal_native_mean_w: mean of cos(a_nominal - state, a_native - state), 0 when either
   increment is ~0. Increments, not raw targets: joint targets sit close to the current posture,
-  so raw target vectors are nearly parallel whatever the correction does.
+  so raw target vectors are nearly parallel whatever the correction does. Where the actions are
+  increments already (`delta_actions`: LIBERO's OSC deltas), the cosine is of the actions.
 - alpha_mean_w: mean of alpha over the last w ticks.
 - stage_onehot_{approach,place,closure}.
 
@@ -46,7 +48,8 @@ COS_EPS = 1e-6  # follower units: an increment below this is "no motion"
 _EP = "episode_index"
 
 
-def compute_features(frames: pl.DataFrame, h1: H1Provider | None, time_limit: int = TIME_LIMIT_TICKS) -> pl.DataFrame:
+def compute_features(frames: pl.DataFrame, h1: H1Provider | None, time_limit: int = TIME_LIMIT_TICKS,
+                     delta_actions: bool = False) -> pl.DataFrame:
     """xi_t for every row of `frames`: KEYS + FEATURE_NAMES (float64), sorted by KEYS.
 
     `h1=None` leaves h1_score and log_cf_relation_norm null (as does a provider whose columns,
@@ -68,7 +71,7 @@ def compute_features(frames: pl.DataFrame, h1: H1Provider | None, time_limit: in
         episode_progress=pl.col("frame_index") / float(time_limit),
         **_onehot(has_stage),
         **({"stage": pl.col("stage")} if has_stage else {}),
-        **_motion_terms(frames),
+        **_motion_terms(frames, delta_actions),
     )
     means = {
         f"{name}_{w}": pl.col(term).rolling_mean(w, min_samples=1).over(_EP)
@@ -88,7 +91,8 @@ def _h1_columns(frames: pl.DataFrame, h1: H1Provider | None) -> list[pl.Expr | p
     if h1 is None or not set(needs) <= set(frames.columns):
         return [_null("h1_score"), _null("log_cf_relation_norm")]
     d_nominal, d_native = h1.relation_change(frames)
-    r = relations(column_matrix(frames, "eef_pos"), column_matrix(frames, "env_state"))
+    closure = frames.get_column("closure_error").to_numpy() if "closure_error" in frames.columns else None
+    r = relations(column_matrix(frames, "eef_pos"), column_matrix(frames, "env_state"), closure)
     q, cf = score_h1(r, frames.get_column("stage").to_numpy(), d_nominal, d_native)
     return [pl.Series("h1_score", q), pl.Series("log_cf_relation_norm", np.log(np.linalg.norm(cf, axis=1) + CF_LOG_EPS))]
 
@@ -121,7 +125,8 @@ def _distances(frames: pl.DataFrame) -> list[pl.Expr]:
         dist_obj_eef = _norm([o - e for o, e in zip(obj, _vector(frames, "eef_pos", 0, 3))]).alias("dist_obj_eef")
     else:
         dist_obj_eef = _null("dist_obj_eef")
-    return [dist_obj_eef, _norm([o - g for o, g in zip(obj, goal)]).alias("dist_obj_goal"), pl.lit(0.0).alias("closure_error")]
+    closure = pl.col("closure_error").cast(pl.Float64).abs() if "closure_error" in frames.columns else pl.lit(0.0)
+    return [dist_obj_eef, _norm([o - g for o, g in zip(obj, goal)]).alias("dist_obj_goal"), closure.alias("closure_error")]
 
 
 def _onehot(has_stage: bool) -> dict[str, pl.Expr]:
@@ -151,7 +156,7 @@ def _stage_progress(has_stage: bool) -> dict[str, pl.Expr]:
     return out
 
 
-def _motion_terms(frames: pl.DataFrame) -> dict[str, pl.Expr]:
+def _motion_terms(frames: pl.DataFrame, delta_actions: bool = False) -> dict[str, pl.Expr]:
     """Per-tick terms the window means average: residual norm, increment cosine, alpha."""
     cols = set(frames.columns)
     terms = {name: pl.lit(None, dtype=pl.Float64) for name in ("_residual", "_cos", "_alpha")}
@@ -159,8 +164,8 @@ def _motion_terms(frames: pl.DataFrame) -> dict[str, pl.Expr]:
         dim = _dim(frames, "action_native")
         native, nominal = _vector(frames, "action_native", 0, dim), _vector(frames, "action_nominal", 0, dim)
         terms["_residual"] = _norm([s - n for s, n in zip(native, nominal)])
-        if "state" in cols:
-            state = _vector(frames, "state", 0, dim)
+        if delta_actions or "state" in cols:
+            state = [pl.lit(0.0)] * dim if delta_actions else _vector(frames, "state", 0, dim)
             inc_s = [a - q for a, q in zip(native, state)]
             inc_n = [a - q for a, q in zip(nominal, state)]
             norm_s, norm_n = _norm(inc_s), _norm(inc_n)

@@ -18,7 +18,7 @@ import polars as pl
 
 from cerevla_data.errors import InputError
 from cerevla_data.sim.scene import ARM_JOINTS, build_model
-from cerevla_data.sim.tasks.base import PLACE, REL_OBJ_EEF, REL_OBJ_GOAL, RELATION_DIM, utility
+from cerevla_data.sim.tasks.base import PLACE, REL_CLOSURE, REL_OBJ_EEF, REL_OBJ_GOAL, RELATION_DIM, utility
 from cerevla_data.sim.units import JointUnits, clip_units
 from cerevla_data.tables import STAGES
 
@@ -65,16 +65,16 @@ class H1Provider(Protocol):
         ...
 
 
-def relations(eef_pos: np.ndarray, env_state: np.ndarray) -> np.ndarray:
-    """r_t (..., RELATION_DIM) from the grasp point (..., 3) and orange+goal positions (..., 6).
-
-    The closure error stays 0: the twin's task has no articulated object and no frames column
-    carries one yet.
-    """
+def relations(eef_pos: np.ndarray, env_state: np.ndarray, closure_error: np.ndarray | None = None) -> np.ndarray:
+    """r_t (..., RELATION_DIM) from the grasp point (..., 3), object+goal positions (..., 6) and
+    the articulated-joint error (...,) where a frames table carries one (0 otherwise: the twin's
+    task has no articulated object)."""
     eef, env = np.asarray(eef_pos, np.float64), np.asarray(env_state, np.float64)
     r = np.zeros((*eef.shape[:-1], RELATION_DIM))
     r[..., REL_OBJ_EEF] = env[..., 0:3] - eef
     r[..., REL_OBJ_GOAL] = env[..., 0:3] - env[..., 3:6]
+    if closure_error is not None:
+        r[..., REL_CLOSURE] = closure_error
     return r
 
 
@@ -246,9 +246,15 @@ def register_h1(kind: str, factory: Callable[[str], H1Provider]) -> None:
     _FACTORIES[kind] = factory
 
 
-def _geometric(arg: str) -> H1Provider:
+def _geometric(arg: str, task: str | None = None) -> H1Provider:
     if arg:
         raise InputError(None, f"H1 provider 'geometric' takes no argument, got 'geometric:{arg}'")
+    from cerevla_data.sim.libero.suites import is_libero_name
+
+    if task is not None and is_libero_name(task):  # OSC deltas: the kinematics of that action space
+        from cerevla_data.sim.libero.h1 import LiberoGeometricH1
+
+        return LiberoGeometricH1()
     return GeometricH1()
 
 
@@ -263,8 +269,9 @@ def _plugin(kind: str) -> Callable[[str], H1Provider] | None:
     return None
 
 
-def make_h1(spec: str) -> H1Provider:
-    """A provider from a spec: "geometric", or "rssm:DIR" (a checkpoint of `cerevla-models train-rssm`)."""
+def make_h1(spec: str, task: str | None = None) -> H1Provider:
+    """A provider from a spec: "geometric", or "rssm:DIR" (a checkpoint of `cerevla-models train-rssm`).
+    `task` picks the geometric provider of its backend (the twin's by default)."""
     kind, _, arg = spec.partition(":")
     try:
         factory = _FACTORIES.get(kind) or _plugin(kind)
@@ -272,4 +279,4 @@ def make_h1(spec: str) -> H1Provider:
         raise InputError(None, f"H1 provider {spec!r} needs the models extra (pip install -e .[models]): {err}") from None
     if factory is None:
         raise InputError(None, f"unknown H1 provider {spec!r}; known: {', '.join(sorted(_FACTORIES))}, rssm:DIR")
-    return factory(arg)
+    return factory(arg, task) if factory is _geometric else factory(arg)

@@ -27,7 +27,7 @@ from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import AnchorConfig, select_anchors
 from cerevla_data.labels.executors import run_local, run_ray
-from cerevla_data.labels.replay import LabelConfig, Replayer
+from cerevla_data.labels.replay import EnvReplayer, LabelConfig, Replayer, make_replayer
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
 from cerevla_data.tables_io import read_table
 
@@ -83,7 +83,7 @@ def _check_replayable(frames: pl.DataFrame, path: Path, rep_state_size: int) -> 
         )
     sizes = frames.select(pl.col("sim_state").list.len().unique())["sim_state"].to_list()
     if sizes != [rep_state_size]:
-        raise InputError(path, f"sim_state has length {sizes}, the twin's state has {rep_state_size}: another scene or MuJoCo version")
+        raise InputError(path, f"sim_state has length {sizes}, the --task's simulator state has {rep_state_size}: another task, scene or MuJoCo version")
     for col in REPLAY_COLUMNS:
         bad = frames.filter(~pl.col(col).list.eval(pl.element().is_finite()).list.all())
         if bad.height:
@@ -105,14 +105,18 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
     from cerevla_data.labels.features import compute_features
     from cerevla_data.labels.h1 import make_h1
 
-    h1 = make_h1(cfg.h1)
+    from cerevla_data.sim.backends import check_task, delta_actions, time_limit_of
+
+    check_task(cfg.label.task)
+    h1 = make_h1(cfg.h1, task=cfg.label.task)
+    feature_args = {"time_limit": time_limit_of(cfg.label.task), "delta_actions": delta_actions(cfg.label.task)}
     if cfg.features_only:
-        feats = compute_features(frames, h1)
+        feats = compute_features(frames, h1, **feature_args)
         write_parquet(feats.to_arrow(), out, {"cerevla.provenance": json.dumps(_provenance(frames_path, cfg))})
         shutil.rmtree(work)
         return {"out": str(out), "rows": feats.height, "features_only": True, "seconds": round(time.perf_counter() - t0, 2)}
 
-    rep = Replayer(cfg.label.task)
+    rep = make_replayer(cfg.label.task)
     _check_replayable(frames, frames_path, rep.state_size)
     anchors = select_anchors(frames, cfg.anchors, str(frames_path))
     write_parquet(anchors.to_arrow(), work / "anchors.parquet")
@@ -146,7 +150,7 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
     labelled_now = int(anchors.filter(pl.col("episode_index").is_in([j["episode_index"] for j in jobs])).height)
 
     labels = pl.concat([pl.read_parquet(p) for p in sorted(shards.glob("episode_*.parquet"))]) if anchors.height else None
-    table = _assemble(labels, compute_features(frames, h1))
+    table = _assemble(labels, compute_features(frames, h1, **feature_args))
     audit = _audit(rep, episodes, anchors, cfg) if cfg.audit else None
     write_parquet(table.to_arrow(), out, {"cerevla.provenance": json.dumps({**_provenance(frames_path, cfg), "frames": identity["frames"]})})
     shutil.rmtree(work)
@@ -171,7 +175,7 @@ def _provenance(frames_path: Path, cfg: JobConfig) -> dict:
     return {"package": f"cerevla {__version__}", "config": cfg.identity(), "source": source}
 
 
-def _audit(rep: Replayer, episodes: dict, anchors: pl.DataFrame, cfg: JobConfig) -> dict:
+def _audit(rep: Replayer | EnvReplayer, episodes: dict, anchors: pl.DataFrame, cfg: JobConfig) -> dict:
     """Replay from each sampled anchor's episode start with the executed actions: X_t must match."""
     picks = anchors.sample(min(cfg.audit, anchors.height), seed=cfg.anchors.seed).sort("episode_index", "frame_index")
     worst, checked = 0.0, 0

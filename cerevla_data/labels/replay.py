@@ -64,7 +64,42 @@ class Replayer:
         return out
 
 
-def label_episode(rep: Replayer, ep: dict[str, np.ndarray], anchors: np.ndarray, stages: np.ndarray, cfg: LabelConfig) -> dict[str, np.ndarray]:
+class EnvReplayer:
+    """The replay path through a backend env's own restore and control tick, for backends whose
+    controllers run in Python (LIBERO's OSC): same interface as `Replayer`."""
+
+    def __init__(self, task: str):
+        from cerevla_data.sim.backends import make_env
+
+        self.env = make_env(task)
+        self.state_size = self.env.physics.state_size
+
+    def to_ctrl(self, actions: np.ndarray) -> np.ndarray:
+        """Actions as recorded (the env clips them as it did when they ran)."""
+        return np.asarray(actions, dtype=np.float64)
+
+    def _apply(self, state: np.ndarray, actions: np.ndarray) -> None:
+        self.env.physics.set_state(state)
+        for a in actions:
+            self.env.step(a)
+
+    def branch(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        self._apply(state, actions)
+        return self.env.relation()
+
+    def replay_from(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        self._apply(state, actions)
+        return self.env.physics.get_state()
+
+
+def make_replayer(task: str) -> Replayer | EnvReplayer:
+    """The twin's bare-MuJoCo replayer, or the env replayer of another backend (LIBERO)."""
+    from cerevla_data.sim.libero.suites import is_libero_name
+
+    return EnvReplayer(task) if is_libero_name(task) else Replayer(task)
+
+
+def label_episode(rep: Replayer | EnvReplayer, ep: dict[str, np.ndarray], anchors: np.ndarray, stages: np.ndarray, cfg: LabelConfig) -> dict[str, np.ndarray]:
     """Labels for `anchors` (row positions within the episode arrays `ep`)."""
     k = cfg.k
     native, nominal, states = rep.to_ctrl(ep["action_native"]), rep.to_ctrl(ep["action_nominal"]), ep["sim_state"]

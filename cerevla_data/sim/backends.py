@@ -49,6 +49,20 @@ def check_task(task: str, flag: str = "--task") -> None:
     raise InputError(None, f"{flag}: unknown task {task!r}; known: {describe_tasks()}")
 
 
+def time_limit_of(task: str) -> int:
+    """Episode step cap of a task (the twin's task limit; LIBERO's evaluation caps), without building it."""
+    if is_libero_name(task):
+        from cerevla_data.sim.libero.suites import STEP_CAPS
+
+        return STEP_CAPS[task.partition("/")[0]]
+    return int(TASKS[task].time_limit_ticks)
+
+
+def delta_actions(task: str) -> bool:
+    """Whether a task's actions are increments (LIBERO's OSC deltas) rather than goal positions."""
+    return is_libero_name(task)
+
+
 def make_env(task: str, **options):
     """The environment of a task: the twin, or a LIBERO env (`options`: cameras=, image_size=)."""
     if is_libero_name(task):

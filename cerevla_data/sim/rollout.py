@@ -89,7 +89,9 @@ class Runner:
         chunk_id = -1
         while twin.tick < limit:
             obs = self.view(truth)
-            tick = step.decide(twin.tick, obs, step.propose(obs))
+            # The relation's articulated-joint error (0 on the twin), as the frames table records it.
+            extra = {"closure_error": float(np.float32(truth.closure_error))}
+            tick = step.decide(twin.tick, obs, step.propose(obs), extra)
             chunk_id += tick.replanned
             if log is not None:
                 self._record(log, obs, tick, chunk_id, step, record_expert)
@@ -114,6 +116,9 @@ class Runner:
             columns["perception"] = obs.perception
         if obs.sim is not None:
             columns["closure_error"] = obs.sim.closure_error
+        images = getattr(self.twin, "recorded_images", None)  # a backend that renders cameras
+        if images is not None:
+            columns.update({f"image.{cam}": img for cam, img in images().items()})
         if record_expert:
             columns["expert_chunk"] = self.expert.chunk(obs).reshape(-1)
         log.add(**columns)

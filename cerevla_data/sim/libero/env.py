@@ -22,6 +22,8 @@ from cerevla_data.sim.twin import Observation
 ACTION_NAMES = ("x", "y", "z", "ax", "ay", "az", "gripper")  # OSC_POSE deltas + gripper
 STATE_NAMES = ("eef.x", "eef.y", "eef.z", "eef.ax", "eef.ay", "eef.az", "gripper.left", "gripper.right")
 ROBOT_TYPE = "panda"
+# Recorded camera name -> robosuite camera (the names LIBERO's datasets use, without the robot prefix).
+CAMERA_NAMES = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
 
 
 def quat_to_axisangle(q_xyzw: np.ndarray) -> np.ndarray:
@@ -42,7 +44,12 @@ class LiberoEnv:
 
     def __init__(self, task: LiberoTask | str, cameras: tuple[str, ...] = (), image_size: int = 128):
         self.task = LiberoTask(task) if isinstance(task, str) else task
-        self.physics = LiberoPhysics(self.task.files, cameras=cameras, image_size=image_size)
+        unknown = [c for c in cameras if c not in CAMERA_NAMES]
+        if unknown:
+            raise ValueError(f"unknown camera(s) {', '.join(unknown)}; LIBERO has {', '.join(CAMERA_NAMES)}")
+        self.cameras = tuple(cameras)
+        self.physics = LiberoPhysics(self.task.files, cameras=tuple(CAMERA_NAMES[c] for c in cameras),
+                                     image_size=image_size)
         self.task.bind(self.physics)
         self.control_dt = self.physics.control_dt
         self.fps = round(1.0 / self.control_dt)
@@ -80,9 +87,18 @@ class LiberoEnv:
         return Observation(joints=self.robot_state(), eef_pos=eef, env_state=np.concatenate([obj, goal]),
                            stage=t.stage(p), grasped=t.is_grasped(p), closure_error=closure)
 
-    def images(self) -> dict[str, np.ndarray]:
-        """Camera frames (H, W, 3) uint8, upright, for the cameras this env was built with."""
-        return {cam: self.physics.render(cam) for cam in self.physics.cameras}
+    def dataset_layout(self):
+        """What `collect` records for LIBERO (`cerevla_data.collect.writer.Layout`)."""
+        from cerevla_data.collect.writer import Layout
+
+        return Layout(fps=self.fps, robot_type=ROBOT_TYPE, action_names=ACTION_NAMES, state_names=STATE_NAMES,
+                      env_state_names=("object.x", "object.y", "object.z", "goal.x", "goal.y", "goal.z"),
+                      closure=True, cameras=self.cameras, image_size=self.physics.image_size)
+
+    def recorded_images(self) -> dict[str, np.ndarray]:
+        """This tick's frames as LIBERO's LeRobot datasets store them: robosuite's bottom-up buffer
+        turned 180 degrees (what LeRobot's `LiberoProcessorStep` hands a policy)."""
+        return {cam: self.physics.render(CAMERA_NAMES[cam])[:, ::-1].copy() for cam in self.cameras}
 
     def parts(self):
         """Expert, nominal stand-in, view and safety layer of this env (`cerevla_data.sim.backends`)."""

@@ -22,6 +22,7 @@ is bit-identical (tests/test_libero.py checks it against `env.step`).
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 from dataclasses import dataclass
@@ -36,6 +37,10 @@ STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 ACTION_DIM = 7  # OSC_POSE deltas (x, y, z, ax, ay, az) in [-1, 1], gripper (-1 open, +1 close)
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 SETTLE_ACTION = np.array([0.0] * 6 + [-1.0])  # LIBERO's dummy action: hold still, gripper open
+# Steady-state response of robosuite's OSC (kp 150, critically damped, output scale 0.05 m / 0.5 rad)
+# at 20 Hz: EEF motion per tick per unit action.
+POS_RATE = 0.0153  # m (kp * 0.05 / kd * dt)
+ROT_RATE = 0.153  # rad
 
 
 def _quiet_imports() -> None:
@@ -65,25 +70,33 @@ class LiberoPhysics:
     def __init__(self, files: TaskFiles, cameras: tuple[str, ...] = (), image_size: int = 128):
         _quiet_imports()
         ensure_assets()
-        from libero.libero.envs import OffScreenRenderEnv
+        from libero.libero.envs.env_wrapper import ControlEnv
 
         self.files = files
         self.cameras = tuple(cameras)
-        wrapper = OffScreenRenderEnv(
-            bddl_file_name=str(files.bddl), use_camera_obs=False, has_offscreen_renderer=bool(cameras),
+        # LIBERO's ControlEnv (OffScreenRenderEnv without forcing a GL context): state-only needs none.
+        wrapper = ControlEnv(
+            bddl_file_name=str(files.bddl), use_camera_obs=False, has_renderer=False, has_offscreen_renderer=bool(cameras),
             camera_names=list(self.cameras or CAMERAS), camera_heights=image_size, camera_widths=image_size,
             hard_reset=False, ignore_done=True, control_freq=20,
         )
+        if cameras:  # free the GL context before robosuite's exit hook terminates the EGL display
+            atexit.register(self._free_renderer)
         self.wrapper = wrapper
         self.env = wrapper.env  # the robosuite / LIBERO BDDL domain
         self.robot = self.env.robots[0]
         self.sim = self.env.sim
         self.image_size = image_size
+        self._frames: dict[str, np.ndarray] = {}
+        self._frame_key: dict[str, tuple] = {}
         self.substeps = int(round(self.env.control_timestep / self.env.model_timestep))
         self.control_dt = float(self.env.control_timestep)
         self._fixture_bodies = np.array(
             [self.sim.model.body_name2id(self.env.get_object(n).root_body) for n in self.env.fixtures_dict], dtype=int)
         self.reset_scene(0)
+        # A soft reset keeps the gripper's command ramp and the OSC orientation goal of the last
+        # episode; a fresh env (LIBERO's hard reset) starts from these. `load_init_state` restores them.
+        self._goal_ori0 = np.array(self.robot.controller.goal_ori, dtype=np.float64)
         self.layout = StateLayout(mujoco.mj_stateSize(self.model, STATE_SPEC), len(self._fixture_bodies))
         self.state_size = self.layout.size
         self._buf = np.empty(self.layout.integration)
@@ -103,8 +116,14 @@ class LiberoPhysics:
         self.wrapper.reset()
 
     def load_init_state(self, init_state: np.ndarray) -> None:
-        """LIBERO's `set_init_state` (a flattened robosuite state: time, qpos, qvel)."""
+        """LIBERO's `set_init_state` (a flattened robosuite state: time, qpos, qvel). It sets only
+        those, so the rest of the state (solver warm start, controls, the gripper's ramp, the OSC
+        goal) is reset first, as a fresh env has it: an episode must not depend on the one before."""
+        mujoco.mj_resetData(self.model, self.data)
         self.wrapper.set_init_state(init_state)
+        self.robot.gripper.current_action = np.zeros(2)
+        self.robot.controller.goal_ori = self._goal_ori0.copy()
+        self.robot.controller.new_update = True
         mujoco.mj_forward(self.model, self.data)
 
     # -- exact state ---------------------------------------------------------------------
@@ -156,9 +175,19 @@ class LiberoPhysics:
         self.env.step(action)
         mujoco.mj_forward(self.model, self.data)
 
+    def _free_renderer(self) -> None:
+        ctx = getattr(self.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            ctx.gl_ctx.free()
+
     def render(self, camera: str) -> np.ndarray:
-        """(H, W, 3) uint8 image of a camera, upright (robosuite's offscreen buffer is bottom-up)."""
-        if not self.cameras:
-            raise RuntimeError("built without cameras; pass cameras=... to render")
-        img = self.sim.render(camera_name=camera, height=self.image_size, width=self.image_size)
-        return np.ascontiguousarray(img[::-1])
+        """(H, W, 3) uint8 image of a camera, upright (robosuite's offscreen buffer is bottom-up).
+        Rendered once per camera and tick (the view and the recorder both ask)."""
+        if camera not in self.cameras:
+            raise RuntimeError(f"built without camera {camera!r}; pass cameras=... to render")
+        key = (camera, self.env.timestep, float(self.data.time))
+        if self._frame_key.get(camera) != key:
+            img = self.sim.render(camera_name=camera, height=self.image_size, width=self.image_size)
+            self._frames[camera] = np.ascontiguousarray(img[::-1])
+            self._frame_key[camera] = key
+        return self._frames[camera]

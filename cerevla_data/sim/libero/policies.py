@@ -19,13 +19,12 @@ from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.libero.env import LiberoEnv
 from cerevla_data.sim.libero.geometry import collision_geoms
 from cerevla_data.sim.libero.goals import PLACE_KINDS
+from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
 from cerevla_data.sim.libero.skills import Pose, View, plan
 from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.residual import NoisyExpertConfig
 
-POS_RATE = 0.0153  # m per tick per unit action (OSC steady state: kp * 0.05 / kd * dt)
-ROT_RATE = 0.153  # rad per tick per unit action
 GRIP_RATE = 0.25  # gripper command per tick (robosuite: 0.01 per 2 ms substep)
 K_POS = 12.0  # 1/m: action per metre of position error
 K_ROT = 2.0  # 1/rad

@@ -38,7 +38,7 @@ class LiberoView:
             "joints": {"pos": d.qpos[robot._ref_joint_pos_indexes].copy(), "vel": d.qvel[robot._ref_joint_vel_indexes].copy()},
         }}
         if p.cameras:  # robosuite's offscreen frames are bottom-up; LeRobot's LIBERO processor flips them
-            out["pixels"] = {LEROBOT_CAMERAS.get(c, c): p.render(c)[::-1].copy() for c in p.cameras}
+            out["pixels"] = {LEROBOT_CAMERAS[c]: p.render(c)[::-1].copy() for c in p.cameras}
         return out
 
     def __call__(self, o: Observation) -> RobotObs:
