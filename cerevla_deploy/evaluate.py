@@ -55,17 +55,25 @@ class EvalConfig:
     h5: str | None
     h1: str | None
     governor: GovernorConfig
+    policy: str | None = None  # a LeRobot policy folder as the nominal (else the scripted stand-in)
+    device: str = "cpu"
 
 
 class _Worker:
     """One twin and runner (the tick step of `cerevla-deploy run`) per process."""
 
     def __init__(self, cfg: EvalConfig):
-        self.twin = make_env(cfg.task)
+        self.twin = make_env(cfg.task, **policy_env_options(cfg.policy, cfg.task))
         evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor, task=cfg.task) if cfg.h5 else None
         if evaluator is not None:
             evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
-        self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator)
+        nominal = None
+        if cfg.policy:
+            from cerevla_models.nominal import LeRobotChunkPolicy
+
+            nominal = LeRobotChunkPolicy.from_pretrained(cfg.policy, 5, self.twin.task.instruction, cfg.device,
+                                                         action_dim=getattr(self.twin, "action_dim", 6))
+        self.runner = Runner(self.twin, cfg.residual, nominal=nominal, evaluator=evaluator)
 
     def run(self, mode: str, seed: int) -> dict:
         res = self.runner.run(seed, mode, record=True, record_expert=False)
@@ -83,6 +91,24 @@ class _Worker:
             "overhead_ms": float(np.mean(overhead)) if overhead else None,
             "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
         }
+
+
+def policy_env_options(policy: str | None, task: str) -> dict:
+    """The cameras (and frame size) a LeRobot policy reads, for a LIBERO env to render: its
+    `observation.images.image` / `image2` features are LIBERO's agentview / wrist cameras."""
+    from cerevla_data.sim.libero.suites import is_libero_name
+
+    if not policy or not is_libero_name(task):
+        return {}
+    import json
+
+    try:
+        feats = json.loads((Path(policy) / "config.json").read_text())["input_features"]
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(policy, f"not a LeRobot policy folder (config.json: {err})") from None
+    names = {"observation.images.image": "agentview", "observation.images.image2": "eye_in_hand"}
+    cams = [(names[k], f["shape"]) for k, f in feats.items() if k in names]
+    return {"cameras": tuple(c for c, _ in cams), "image_size": int(cams[0][1][-2])} if cams else {}
 
 
 def _trajectory(env, states: np.ndarray) -> np.ndarray:
@@ -168,7 +194,10 @@ def handle(args: argparse.Namespace) -> dict:
     config = _governor_config(args, thresholds)
     if any(math.isnan(v) for v in asdict(config).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
-    cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config)
+    if args.policy_path is not None and not (args.policy_path / "config.json").is_file():
+        raise InputError(args.policy_path, "--policy.path: not a LeRobot policy folder (no config.json)")
+    cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config,
+                     None if args.policy_path is None else str(args.policy_path), args.policy_device)
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
         cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config, task=cfg.task).h1_spec)
     local = anchor_metrics(args.labels, cfg.h5, config, thresholds) if args.labels is not None else None
@@ -179,6 +208,7 @@ def handle(args: argparse.Namespace) -> dict:
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
+        f"nominal: LeRobot policy `{cfg.policy}`" if cfg.policy else
         "nominal: the scripted VLA stand-in (stale, biased, noisy object estimate; chunks of 50, R = 5)",
     ]
     if residual is not None:
@@ -209,6 +239,10 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--h1", help="H1 provider spec: geometric | rssm:DIR (default: the H5 artifact's)")
     p.add_argument("--residual", help=f"residual of the frr modes and cerevla: frr:DIR (a trained FRR) or {STAND_IN} "
                                       "(the privileged stand-in, named in the report)")
+    p.add_argument("--policy.path", dest="policy_path", type=Path,
+                   help="a LeRobot policy folder as the nominal VLA (e.g. SmolVLA or pi0.5 trained on LIBERO); "
+                        "default: the scripted stand-in")
+    p.add_argument("--policy.device", dest="policy_device", default="cpu", help="torch device of --policy.path")
     p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")
     d = GovernorConfig()
     p.add_argument("--governor.tau1", dest="tau1", type=float, help=f"H1 threshold (default {d.tau1})")

@@ -92,7 +92,8 @@ def test_convert_maps_every_column(collected, tmp_path, capsys):
     frames = tmp_path / "frames.parquet"
     rc, stdout, stderr = run_cli(["convert", str(out), "--out", str(frames), "--json"], capsys)
     assert rc == 0, stderr
-    assert set(last_json(stdout)["mapping"]["columns"]) == set(FEATURE_CANDIDATES)
+    # closure_error is recorded by backends with articulated objects (LIBERO), not by the twin.
+    assert set(last_json(stdout)["mapping"]["columns"]) == set(FEATURE_CANDIDATES) - {"closure_error"}
     table = pq.read_table(frames)
     assert table.num_rows == summary["frames"]
     assert table.schema.field("sim_state").type == pa.list_(pa.float64(), Twin().physics.state_size)

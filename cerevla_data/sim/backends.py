@@ -46,7 +46,7 @@ def check_task(task: str, flag: str = "--task") -> None:
         except KeyError as err:
             raise InputError(None, f"{flag}: {err.args[0]}") from None
         return
-    raise InputError(None, f"{flag}: unknown task {task!r}; known: {describe_tasks()}")
+    raise InputError(None, f"unknown {flag} {task!r} (unknown task); known: {describe_tasks()}")
 
 
 def time_limit_of(task: str) -> int:

@@ -13,6 +13,13 @@ Inputs: `observation.state` <- joints, `observation.environment_state` <- the pe
 goal (`RobotObs.env_state`), `observation.eef_pos` <- forward kinematics, and
 `observation.images.<cam>` <- the camera frame `<cam>` of the robot's raw observation (LeRobot's
 camera keys). A policy input with no source is an error naming it.
+
+On LIBERO (a raw observation in the layout of LeRobot's `LiberoEnv`: `pixels` + `robot_state`)
+the batch is built by LeRobot's own LIBERO path, as `lerobot-eval` builds it:
+`lerobot.envs.utils.preprocess_observation` then `lerobot.processor.env_processor.LiberoProcessorStep`
+(images turned 180 degrees, state = EEF position + axis-angle + fingers), so a policy trained on
+LeRobot's LIBERO datasets (SmolVLA, pi0.5) sees what it was trained on; its action is LIBERO's
+7-d OSC command.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ OBS_ENV_STATE = "observation.environment_state"
 OBS_EEF = "observation.eef_pos"
 OBS_IMAGE_PREFIX = "observation.images."
 ROBOT_TYPE = "so101_follower"
+LIBERO_ROBOT_TYPE = "panda"
 
 
 class LeRobotChunkPolicy(ChunkPolicy):
@@ -43,7 +51,7 @@ class LeRobotChunkPolicy(ChunkPolicy):
     name = "lerobot"
 
     def __init__(self, policy, preprocessor, postprocessor, replan_every: int = 5, task: str = "",
-                 use_amp: bool = False):
+                 use_amp: bool = False, action_dim: int = 6):
         import torch
 
         self.torch = torch
@@ -55,13 +63,14 @@ class LeRobotChunkPolicy(ChunkPolicy):
         self.use_amp = use_amp
         self._use_chunk = True
         action = policy.config.output_features.get("action")
-        if action is None or tuple(action.shape) != (6,):
-            raise ValueError(f"policy action shape {None if action is None else tuple(action.shape)} is not the "
-                             "6 follower goal positions")
+        if action is None or tuple(action.shape) != (action_dim,):
+            raise ValueError(f"policy action shape {None if action is None else tuple(action.shape)} is not this "
+                             f"robot's ({action_dim},) action")
+        self.action_dim = action_dim
 
     @classmethod
     def from_pretrained(cls, path: str | Path, replan_every: int = 5, task: str = "", device: str = "cpu",
-                        use_amp: bool = False) -> "LeRobotChunkPolicy":
+                        use_amp: bool = False, action_dim: int = 6) -> "LeRobotChunkPolicy":
         """InputError naming the folder when it is not a loadable LeRobot policy."""
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -73,7 +82,7 @@ class LeRobotChunkPolicy(ChunkPolicy):
             policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
             pre, post = make_pre_post_processors(
                 cfg, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}})
-            return cls(policy, pre, post, replan_every, task, use_amp)
+            return cls(policy, pre, post, replan_every, task, use_amp, action_dim)
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise InputError(path, f"cannot load LeRobot policy ({type(err).__name__}: "
                                    f"{' '.join(str(err).split())[:300]})") from None
@@ -106,17 +115,29 @@ class LeRobotChunkPolicy(ChunkPolicy):
             out[key] = np.asarray(value, dtype=np.float32)
         return out
 
+    def libero_batch(self, raw: dict) -> dict:
+        """The policy input of a LIBERO observation, by LeRobot's own LIBERO env processing."""
+        from lerobot.envs.utils import preprocess_observation
+        from lerobot.processor.env_processor import LiberoProcessorStep
+
+        batch = LiberoProcessorStep().observation(preprocess_observation(raw))
+        batch = {k: v.to(self.device) if hasattr(v, "to") else v for k, v in batch.items()}
+        return {**batch, "task": [self.task], "robot_type": LIBERO_ROBOT_TYPE}
+
     def chunk(self, obs: RobotObs) -> np.ndarray:
         from lerobot.policies.utils import prepare_observation_for_inference
 
         torch = self.torch
         cuda_amp = self.device.type == "cuda" and self.use_amp
         with torch.inference_mode(), torch.autocast(device_type="cuda") if cuda_amp else nullcontext():
-            batch = self.pre(prepare_observation_for_inference(self.frame(obs), self.device, self.task, ROBOT_TYPE))
+            if "robot_state" in obs.raw:
+                batch = self.pre(self.libero_batch(obs.raw))
+            else:
+                batch = self.pre(prepare_observation_for_inference(self.frame(obs), self.device, self.task, ROBOT_TYPE))
             rows = None
             if self._use_chunk:
                 try:
-                    rows = self.post(self.policy.predict_action_chunk(batch)).reshape(-1, 6)
+                    rows = self.post(self.policy.predict_action_chunk(batch)).reshape(-1, self.action_dim)
                 except NotImplementedError:
                     self._use_chunk = False
             if rows is None:

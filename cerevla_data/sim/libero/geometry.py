@@ -49,6 +49,25 @@ def surface_below(model: mujoco.MjModel, data: mujoco.MjData, point: np.ndarray,
     return float(point[2])
 
 
+def clearance_above(model: mujoco.MjModel, data: mujoco.MjData, points: np.ndarray, exclude_body: int,
+                    skip_bodies: np.ndarray, reach: float = RAY_CLEARANCE) -> float:
+    """Free height above `points` (rays cast up; the object itself and the robot pass through)."""
+    groups = np.zeros(6, dtype=np.uint8)
+    groups[0] = 1
+    hit, up, free = np.zeros(1, dtype=np.int32), np.array([0.0, 0.0, 1.0]), reach
+    for p in points:
+        origin = np.array(p, dtype=np.float64)
+        for _ in range(8):
+            dist = mujoco.mj_ray(model, data, origin, up, groups, 1, exclude_body, hit)
+            if dist < 0 or origin[2] + dist - p[2] >= free:
+                break
+            if model.geom_bodyid[hit[0]] not in skip_bodies:
+                free = origin[2] + dist - p[2]
+                break
+            origin = origin + up * (dist + 1e-4)
+    return float(free)
+
+
 def handle_geom(model: mujoco.MjModel, data: mujoco.MjData, joint: int, opening: np.ndarray | None) -> int:
     """The collision geom of a joint's moving body a hand pulls or pushes.
 

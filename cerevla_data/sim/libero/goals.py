@@ -5,7 +5,8 @@ LIBERO's goal is a conjunction of predicates (`env.parsed_problem["goal_state"]`
 grasp); `Open/Close(region or fixture)`, `Turnon/Turnoff(fixture)` -> an *articulate* subgoal on
 that fixture's joint. `In(object, drawer region)` implies opening that drawer first. Order:
 opening first, then the goal's own order, closing last ("put the bowl in the drawer and close it").
-The active subgoal is the first one LIBERO's own predicate says is not yet satisfied.
+The active subgoal is the first one LIBERO's own predicate says is not yet satisfied, or that the
+hand is still on (so a drawer just opened is let go and backed off before the next subgoal starts).
 
 Per subgoal (paper's Phi_k, metres and radians):
 - object point: the object's body origin (place) or the handle of the joint's moving part;
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from cerevla_data.sim.libero.geometry import collision_geoms, handle_geom, rotate_about, surface_below, world_box
+from cerevla_data.sim.libero.geometry import clearance_above, collision_geoms, handle_geom, rotate_about, surface_below, world_box
 
 PLACE_KINDS = ("pick", "push")
 ARTICULATE = {"open": "default_open_ranges", "close": "default_close_ranges",
@@ -30,6 +31,7 @@ ARTICULATE = {"open": "default_open_ranges", "close": "default_close_ranges",
 MAX_GRASP_WIDTH = 0.075  # m: the Panda opens to 0.08; wider objects are taken by the rim or pushed
 FLAT = 0.03  # m: objects too wide to grasp and lower than this (plates) are pushed
 RANGE_MARGIN = 0.2  # fraction of a goal range kept clear at each end
+RELEASE_CLEARANCE = 0.05  # m: a handle let go counts as left once the EEF is this far from it
 
 
 @dataclass(frozen=True)
@@ -112,11 +114,23 @@ class GoalMap:
         return bool(self.env._eval_predicate(list(sg.predicate)))
 
     def active(self) -> int:
-        """Index of the first unsatisfied subgoal (the last one once all hold)."""
+        """Index of the first subgoal not yet done: unsatisfied, or satisfied with the hand still
+        on it (a drawer just opened is let go before the next subgoal starts). The last one
+        once all are done."""
+        last = len(self.subgoals) - 1
         for i, sg in enumerate(self.subgoals):
-            if not self.satisfied(sg):
+            if not self.satisfied(sg) or (i < last and self.engaged(sg)):
                 return i
-        return len(self.subgoals) - 1
+        return last
+
+    def engaged(self, sg: Subgoal) -> bool:
+        """The hand is still on the subgoal: touching it, or (articulated) not yet backed off its handle."""
+        if self.touching(sg):
+            return True
+        if sg.kind in PLACE_KINDS:
+            return False
+        eef = self.data.site_xpos[self.env.robots[0].eef_site_id]
+        return bool(np.linalg.norm(eef - self.object_point(sg)) < RELEASE_CLEARANCE)
 
     # -- points --------------------------------------------------------------------------
     def object_point(self, sg: Subgoal) -> np.ndarray:
@@ -140,6 +154,14 @@ class GoalMap:
             return handle + axis * (goal - q)
         return rotate_about(handle, d.xanchor[sg.joint], axis, goal - q)
 
+    def headroom(self, sg: Subgoal) -> float:
+        """Free height above the moved object's top (something may hang over it: an open drawer)."""
+        m, d = self.model, self.data
+        body = self.env.obj_body_id[sg.obj]
+        lo, hi = world_box(m, d, collision_geoms(m, body))
+        top = [[x, y, hi[2] + 0.002] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])] + [[*d.xpos[body][:2], hi[2] + 0.002]]
+        return clearance_above(m, d, np.array(top), body, self._robot)
+
     def _target_centre(self, target: str) -> np.ndarray:
         d = self.data
         if target in self.env.object_sites_dict:
@@ -148,12 +170,16 @@ class GoalMap:
         lo, hi = world_box(self.model, d, collision_geoms(self.model, body))
         return np.array([d.xpos[body][0], d.xpos[body][1], hi[2]])
 
-    def _handle(self, sg: Subgoal) -> int:
-        d = self.data
+    def opening(self, sg: Subgoal) -> np.ndarray:
+        """The joint's world axis, signed so that moving along it opens (the joint value heads from
+        the closed range to the open one)."""
         art = self.env.get_object(self._owner(sg)).object_properties["articulation"]
-        # A drawer's handle is at its front: furthest along the opening direction.
         opens = np.mean(art.get("default_open_ranges") or [1.0]) - np.mean(art.get("default_close_ranges") or [0.0])
-        return handle_geom(self.model, d, sg.joint, d.xaxis[sg.joint] * (np.sign(opens) or 1.0))
+        return self.data.xaxis[sg.joint] * (np.sign(opens) or 1.0)
+
+    def _handle(self, sg: Subgoal) -> int:
+        # A drawer's handle is at its front: furthest along the opening direction.
+        return handle_geom(self.model, self.data, sg.joint, self.opening(sg))
 
     def _owner(self, sg: Subgoal) -> str:
         site = self.env.object_sites_dict.get(sg.obj)
@@ -177,6 +203,13 @@ class GoalMap:
         if sg.kind in PLACE_KINDS:
             return bool(self.env._check_grasp(self.env.robots[0].gripper, self.env.get_object(sg.obj)))
         return False
+
+    def held(self, sg: Subgoal) -> bool:
+        """Grasped, or touched by a closed hand: contact on one pad flickers while a rim is carried."""
+        if sg.kind not in PLACE_KINDS:
+            return False
+        closed = float(np.broadcast_to(self.env.robots[0].gripper.current_action, 2)[1]) > 0.9
+        return self.grasped(sg) or (closed and self.touching(sg))
 
     def touching(self, sg: Subgoal) -> bool:
         """Any gripper geom in contact with the moved object or the articulated part."""

@@ -20,7 +20,7 @@ from cerevla_data.sim.libero.env import LiberoEnv
 from cerevla_data.sim.libero.geometry import collision_geoms
 from cerevla_data.sim.libero.goals import PLACE_KINDS
 from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
-from cerevla_data.sim.libero.skills import Pose, View, plan
+from cerevla_data.sim.libero.skills import Pose, View, plan, rotvec
 from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.residual import NoisyExpertConfig
@@ -29,19 +29,6 @@ GRIP_RATE = 0.25  # gripper command per tick (robosuite: 0.01 per 2 ms substep)
 K_POS = 12.0  # 1/m: action per metre of position error
 K_ROT = 2.0  # 1/rad
 ROT_TOL = 0.08  # rad: orientation close enough for a pose to count as reached
-
-
-def rotvec(r: np.ndarray) -> np.ndarray:
-    """Axis-angle of a rotation matrix."""
-    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    if angle < 1e-9:
-        return np.zeros(3)
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if np.pi - angle < 1e-6:  # 180 degrees: the axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
-        return axis * angle
-    return w / (2.0 * np.sin(angle)) * angle
 
 
 def exp_rot(v: np.ndarray) -> np.ndarray:
@@ -89,14 +76,16 @@ def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
         slide = True
     else:  # the moving part's collision geom centres (a knob's tabs)
         corners = d.geom_xpos[collision_geoms(m, int(m.jnt_bodyid[sg.joint]))].copy()
-        axis, anchor = d.xaxis[sg.joint].copy(), d.xanchor[sg.joint].copy()
         slide = m.jnt_type[sg.joint] == 2  # mjJNT_SLIDE
+        axis = gm.opening(sg) if slide else d.xaxis[sg.joint].copy()  # a slide's axis points the opening way
+        anchor = d.xanchor[sg.joint].copy()
     eef = task.eef_position(p)
     return View(
         kind=sg.kind, eef=eef, rot=d.site_xmat[p.robot.eef_site_id].reshape(3, 3).copy(),
-        grip=float(np.broadcast_to(p.robot.gripper.current_action, 2)[1]), grasped=gm.grasped(sg),
+        grip=float(np.broadcast_to(p.robot.gripper.current_action, 2)[1]), grasped=gm.held(sg),
         touching=gm.touching(sg), obj=gm.object_point(sg) + shift, goal=gm.goal_point(sg),
         corners=corners + shift, axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
+        satisfied=gm.satisfied(sg), headroom=gm.headroom(sg) if sg.kind == "pick" else 1.0,
     )
 
 

@@ -20,7 +20,10 @@ TRAVEL_Z = 1.12  # m: EEF height for carrying between places (clears the scene's
 CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
 HAND_WIDTH = 0.075  # widest grasp, m
 RIM_DEPTH = 0.015  # m below a rim the fingertips close
+LIFT_HEADROOM = 0.12  # m of free space above a held object before it is lifted straight up
+GRASP_ROT_TOL = 0.05  # rad: close only once the hand is turned to the grasp (a tilted rim grasp slips)
 PUSH_GAP = 0.02  # m between a pushed object's edge and the fingers before the push
+OVERSHOOT = 0.025  # m a handle is moved past its goal before it is let go
 HANDLE_PITCH = np.radians(20)  # the hand meets a drawer handle from the front and this much above:
 # the Panda hand is ~0.2 m wide along its fingers, so level and upright it hits what stands below
 
@@ -32,6 +35,19 @@ def frame(approach: np.ndarray, fingers: np.ndarray) -> np.ndarray:
     f = fingers - a * (fingers @ a)
     f /= np.linalg.norm(f)
     return np.column_stack([f, np.cross(a, f), a])
+
+
+def rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-9:
+        return np.zeros(3)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if np.pi - angle < 1e-6:  # 180 degrees: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        return axis * angle
+    return w / (2.0 * np.sin(angle)) * angle
 
 
 def closest_fingers(rot: np.ndarray, fingers: np.ndarray) -> np.ndarray:
@@ -60,10 +76,12 @@ class View:
     obj: np.ndarray  # object origin, or the handle of the articulated part
     goal: np.ndarray  # where `obj` should end
     corners: np.ndarray  # (n, 3) corners of the object's collision boxes (place subgoals)
-    axis: np.ndarray | None = None  # articulated joint axis (world)
+    axis: np.ndarray | None = None  # articulated joint axis (world; a slide's points the opening way)
     anchor: np.ndarray | None = None  # a point on that axis
     slide: bool = True
     closure: float = 0.0  # joint error (joint value minus goal)
+    satisfied: bool = False  # LIBERO's predicate of this subgoal holds
+    headroom: float = 1.0  # m of free space above the moved object
 
 
 def plan(v: View) -> list[Pose]:
@@ -112,6 +130,10 @@ def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
 
 def pick(v: View) -> list[Pose]:
     height = np.ptp(v.corners[:, 2])
+    if v.grasped and v.grip < 0.99:  # squeeze fully before lifting (a rim grasp slips otherwise)
+        return [Pose(v.eef, v.rot, CLOSE)]
+    if v.grasped and v.headroom < LIFT_HEADROOM:  # something hangs over it: slide out toward the robot first
+        return [Pose(v.eef + [-0.05, 0.0, 0.005], v.rot, CLOSE, tol=0.01)]
     if v.grasped:
         offset = v.eef - v.obj  # carry: the EEF keeps its offset to the object
         place = v.goal + offset + [0, 0, 0.01]
@@ -129,7 +151,7 @@ def pick(v: View) -> list[Pose]:
         up = v.eef + [0, 0, 0.02]
         return [Pose(up, v.rot, OPEN, tol=0.02)]  # closed on nothing, or missed: open up and retry
     near = np.linalg.norm(v.eef - pos)
-    if near < 0.008:
+    if near < 0.008 and np.linalg.norm(rotvec(rot @ v.rot.T)) < GRASP_ROT_TOL:
         return [Pose(pos, rot, CLOSE)]
     xy = np.linalg.norm(v.eef[:2] - pos[:2])
     if xy < 0.01 and v.eef[2] < above[2] + 0.01:
@@ -158,17 +180,17 @@ def push(v: View) -> list[Pose]:
 # -- articulated -------------------------------------------------------------------------
 def articulate(v: View) -> list[Pose]:
     """A drawer: grasp its handle from the front (fingers closing vertically), move it to the goal."""
-    out = v.goal - v.obj
-    opening = v.axis if out @ v.axis >= 0 else -v.axis  # direction the handle must go
-    face = opening if v.kind == "open" else -opening  # the handle's front, away from the cabinet
+    out = v.goal - v.obj  # where the handle must go
+    face = v.axis  # the slide's opening direction: the handle's front, away from the cabinet
     approach = -face * np.cos(HANDLE_PITCH) + DOWN * np.sin(HANDLE_PITCH)
     bar = np.cross(face, [0.0, 0.0, 1.0])  # the handle bar's long axis (horizontal)
     rot = frame(approach, closest_fingers(v.rot, np.cross(bar, approach)))
     pre = v.obj - approach * 0.08
-    if abs(v.closure) < 1e-9:  # done: let go and back off
-        return [Pose(v.eef, v.rot, OPEN), Pose(v.eef + face * 0.06, v.rot, OPEN)]
+    if v.satisfied:  # done: back off while letting go (the opening rear finger would push the face)
+        return [Pose(v.eef + face * 0.04, v.rot, OPEN, tol=0.01)]
     if v.touching and v.grip > 0.9:  # holding the handle: take it to the goal
-        return [Pose(v.goal + out / max(np.linalg.norm(out), 1e-9) * 0.01, rot, CLOSE, tol=0.004)]
+        # Past the goal: letting go of the handle pushes it back a little (the rear finger opens onto the face).
+        return [Pose(v.goal + out / max(np.linalg.norm(out), 1e-9) * OVERSHOOT, rot, CLOSE, tol=0.004)]
     rel = v.eef - v.obj
     if np.linalg.norm(rel) < 0.008:
         return [Pose(v.obj, rot, CLOSE)]
@@ -196,6 +218,8 @@ def turn(v: View) -> list[Pose]:
     contact = tab - tangent * 0.02 + [0, 0, 0.005]
     rot = frame(DOWN, closest_fingers(v.rot, tangent))
     rel = v.eef - contact
+    if v.satisfied:  # done: lift off the knob
+        return [Pose(v.eef + [0, 0, 0.05], v.rot, CLOSE, tol=0.01)]
     if np.linalg.norm(rel) < 0.012 or (v.touching and rel @ tangent > -0.01):
         return [Pose(contact + tangent * 0.03, rot, CLOSE, tol=0.004)]
     return _descend(v, contact, rot, CLOSE)

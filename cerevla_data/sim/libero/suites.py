@@ -40,7 +40,8 @@ class TaskFiles:
 
 
 def is_libero_name(name: str) -> bool:
-    return name.partition("/")[0] in SUITES
+    suite, sep, task = name.partition("/")
+    return suite in SUITES and bool(sep and task)
 
 
 @lru_cache(maxsize=1)

@@ -3,7 +3,8 @@
 A `LiberoTask` reads everything off a `LiberoPhysics`: the relation map of the active subgoal
 (`goals.GoalMap`), the stage, the grasp, and success by LIBERO's own checker (`_check_success`,
 the BDDL goal). Stage, a pure function of the state: for the active subgoal,
-- pick: place once the object is grasped (robosuite's `_check_grasp`), approach before;
+- pick: place once the object is held (robosuite's `_check_grasp`, or touched by the closed hand),
+  approach before;
 - push: place while the hand touches the object, approach otherwise;
 - open / close / turn on / turn off: closure while the hand touches the moving part, approach otherwise.
 So a two-part task (LIBERO-10, or "open the top drawer and put the bowl inside") runs
@@ -90,14 +91,14 @@ class LiberoTask(Task):
     def stage(self, physics: LiberoPhysics) -> int:
         gm, sg = self.active(physics)
         if sg.kind == "pick":
-            return PLACE if gm.grasped(sg) else APPROACH
+            return PLACE if gm.held(sg) else APPROACH
         if sg.kind == "push":
             return PLACE if gm.touching(sg) else APPROACH
         return CLOSURE if gm.touching(sg) else APPROACH
 
     def is_grasped(self, physics: LiberoPhysics) -> bool:
         gm, sg = self.active(physics)
-        return sg.kind in PLACE_KINDS and gm.grasped(sg)
+        return gm.held(sg)
 
     def is_success(self, physics: LiberoPhysics) -> bool:
         return bool(physics.env._check_success())
