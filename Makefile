@@ -9,8 +9,19 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[$(EXTRAS)]"
 	touch $@
 
-.PHONY: install demo test
+# The LIBERO backend's own venv (hf-libero pins mujoco < 3.4): the libero extra, assets linked.
+LIBERO_VENV := .venv-libero
+$(LIBERO_VENV)/.installed: pyproject.toml scripts/install_libero.sh
+	bash scripts/install_libero.sh $(LIBERO_VENV)
+	touch $@
+
+.PHONY: install demo test libero test-libero
 install: $(VENV)/.installed
+libero: $(LIBERO_VENV)/.installed
+
+# The LIBERO tests (CI runs them through .ci/libero.sh, where a skip is a failure).
+test-libero: $(LIBERO_VENV)/.installed
+	CEREVLA_REQUIRE_LIBERO=1 HF_HUB_OFFLINE=1 MUJOCO_GL=egl $(LIBERO_VENV)/bin/python -m pytest -q -rs tests/test_libero.py
 
 # The main job on the sample dataset shipped in datasets/.
 demo: $(VENV)/.installed

@@ -6,23 +6,27 @@ from pathlib import Path
 
 from cerevla_data.atomic import write_parquet
 from cerevla_data.cli.runner import add_common
-from cerevla_data.labels.anchors import AnchorConfig, select_anchors
+from cerevla_data.labels.anchors import LIBERO_MIN_CORRECTION, AnchorConfig, select_anchors
+from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.tables_io import read_table
 
 
 def add_anchor_flags(p) -> None:
     d = AnchorConfig()
     p.add_argument("--k", type=int, default=d.k, help="prefix length K (ticks)")
-    p.add_argument("--min-correction", type=float, default=d.min_correction,
-                   help="smallest ||a_native - a_nominal||_2 (follower units) that makes an anchor")
+    p.add_argument("--min-correction", type=float, default=None,
+                   help=f"smallest ||a_native - a_nominal||_2 that makes an anchor, in action units (default "
+                        f"{d.min_correction} follower units on the twin, {LIBERO_MIN_CORRECTION} on LIBERO's OSC actions)")
     p.add_argument("--stride", type=int, default=d.stride, help="keep every n-th candidate")
     p.add_argument("--per-episode", type=int, default=None, help="at most this many anchors per episode (stratified by stage)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the per-episode sampling")
 
 
 def anchor_config(args) -> AnchorConfig:
-    return AnchorConfig(k=args.k, min_correction=args.min_correction, stride=args.stride,
-                        per_episode=args.per_episode, seed=args.seed)
+    task = getattr(args, "task", None)
+    default = LIBERO_MIN_CORRECTION if task and is_libero_name(task) else AnchorConfig().min_correction
+    return AnchorConfig(k=args.k, min_correction=default if args.min_correction is None else args.min_correction,
+                        stride=args.stride, per_episode=args.per_episode, seed=args.seed)
 
 
 def register(sub) -> None:

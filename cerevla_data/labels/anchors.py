@@ -15,10 +15,14 @@ import polars as pl
 from cerevla_data.errors import InputError
 
 
+# LIBERO's OSC actions live in [-1, 1] (0.05 m per unit): a correction of 0.1 is ~5 mm of goal offset.
+LIBERO_MIN_CORRECTION = 0.1
+
+
 @dataclass(frozen=True)
 class AnchorConfig:
     k: int = 5
-    min_correction: float = 0.5  # follower units (~0.5 % of a joint's range)
+    min_correction: float = 0.5  # follower units (~0.5 % of a joint's range); LIBERO: LIBERO_MIN_CORRECTION
     stride: int = 1
     per_episode: int | None = None
     seed: int = 0

@@ -45,6 +45,10 @@ ROBOT_TYPE = "so101_follower"
 LIBERO_ROBOT_TYPE = "panda"
 
 
+def _batched(tree):
+    return {k: _batched(v) for k, v in tree.items()} if isinstance(tree, dict) else np.asarray(tree)[None]
+
+
 class LeRobotChunkPolicy(ChunkPolicy):
     """A frozen LeRobot policy that plans a CHUNK-action chunk every `replan_every` ticks."""
 
@@ -120,6 +124,8 @@ class LeRobotChunkPolicy(ChunkPolicy):
         from lerobot.envs.utils import preprocess_observation
         from lerobot.processor.env_processor import LiberoProcessorStep
 
+        # LeRobot's LIBERO envs run vectorized: state arrays carry a batch axis (images get one there).
+        raw = {**raw, "robot_state": _batched(raw["robot_state"])}
         batch = LiberoProcessorStep().observation(preprocess_observation(raw))
         batch = {k: v.to(self.device) if hasattr(v, "to") else v for k, v in batch.items()}
         return {**batch, "task": [self.task], "robot_type": LIBERO_ROBOT_TYPE}

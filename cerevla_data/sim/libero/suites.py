@@ -15,6 +15,13 @@ from pathlib import Path
 # Episode step caps as LIBERO's evaluation uses them (LeRobot's LIBERO env: max steps per suite).
 STEP_CAPS = {"libero_goal": 300, "libero_10": 520}
 SUITES = tuple(STEP_CAPS)
+# Tasks the scripted expert covers (its success over the 50 init states: benchmarks/libero_success.py,
+# figures in benchmarks/README.md). The others load, step, restore and label; the expert does not solve them.
+COVERED = tuple(f"libero_goal/{t}" for t in (
+    "put_the_bowl_on_the_plate", "open_the_middle_drawer_of_the_cabinet", "turn_on_the_stove",
+    "put_the_bowl_on_the_stove", "put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl",
+    "put_the_wine_bottle_on_top_of_the_cabinet", "open_the_top_drawer_and_put_the_bowl_inside",
+))
 INSTALL_HINT = "the LIBERO backend needs the `libero` extra: `make libero` (creates .venv-libero)"
 
 
