@@ -154,6 +154,14 @@ class GoalMap:
             return handle + axis * (goal - q)
         return rotate_about(handle, d.xanchor[sg.joint], axis, goal - q)
 
+    def place_tolerance(self, sg: Subgoal) -> float:
+        """How far (xy, m) from the goal point the object may be let go: a third of a target region's
+        half-size (up to 3 cm); 1.2 cm on another object (LIBERO's On wants the centres within 3 cm)."""
+        site = self.env.object_sites_dict.get(sg.target)
+        if site is None or site.size is None:
+            return 0.012
+        return float(np.clip(min(np.abs(site.size[:2])) / 3.0, 0.008, 0.03))
+
     def headroom(self, sg: Subgoal) -> float:
         """Free height above the moved object's top (something may hang over it: an open drawer)."""
         m, d = self.model, self.data

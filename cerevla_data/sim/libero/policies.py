@@ -86,6 +86,7 @@ def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
         touching=gm.touching(sg), obj=gm.object_point(sg) + shift, goal=gm.goal_point(sg),
         corners=corners + shift, axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
         satisfied=gm.satisfied(sg), headroom=gm.headroom(sg) if sg.kind == "pick" else 1.0,
+        place_tol=gm.place_tolerance(sg) if sg.kind == "pick" else 0.012,
     )
 
 

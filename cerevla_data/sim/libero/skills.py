@@ -82,6 +82,7 @@ class View:
     closure: float = 0.0  # joint error (joint value minus goal)
     satisfied: bool = False  # LIBERO's predicate of this subgoal holds
     headroom: float = 1.0  # m of free space above the moved object
+    place_tol: float = 0.012  # m (xy) from the goal point within which the object may be let go
 
 
 def plan(v: View) -> list[Pose]:
@@ -130,6 +131,9 @@ def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
 
 def pick(v: View) -> list[Pose]:
     height = np.ptp(v.corners[:, 2])
+    over_goal = np.linalg.norm(v.obj[:2] - v.goal[:2]) < v.place_tol
+    if v.grasped and over_goal and v.obj[2] - v.goal[2] < 0.02:
+        return [Pose(v.eef, v.rot, OPEN)]  # set down: release
     if v.grasped and v.grip < 0.99:  # squeeze fully before lifting (a rim grasp slips otherwise)
         return [Pose(v.eef, v.rot, CLOSE)]
     if v.grasped and v.headroom < LIFT_HEADROOM:  # something hangs over it: slide out toward the robot first
@@ -139,9 +143,7 @@ def pick(v: View) -> list[Pose]:
         place = v.goal + offset + [0, 0, 0.01]
         travel = max(TRAVEL_Z, place[2] + CLEARANCE)
         above = np.array([place[0], place[1], travel])
-        if np.linalg.norm(v.obj[:2] - v.goal[:2]) < 0.012:
-            if v.obj[2] - v.goal[2] < 0.02:
-                return [Pose(v.eef, v.rot, OPEN)]  # set down: release
+        if over_goal:
             return [Pose(place, v.rot, CLOSE, tol=0.006), Pose(place, v.rot, OPEN)]
         return _rise(v, above, travel) + [Pose(above, v.rot, CLOSE, tol=0.015), Pose(place, v.rot, CLOSE, tol=0.006),
                                           Pose(place, v.rot, OPEN)]
