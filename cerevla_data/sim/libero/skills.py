@@ -16,7 +16,7 @@ import numpy as np
 
 OPEN, CLOSE = -1.0, 1.0
 DOWN = np.array([0.0, 0.0, -1.0])
-TRAVEL_Z = 1.12  # m: EEF height for carrying between places (clears the scene's objects)
+TRAVEL_ABOVE = 0.22  # m: EEF height for carrying, above the lower of the object and its goal (clears the scene)
 CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
 HAND_WIDTH = 0.075  # widest grasp, m
 RIM_DEPTH = 0.015  # m below a rim the fingertips close
@@ -84,6 +84,11 @@ class View:
     headroom: float = 1.0  # m of free space above the moved object
     place_tol: float = 0.012  # m (xy) from the goal point within which the object may be let go
 
+    @property
+    def travel_z(self) -> float:
+        """Carrying height: above the table the object stands on (scenes differ: LIBERO-10's living room is low)."""
+        return float(min(self.corners[:, 2].min(), self.goal[2])) + TRAVEL_ABOVE
+
 
 def plan(v: View) -> list[Pose]:
     if v.kind == "pick":
@@ -131,9 +136,11 @@ def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
 
 def pick(v: View) -> list[Pose]:
     height = np.ptp(v.corners[:, 2])
-    over_goal = np.linalg.norm(v.obj[:2] - v.goal[:2]) < v.place_tol
-    if v.grasped and over_goal and v.obj[2] - v.goal[2] < 0.02:
-        return [Pose(v.eef, v.rot, OPEN)]  # set down: release
+    # Once on the way down it may drift a little: twice the tolerance then, so it does not go back up.
+    lowering = v.obj[2] < v.travel_z - CLEARANCE
+    over_goal = np.linalg.norm(v.obj[:2] - v.goal[:2]) < v.place_tol * (2.0 if lowering else 1.0)
+    if v.grasped and over_goal and (v.obj[2] - v.goal[2] < 0.02 or v.satisfied):
+        return [Pose(v.eef, v.rot, OPEN)]  # set down (or already in the goal region): release
     if v.grasped and v.grip < 0.99:  # squeeze fully before lifting (a rim grasp slips otherwise)
         return [Pose(v.eef, v.rot, CLOSE)]
     if v.grasped and v.headroom < LIFT_HEADROOM:  # something hangs over it: slide out toward the robot first
@@ -141,7 +148,7 @@ def pick(v: View) -> list[Pose]:
     if v.grasped:
         offset = v.eef - v.obj  # carry: the EEF keeps its offset to the object
         place = v.goal + offset + [0, 0, 0.01]
-        travel = max(TRAVEL_Z, place[2] + CLEARANCE)
+        travel = max(v.travel_z, place[2] + CLEARANCE)
         above = np.array([place[0], place[1], travel])
         if over_goal:
             return [Pose(place, v.rot, CLOSE, tol=0.006), Pose(place, v.rot, OPEN)]
@@ -158,7 +165,7 @@ def pick(v: View) -> list[Pose]:
     xy = np.linalg.norm(v.eef[:2] - pos[:2])
     if xy < 0.01 and v.eef[2] < above[2] + 0.01:
         return [Pose(pos, rot, OPEN, tol=0.006), Pose(pos, rot, CLOSE)]
-    return _rise(v, above, max(above[2], TRAVEL_Z)) + [Pose(above, rot, OPEN, tol=0.008), Pose(pos, rot, OPEN, tol=0.006),
+    return _rise(v, above, max(above[2], v.travel_z)) + [Pose(above, rot, OPEN, tol=0.008), Pose(pos, rot, OPEN, tol=0.006),
                                                         Pose(pos, rot, CLOSE)]
 
 

@@ -18,7 +18,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from cerevla_data.sim.libero.goals import PLACE_KINDS, GoalMap, Subgoal
+from cerevla_data.sim.libero.goals import GoalMap, Subgoal
 from cerevla_data.sim.libero.physics import SETTLE_ACTION, LiberoPhysics
 from cerevla_data.sim.libero.suites import STEP_CAPS, TaskFiles, task_files
 from cerevla_data.sim.tasks.base import APPROACH, CLOSURE, PLACE, RELATION_DIM, REL_CLOSURE, REL_OBJ_EEF, REL_OBJ_GOAL, Task
