@@ -20,6 +20,7 @@ TRAVEL_ABOVE = 0.22  # m: EEF height for carrying, above the lower of the object
 CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
 HAND_WIDTH = 0.075  # widest grasp, m
 RIM_DEPTH = 0.015  # m below a rim the fingertips close
+RELEASE_HEIGHT = 0.05  # m above its goal point an object already in its goal region may be let go
 LIFT_HEADROOM = 0.12  # m of free space above a held object before it is lifted straight up
 GRASP_ROT_TOL = 0.05  # rad: close only once the hand is turned to the grasp (a tilted rim grasp slips)
 PUSH_GAP = 0.02  # m between a pushed object's edge and the fingers before the push
@@ -139,8 +140,11 @@ def pick(v: View) -> list[Pose]:
     # Once on the way down it may drift a little: twice the tolerance then, so it does not go back up.
     lowering = v.obj[2] < v.travel_z - CLEARANCE
     over_goal = np.linalg.norm(v.obj[:2] - v.goal[:2]) < v.place_tol * (2.0 if lowering else 1.0)
-    if v.grasped and over_goal and (v.obj[2] - v.goal[2] < 0.02 or v.satisfied):
-        return [Pose(v.eef, v.rot, OPEN)]  # set down (or already in the goal region): release
+    dz = v.obj[2] - v.goal[2]
+    # Set down, or low and already in the goal region (a basket's floor may stop it short of the goal
+    # point); a region's predicate can hold well above it, and dropped from there it bounces out.
+    if v.grasped and over_goal and (dz < 0.02 or (v.satisfied and dz < RELEASE_HEIGHT)):
+        return [Pose(v.eef, v.rot, OPEN)]
     if v.grasped and v.grip < 0.99:  # squeeze fully before lifting (a rim grasp slips otherwise)
         return [Pose(v.eef, v.rot, CLOSE)]
     if v.grasped and v.headroom < LIFT_HEADROOM:  # something hangs over it: slide out toward the robot first
