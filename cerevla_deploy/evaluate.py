@@ -29,8 +29,8 @@ from cerevla_data.execution.modes import MODES
 from cerevla_data.execution.sources import STAND_IN, describe, make_residual
 from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.rollout import Runner
-from cerevla_data.sim.tasks import TASKS
-from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.backends import check_task, make_env, parts
+from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_deploy.governed import GovernedEvaluator
@@ -57,18 +57,28 @@ class EvalConfig:
     h5: str | None
     h1: str | None
     governor: GovernorConfig
-    perception: str = PERCEPTION_DEFAULT
+    perception: str = PERCEPTION_DEFAULT  # the twin's view of the orange (LIBERO's view is the truth)
+    policy: str | None = None  # a LeRobot policy folder as the nominal (else the scripted stand-in)
+    device: str = "cpu"
 
 
 class _Worker:
     """One twin and runner (the tick step of `cerevla-deploy run`) per process."""
 
     def __init__(self, cfg: EvalConfig):
-        self.twin = Twin(cfg.task)
-        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor, perception=cfg.perception) if cfg.h5 else None
-        if evaluator is not None:
+        self.twin = make_env(cfg.task, **policy_env_options(cfg.policy, cfg.task))
+        evaluator = None
+        if cfg.h5:
+            evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor, perception=cfg.perception, task=cfg.task)
             evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
-        self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator, view=TwinView(self.twin, cfg.perception))
+        nominal = None
+        if cfg.policy:
+            from cerevla_models.nominal import LeRobotChunkPolicy
+
+            nominal = LeRobotChunkPolicy.from_pretrained(cfg.policy, 5, self.twin.task.instruction, cfg.device,
+                                                         action_dim=getattr(self.twin, "action_dim", 6))
+        view = None if is_libero_name(cfg.task) else TwinView(self.twin, cfg.perception)
+        self.runner = Runner(self.twin, cfg.residual, nominal=nominal, evaluator=evaluator, view=view)
 
     def run(self, mode: str, seed: int) -> dict:
         res = self.runner.run(seed, mode, record=True, record_expert=False)
@@ -82,10 +92,35 @@ class _Worker:
             "eef_jerk": eef_jerk_rms(log["eef_pos"], self.twin.control_dt),
             "span_s": execution_span(stamps),
             "command_jerk": command_jerk_proxy(log["action"]),
-            "accel_rms": acceleration_rms(self.twin.units.to_radians(log["state"]), stamps),
+            "accel_rms": acceleration_rms(_trajectory(self.twin, log["state"]), stamps),
             "overhead_ms": float(np.mean(overhead)) if overhead else None,
             "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
         }
+
+
+def policy_env_options(policy: str | None, task: str) -> dict:
+    """The cameras (and frame size) a LeRobot policy reads, for a LIBERO env to render: its
+    `observation.images.image` / `image2` features are LIBERO's agentview / wrist cameras."""
+    from cerevla_data.sim.libero.suites import is_libero_name
+
+    if not policy or not is_libero_name(task):
+        return {}
+    import json
+
+    try:
+        feats = json.loads((Path(policy) / "config.json").read_text())["input_features"]
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(policy, f"not a LeRobot policy folder (config.json: {err})") from None
+    names = {"observation.images.image": "agentview", "observation.images.image2": "eye_in_hand"}
+    cams = [(names[k], f["shape"]) for k, f in feats.items() if k in names]
+    return {"cameras": tuple(c for c, _ in cams), "image_size": int(cams[0][1][-2])} if cams else {}
+
+
+def _trajectory(env, states: np.ndarray) -> np.ndarray:
+    """What Table III's acceleration RMS differentiates: the twin's joints in radians; where the
+    state is an EEF pose (LIBERO), the EEF position in metres."""
+    units = getattr(env, "units", None)
+    return units.to_radians(states) if units is not None else states[:, :3]
 
 
 _worker: _Worker | None = None
@@ -147,17 +182,14 @@ def _modes(text: str) -> list[str]:
 
 def handle(args: argparse.Namespace) -> dict:
     modes = _modes(args.modes)
-    if args.task not in TASKS:
-        raise InputError(None, f"--task: unknown task {args.task!r}; known: {', '.join(sorted(TASKS))}")
+    check_task(args.task)
     if args.episodes < 1 or args.workers < 1:
         raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
     residual = None
     if any(MODES[m].residual for m in modes):
         if not args.residual:
             raise InputError(None, f"--modes {args.modes} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
-        from cerevla_data.sim.policies import Expert
-
-        residual = describe(make_residual(args.residual, Expert(Twin(args.task))))  # one line here, not in a worker
+        residual = describe(make_residual(args.residual, parts(make_env(args.task)).expert))  # one line here, not in a worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     if GOVERNED in modes and h5 is None:
         raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
@@ -167,10 +199,14 @@ def handle(args: argparse.Namespace) -> dict:
     config = _governor_config(args, thresholds)
     if any(math.isnan(v) for v in asdict(config).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
+    if args.policy_path is not None and not (args.policy_path / "config.json").is_file():
+        raise InputError(args.policy_path, "--policy.path: not a LeRobot policy folder (no config.json)")
+    perception = "truth" if is_libero_name(args.task) else check_source(args.perception)
     cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config,
-                     check_source(args.perception))
+                     perception, None if args.policy_path is None else str(args.policy_path), args.policy_device)
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
-        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config, perception=cfg.perception).h1_spec)
+        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config, perception=cfg.perception,
+                                                     task=cfg.task).h1_spec)
     local = anchor_metrics(args.labels, cfg.h5, config, thresholds) if args.labels is not None else None
 
     seeds = range(args.seed, args.seed + args.episodes)
@@ -179,8 +215,10 @@ def handle(args: argparse.Namespace) -> dict:
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
-        "nominal: the scripted VLA stand-in (`cerevla_data.sim.policies.ScriptedNominal`), planning from the robot's view",
-        f"perception: `{cfg.perception}`" + {"truth": " (a privileged STAND-IN: the simulator's orange position and grasp)",
+        f"nominal: LeRobot policy `{cfg.policy}`" if cfg.policy else
+        "nominal: the scripted VLA stand-in (stale, biased, noisy object estimate; chunks of 50, R = 5), planning from "
+        "the robot's view",
+        f"perception: `{cfg.perception}`" + {"truth": " (a privileged STAND-IN: the simulator's object state)",
                                              "estimator": " (the orange estimator on the twin's rendered cameras)"}.get(
             cfg.perception, " (a calibrated error model standing in for the rendered estimator)"),
     ]
@@ -190,6 +228,8 @@ def handle(args: argparse.Namespace) -> dict:
     if cfg.h5:
         setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}")
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5")
+    rates = episodes.group_by("mode").agg(pl.col("success").mean()).sort("mode")
+    summary.update(success=dict(rates.iter_rows()))  # per mode, 0-1 (the Table I columns are percent)
     summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
                    governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
@@ -213,6 +253,10 @@ def build() -> argparse.ArgumentParser:
                         "named stand-in) or error_model:FILE (a calibrated stand-in for the estimator)")
     p.add_argument("--residual", help=f"residual of the frr modes and cerevla: frr:DIR (a trained FRR) or {STAND_IN} "
                                       "(the privileged stand-in, named in the report)")
+    p.add_argument("--policy.path", dest="policy_path", type=Path,
+                   help="a LeRobot policy folder as the nominal VLA (e.g. SmolVLA or pi0.5 trained on LIBERO); "
+                        "default: the scripted stand-in")
+    p.add_argument("--policy.device", dest="policy_device", default="cpu", help="torch device of --policy.path")
     p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")
     d = GovernorConfig()
     p.add_argument("--governor.tau1", dest="tau1", type=float, help=f"H1 threshold (default {d.tau1})")

@@ -8,8 +8,8 @@ from typing import Any
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.execution.modes import SOURCE_MODES
+from cerevla_data.sim.backends import describe_tasks
 from cerevla_data.sim.view import PERCEPTION_DEFAULT
-from cerevla_data.sim.tasks import TASKS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "meta/cerevla.json). Needs the `deploy` extra.",
     )
     # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
-    p.add_argument("--task", default="so101_orange_basket", help=f"twin task ({', '.join(sorted(TASKS))})")
+    p.add_argument("--task", default="so101_orange_basket", help=f"task: {describe_tasks()}")
     p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(SOURCE_MODES)})")
     p.add_argument("--residual", metavar="SPEC",
                    help="residual of the frr modes: frr:DIR (a `cerevla-models train-frr` checkpoint: native FRR "
@@ -38,9 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "observation.environment_state / observation.perception read: estimator (the twin's rendered "
                         "cameras, default), truth (the simulator's, a named stand-in) or error_model:FILE")
     p.add_argument("--cameras", type=_names, default=(), metavar="NAMES",
-                   help="render these twin cameras into videos, e.g. front,wrist (default: none, state-only)")
+                   help="record these cameras as videos: the twin's front,wrist (rendered at --image-size); "
+                        "LIBERO's agentview,eye_in_hand (default: none, state-only)")
     p.add_argument("--image-size", type=_size, default=(640, 480), metavar="WxH",
-                   help="camera image size (default 640x480)")
+                   help="the twin's camera image size (default 640x480)")
     add_common(p)
     p.set_defaults(func=handle)
 

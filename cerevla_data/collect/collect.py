@@ -16,6 +16,7 @@ import shutil
 import tempfile
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -25,14 +26,14 @@ from tqdm import tqdm
 
 import cerevla_data
 from cerevla_data.atomic import write_json
-from cerevla_data.collect.writer import FPS, EpisodeWriter, features, lerobot_version, twin_cameras
+from cerevla_data.collect.writer import EpisodeWriter, features, layout_of, lerobot_version, twin_cameras
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
 from cerevla_data.execution.modes import MODES, SOURCE_MODES
 from cerevla_data.execution.sources import describe
+from cerevla_data.sim.backends import check_task, make_env
+from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.rollout import Runner
-from cerevla_data.sim.tasks import TASKS
-from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 
 SIDECAR = "meta/cerevla.json"
@@ -41,19 +42,18 @@ FORMAT = "cerevla.collect/1"
 SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras")
 
 
-def _spec(task: str, mode: str, seed: int, runner: Runner, cameras: Sequence[str] = (),
-          image_size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
+def _spec(task: str, mode: str, seed: int, runner: Runner, layout) -> dict[str, Any]:
     residual = describe(runner.residual) if MODES[mode].residual else None
+    # LIBERO's view reads the simulator's object state: its perception is the truth stand-in.
     spec = {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual,
-            "perception": runner.view.source}
-    if cameras:  # which twin cameras were rendered (from each frame's sim_state), at what size
-        spec["cameras"] = {"names": list(cameras), "width": image_size[0], "height": image_size[1]}
+            "perception": getattr(runner.view, "source", "truth")}
+    if layout.cameras:  # which cameras were recorded, at what size
+        spec["cameras"] = {"names": list(layout.cameras), "width": layout.image_size[0], "height": layout.image_size[1]}
     return spec
 
 
 def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int, residual: str | None) -> None:
-    if task not in TASKS:
-        raise InputError(None, f"unknown --task {task!r}; known: {', '.join(sorted(TASKS))}")
+    check_task(task)
     if mode not in SOURCE_MODES:
         raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(SOURCE_MODES)}")
     if MODES[mode].residual and not residual:
@@ -134,12 +134,12 @@ def _load_existing(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
     return meta
 
 
-def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[dict[str, Any]]) -> dict[str, Any]:
+def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[dict[str, Any]], fps: int) -> dict[str, Any]:
     return {
         **spec,
         "repo_id": repo_id,
         "instruction": instruction,
-        "fps": FPS,
+        "fps": fps,
         "episode_seed": "seed + episode_index",
         "action_precision": "float32 (executed as recorded)",
         "versions": {"cerevla": cerevla_data.__version__, "lerobot": lerobot_version(), "mujoco": version("mujoco")},
@@ -157,15 +157,23 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     started = time.perf_counter()
     _check_args(task, mode, episodes, seed, commit_every, residual)
     check_source(perception)
-    renderer = twin_cameras(cameras, image_size)
+    libero = is_libero_name(task)
+    renderer = None if libero else twin_cameras(cameras, image_size)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     _recover(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
-    twin = Twin(task)
-    runner = Runner(twin, residual if MODES[mode].residual else None, view=TwinView(twin, perception))
-    spec = _spec(task, mode, seed, runner, cameras, image_size)
+    env = make_env(task, **({"cameras": tuple(cameras)} if cameras and libero else {}))
+    layout = layout_of(env)
+    if libero:  # LIBERO renders its own cameras while it runs
+        if cameras and tuple(cameras) != layout.cameras:
+            raise InputError(None, f"--cameras: task {task!r} records {', '.join(layout.cameras) or 'no cameras'}")
+    elif cameras:  # the twin's are rendered afterwards from the recorded states
+        layout = replace(layout, cameras=tuple(cameras), image_size=tuple(image_size))
+    view = None if libero else TwinView(env, perception)
+    runner = Runner(env, residual if MODES[mode].residual else None, view=view)
+    spec = _spec(task, mode, seed, runner, layout)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:
         raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")
@@ -174,14 +182,14 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     before = len(done)
     repo_id = meta["repo_id"] if meta else f"cerevla/{out.name}"
 
-    instruction = twin.task.instruction
-    feats = features(twin.physics.state_size, CHUNK * 6, cameras, image_size)
+    instruction = env.task.instruction
+    feats = features(env.physics.state_size, CHUNK * layout.action_dim, layout)
     new_frames = 0
     with tqdm(total=episodes, initial=min(len(done), episodes), unit="episode", desc=f"collect {mode}",
               disable=None) as bar:
         for start in range(len(done), episodes, commit_every):
             with _staged(out, copy_existing=has_dataset) as root:
-                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats, renderer)
+                writer = EpisodeWriter(root, repo_id, None if has_dataset else feats, layout, renderer)
                 for i in range(start, min(start + commit_every, episodes)):
                     result = runner.run(seed + i, mode, record=True)
                     frames = writer.write(result, instruction)
@@ -190,7 +198,7 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
                     bar.update()
                     bar.set_postfix(success=f"{np.mean([e['success'] for e in done]):.2f}")
                 writer.finalize()
-                write_json(_sidecar(spec, repo_id, instruction, done), root / SIDECAR)
+                write_json(_sidecar(spec, repo_id, instruction, done, layout.fps), root / SIDECAR)
             has_dataset = True
 
     seconds = time.perf_counter() - started

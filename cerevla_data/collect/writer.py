@@ -8,6 +8,7 @@ it, and only `collect` needs it. Feature names are the first candidates of
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -26,41 +27,71 @@ ROBOT_TYPE = "so101_follower"
 XYZ = ["x", "y", "z"]
 
 
-def features(sim_state_size: int, expert_chunk_size: int, cameras: Sequence[str] = (),
-             image_size: tuple[int, int] = (640, 480)) -> dict[str, dict[str, Any]]:
-    """The LeRobot features dict: shapes are tuples, as LeRobot compares them with `==`.
-    Cameras are video features as `lerobot-record` writes them."""
+@dataclass(frozen=True)
+class Layout:
+    """What a backend's episodes record; the defaults are the SO-101 twin's."""
+
+    fps: int = FPS
+    robot_type: str = ROBOT_TYPE
+    action_names: tuple[str, ...] = ACTION_NAMES
+    state_names: tuple[str, ...] = ACTION_NAMES
+    env_state_names: tuple[str, ...] = tuple([f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ])
+    closure: bool = False  # record the relation's articulated-joint error (`observation.closure_error`)
+    perception: bool = True  # record the estimator's features (`observation.perception`): the twin's
+    cameras: tuple[str, ...] = ()  # `observation.images.<camera>` video features, as lerobot-record writes them
+    image_size: tuple[int, int] = (640, 480)  # width, height
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+
+def layout_of(env) -> Layout:
+    """The env's layout (a backend may define `dataset_layout()`), the twin's otherwise."""
+    make = getattr(env, "dataset_layout", None)
+    return make() if make is not None else Layout()
+
+
+def features(sim_state_size: int, expert_chunk_size: int, layout: Layout = Layout()) -> dict[str, dict[str, Any]]:
+    """The LeRobot features dict: shapes are tuples, as LeRobot compares them with `==`."""
 
     def f(dtype: str, size: int, names: list[str] | None = None) -> dict[str, Any]:
         return {"dtype": dtype, "shape": (size,), "names": names}
 
-    joints = list(ACTION_NAMES)
-    return {
-        "observation.state": f("float32", 6, joints),
-        "action": f("float32", 6, joints),
-        "action_nominal": f("float32", 6, joints),
-        "action_native": f("float32", 6, joints),
+    actions, dim = list(layout.action_names), layout.action_dim
+    feats = {
+        "observation.state": f("float32", len(layout.state_names), list(layout.state_names)),
+        "action": f("float32", dim, actions),
+        "action_nominal": f("float32", dim, actions),
+        "action_native": f("float32", dim, actions),
         "alpha": f("float32", 1),
         "plan_age": f("int64", 1),
         "chunk_id": f("int64", 1),
         "stage": f("int64", 1),
         "observation.eef_pos": f("float32", 3, XYZ),
-        "observation.environment_state": f("float32", 6, [f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ]),
-        "observation.perception": f("float32", len(PERCEPTION_NAMES), list(PERCEPTION_NAMES)),
+        "observation.environment_state": f("float32", len(layout.env_state_names), list(layout.env_state_names)),
         # float64 on purpose: the labeller restores this exact mjSTATE_INTEGRATION vector.
         "sim_state": f("float64", sim_state_size),
         "expert_chunk": f("float32", expert_chunk_size),
         "nominal_chunk": f("float32", expert_chunk_size),
         "seed": f("int64", 1),
         "next.success": f("bool", 1),
-        **{image_key(c): {"dtype": "video", "shape": (image_size[1], image_size[0], 3),
-                          "names": ["height", "width", "channels"]} for c in cameras},
     }
+    if layout.perception:
+        feats["observation.perception"] = f("float32", len(PERCEPTION_NAMES), list(PERCEPTION_NAMES))
+    if layout.closure:
+        feats["observation.closure_error"] = f("float32", 1)
+    w, h = layout.image_size
+    for cam in layout.cameras:
+        feats[image_key(cam)] = {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+    return feats
 
 
-def episode_frames(result: EpisodeResult, instruction: str, cameras=None) -> Iterator[dict[str, Any]]:
-    """`add_frame` dicts of one recorded episode, in the dtypes and shapes of `features`; with
-    `cameras` (a `TwinCameras`) each frame's images are rendered from its recorded sim_state."""
+def episode_frames(result: EpisodeResult, instruction: str, layout: Layout = Layout(),
+                   renderer=None) -> Iterator[dict[str, Any]]:
+    """`add_frame` dicts of one recorded episode, in the dtypes and shapes of `features`. Camera
+    frames come from the log when the backend rendered them (LIBERO), else `renderer` (the twin's
+    `TwinCameras`) renders them from each frame's recorded sim_state."""
     cols = result.log.arrays()
     n = len(cols["action"])
 
@@ -81,19 +112,26 @@ def episode_frames(result: EpisodeResult, instruction: str, cameras=None) -> Ite
         "stage": one("stage", np.int64),
         "observation.eef_pos": vec("eef_pos", np.float32),
         "observation.environment_state": vec("env_state", np.float32),
-        "observation.perception": vec("perception", np.float32),
         "sim_state": vec("sim_state", np.float64),
         "expert_chunk": vec("expert_chunk", np.float32),
         "nominal_chunk": vec("nominal_chunk", np.float32),
     }
+    if layout.perception:
+        per_frame["observation.perception"] = vec("perception", np.float32)
+    if layout.closure:
+        per_frame["observation.closure_error"] = one("closure_error", np.float32)
+    logged = [cam for cam in layout.cameras if f"image.{cam}" in cols]
+    for cam in logged:
+        per_frame[image_key(cam)] = cols[f"image.{cam}"]
+    rendered = renderer is not None and len(logged) < len(layout.cameras)
     seed = np.array([result.seed], np.int64)
     for t in range(n):
         frame = {k: v[t] for k, v in per_frame.items()}
         frame["seed"] = seed
         frame["next.success"] = np.array([result.success and t == n - 1])
         frame["task"] = instruction
-        if cameras is not None:
-            for name, image in cameras.render(per_frame["sim_state"][t]).items():
+        if rendered:
+            for name, image in renderer.render(per_frame["sim_state"][t]).items():
                 frame[image_key(name)] = image
         yield frame
 
@@ -135,17 +173,18 @@ def lerobot_version() -> str:
 
 class EpisodeWriter:
     """A write-mode LeRobotDataset: new (`create`) or appending to a finalized one (`resume`).
-    With `cameras` (a `TwinCameras`), frames carry rendered images, stored as videos."""
+    Camera frames are stored as videos; `renderer` renders the twin's from the recorded states."""
 
-    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None, cameras=None):
+    def __init__(self, root: Path, repo_id: str, feats: dict[str, dict[str, Any]] | None, layout: Layout = Layout(),
+                 renderer=None):
         cls = _lerobot_dataset()
-        self.cameras = cameras
+        self.layout, self.renderer = layout, renderer
         # Naming the video backend skips LeRobot's torchcodec probe (it does not load here).
         if feats is None:
             self.ds = cls.resume(repo_id, root=root, video_backend="pyav")
         else:
-            self.ds = cls.create(repo_id, fps=FPS, root=root, robot_type=ROBOT_TYPE, features=feats,
-                                 use_videos=cameras is not None, video_backend="pyav")
+            self.ds = cls.create(repo_id, fps=layout.fps, root=root, robot_type=layout.robot_type, features=feats,
+                                 use_videos=bool(layout.cameras), video_backend="pyav")
         # LeRobot's per-episode "Map" bars would clutter our episode bar; silenced after
         # construction, since loading metadata (resume) turns them back on.
         import datasets
@@ -154,7 +193,7 @@ class EpisodeWriter:
 
     def write(self, result: EpisodeResult, instruction: str) -> int:
         frames = 0
-        for frame in episode_frames(result, instruction, self.cameras):
+        for frame in episode_frames(result, instruction, self.layout, self.renderer):
             self.ds.add_frame(frame)
             frames += 1
         self.ds.save_episode()

@@ -167,13 +167,44 @@ class RolloutReplayer(Replayer):
         return rel
 
 
-# Kernel per task: MuJoCo twins use rollout; a backend whose controllers run in Python
-# (robosuite/LIBERO) registers `Replayer` or its own subclass with the same interface.
+class EnvReplayer(Replayer):
+    """The Python path through a backend env's own restore and control tick, for backends whose
+    controllers run in Python (LIBERO's OSC): the kernel interface of `Replayer`."""
+
+    def __init__(self, task: str, threads: int = 1):
+        from cerevla_data.sim.backends import make_env
+
+        self.env = make_env(task)
+        self.state_size = self.env.physics.state_size
+        self.threads = 1
+
+    def to_ctrl(self, actions: np.ndarray) -> np.ndarray:
+        """Actions as recorded (the env clips them as it did when they ran)."""
+        return np.asarray(actions, dtype=np.float64)
+
+    def _apply(self, state: np.ndarray, actions: np.ndarray) -> None:
+        self.env.physics.set_state(state)
+        for a in actions:
+            self.env.step(a)
+
+    def branch(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        self._apply(state, actions)
+        return self.env.relation()
+
+    def replay_from(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        self._apply(state, actions)
+        return self.env.physics.get_state()
+
+
+# Kernel per task: MuJoCo twins use rollout; LIBERO (robosuite's controllers run in Python)
+# replays through its env (`EnvReplayer`).
 KERNELS: dict[str, type[Replayer]] = {"so101_orange_basket": RolloutReplayer}
 
 
 def make_replayer(task: str, threads: int = 1) -> Replayer:
-    kernel = KERNELS.get(task, Replayer)
+    from cerevla_data.sim.libero.suites import is_libero_name
+
+    kernel = EnvReplayer if is_libero_name(task) else KERNELS.get(task, Replayer)
     if issubclass(kernel, RolloutReplayer) and not hasattr(mujoco.rollout, "Rollout"):
         kernel = Replayer  # MuJoCo before the threaded rollout API
     return kernel(task, threads)

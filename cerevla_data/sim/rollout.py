@@ -17,7 +17,8 @@ from cerevla_data.execution.modes import get_mode
 from cerevla_data.execution.safety import SafetyLayer
 from cerevla_data.execution.sources import make_residual
 from cerevla_data.execution.tick import Evaluator, ResidualSource, Tick, TickStep, shifted_plan
-from cerevla_data.sim.policies import ChunkPolicy, Expert, ScriptedNominal
+from cerevla_data.sim.backends import parts
+from cerevla_data.sim.policies import ChunkPolicy
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.view import TwinView
 
@@ -58,13 +59,14 @@ class Runner:
     def __init__(self, twin: Twin, residual: ResidualSource | str | None = None, nominal: ChunkPolicy | None = None,
                  evaluator: Evaluator | None = None, safety: SafetyLayer | None = None, view: TwinView | None = None,
                  shadow: bool = False):
-        self.twin = twin
-        self.expert = Expert(twin)
-        self.nominal = nominal or ScriptedNominal(twin)
+        self.twin = twin  # the twin or another backend's env (`cerevla_data.sim.backends`)
+        default = parts(twin)
+        self.expert = default.expert
+        self.nominal = nominal or default.nominal
         self.residual = make_residual(residual, self.expert) if isinstance(residual, str) else residual
         self.evaluator = evaluator
-        self.safety = safety or SafetyLayer.default()
-        self.view = view or TwinView()
+        self.safety = safety or default.safety
+        self.view = view or default.view
         self.shadow = shadow
 
     def step_for(self, mode: str) -> TickStep:
@@ -87,7 +89,9 @@ class Runner:
         chunk_id = -1
         while twin.tick < limit:
             obs = self.view(truth)
-            tick = step.decide(twin.tick, obs, step.propose(obs))
+            # The relation's articulated-joint error (0 on the twin), as the frames table records it.
+            extra = {"closure_error": float(np.float32(truth.closure_error))}
+            tick = step.decide(twin.tick, obs, step.propose(obs), extra)
             chunk_id += tick.replanned
             if log is not None:
                 self._record(log, obs, tick, chunk_id, step, record_expert)
@@ -110,6 +114,11 @@ class Runner:
         )
         if obs.perception is not None:
             columns["perception"] = obs.perception
+        if obs.sim is not None:
+            columns["closure_error"] = obs.sim.closure_error
+        images = getattr(self.twin, "recorded_images", None)  # a backend that renders cameras
+        if images is not None:
+            columns.update({f"image.{cam}": img for cam, img in images().items()})
         if record_expert:
             columns["expert_chunk"] = self.expert.chunk(obs).reshape(-1)
         log.add(**columns)

@@ -1,0 +1,238 @@
+"""Scripted skills for LIBERO's Panda: the poses that finish the active subgoal, read off a view.
+
+A skill is memoryless, like the twin's planner: each call reads where things are (`View`) and
+returns the remaining plan as EEF poses (position, orientation, gripper command). The expert
+gives it the true state; the nominal stand-in a stale, biased, noisy estimate of the object.
+Families: `pick` (top-down; by the rim for objects wider than the hand), `push` (flat objects
+pushed along the line to the goal), `articulate` (grasp a drawer handle from the front and pull
+or push it along the slide; push a knob's tab around its axis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+OPEN, CLOSE = -1.0, 1.0
+DOWN = np.array([0.0, 0.0, -1.0])
+TRAVEL_ABOVE = 0.22  # m: EEF height for carrying, above the lower of the object and its goal (clears the scene)
+CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
+HAND_WIDTH = 0.075  # widest grasp, m
+RIM_DEPTH = 0.015  # m below a rim the fingertips close
+RELEASE_HEIGHT = 0.05  # m above its goal point an object already in its goal region may be let go
+LIFT_HEADROOM = 0.12  # m of free space above a held object before it is lifted straight up
+GRASP_ROT_TOL = 0.05  # rad: close only once the hand is turned to the grasp (a tilted rim grasp slips)
+PUSH_GAP = 0.02  # m between a pushed object's edge and the fingers before the push
+OVERSHOOT = 0.025  # m a handle is moved past its goal before it is let go
+HANDLE_PITCH = np.radians(20)  # the hand meets a drawer handle from the front and this much above:
+# the Panda hand is ~0.2 m wide along its fingers, so level and upright it hits what stands below
+
+
+def frame(approach: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """EEF orientation with its z-axis along `approach` and the fingers closing along `fingers`
+    (robosuite's Panda EEF frame: columns [fingers, approach x fingers, approach])."""
+    a = approach / np.linalg.norm(approach)
+    f = fingers - a * (fingers @ a)
+    f /= np.linalg.norm(f)
+    return np.column_stack([f, np.cross(a, f), a])
+
+
+def rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-9:
+        return np.zeros(3)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if np.pi - angle < 1e-6:  # 180 degrees: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        return axis * angle
+    return w / (2.0 * np.sin(angle)) * angle
+
+
+def closest_fingers(rot: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """The hand is symmetric: of +-fingers, the one nearer the present finger axis."""
+    return fingers if fingers @ rot[:, 0] >= 0 else -fingers
+
+
+@dataclass(frozen=True)
+class Pose:
+    pos: np.ndarray
+    rot: np.ndarray
+    grip: float
+    tol: float = 0.01  # m: reached once within this (the plan moves on)
+
+
+@dataclass(frozen=True)
+class View:
+    """What a skill reads about the active subgoal (true state, or an estimate of it)."""
+
+    kind: str
+    eef: np.ndarray
+    rot: np.ndarray  # EEF orientation (3, 3)
+    grip: float  # the gripper's own command state: -1 open ... +1 closed
+    grasped: bool
+    touching: bool
+    obj: np.ndarray  # object origin, or the handle of the articulated part
+    goal: np.ndarray  # where `obj` should end
+    corners: np.ndarray  # (n, 3) corners of the object's collision boxes (place subgoals)
+    axis: np.ndarray | None = None  # articulated joint axis (world; a slide's points the opening way)
+    anchor: np.ndarray | None = None  # a point on that axis
+    slide: bool = True
+    closure: float = 0.0  # joint error (joint value minus goal)
+    satisfied: bool = False  # LIBERO's predicate of this subgoal holds
+    headroom: float = 1.0  # m of free space above the moved object
+    place_tol: float = 0.012  # m (xy) from the goal point within which the object may be let go
+
+    @property
+    def travel_z(self) -> float:
+        """Carrying height: above the table the object stands on (scenes differ: LIBERO-10's living room is low)."""
+        return float(min(self.corners[:, 2].min(), self.goal[2])) + TRAVEL_ABOVE
+
+
+def plan(v: View) -> list[Pose]:
+    if v.kind == "pick":
+        return pick(v)
+    if v.kind == "push":
+        return push(v)
+    return articulate(v) if v.slide else turn(v)
+
+
+def _rise(v: View, to: np.ndarray, z: float) -> list[Pose]:
+    """Go up first when the EEF is low and the next pose is elsewhere (no dragging through things)."""
+    if v.eef[2] < z - 0.03 and np.linalg.norm(to[:2] - v.eef[:2]) > 0.03:
+        return [Pose(np.array([v.eef[0], v.eef[1], z]), v.rot, v.grip, tol=0.03)]
+    return []
+
+
+def _descend(v: View, pos: np.ndarray, rot: np.ndarray, grip: float, height: float = CLEARANCE,
+             travel: float = 0.0) -> list[Pose]:
+    """Travel above `pos`, then straight down to it. Once the EEF is over it, the via pose above
+    is done (memoryless: read off the state, not remembered)."""
+    above = pos + [0, 0, height]
+    if np.linalg.norm(v.eef[:2] - pos[:2]) < 0.012 and v.eef[2] < above[2] + 0.015:
+        return [Pose(pos, rot, grip, tol=0.006)]
+    return _rise(v, above, max(above[2], travel)) + [Pose(above, rot, grip, tol=0.01), Pose(pos, rot, grip, tol=0.006)]
+
+
+# -- pick and place ----------------------------------------------------------------------
+def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
+    """(EEF position, orientation) that grasps the object: across its narrowest horizontal width,
+    or, wider than the hand, by the rim on the side facing the robot."""
+    c = v.corners
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    angles = np.linspace(0.0, np.pi, 12, endpoint=False)
+    dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+    widths = np.ptp(c @ dirs.T, axis=0)
+    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
+    if widths.min() <= HAND_WIDTH - 0.01:
+        fingers = dirs[np.argmin(widths)]
+        pos = centre - [0, 0, min(0.02, 0.5 * (hi[2] - lo[2]))]
+    else:  # by the rim: the edge towards the robot (-x), fingers across the wall
+        fingers = np.array([-1.0, 0.0, 0.0])
+        pos = np.array([c[:, 0].min() + 0.004, centre[1], hi[2] - RIM_DEPTH])
+    return pos, frame(DOWN, closest_fingers(v.rot, fingers))
+
+
+def pick(v: View) -> list[Pose]:
+    height = np.ptp(v.corners[:, 2])
+    # Once on the way down it may drift a little: twice the tolerance then, so it does not go back up.
+    lowering = v.obj[2] < v.travel_z - CLEARANCE
+    over_goal = np.linalg.norm(v.obj[:2] - v.goal[:2]) < v.place_tol * (2.0 if lowering else 1.0)
+    dz = v.obj[2] - v.goal[2]
+    # Set down, or low and already in the goal region (a basket's floor may stop it short of the goal
+    # point); a region's predicate can hold well above it, and dropped from there it bounces out.
+    if v.grasped and over_goal and (dz < 0.02 or (v.satisfied and dz < RELEASE_HEIGHT)):
+        return [Pose(v.eef, v.rot, OPEN)]
+    if v.grasped and v.grip < 0.99:  # squeeze fully before lifting (a rim grasp slips otherwise)
+        return [Pose(v.eef, v.rot, CLOSE)]
+    if v.grasped and v.headroom < LIFT_HEADROOM:  # something hangs over it: slide out toward the robot first
+        return [Pose(v.eef + [-0.05, 0.0, 0.005], v.rot, CLOSE, tol=0.01)]
+    if v.grasped:
+        offset = v.eef - v.obj  # carry: the EEF keeps its offset to the object
+        place = v.goal + offset + [0, 0, 0.01]
+        travel = max(v.travel_z, place[2] + CLEARANCE)
+        above = np.array([place[0], place[1], travel])
+        if over_goal:
+            return [Pose(place, v.rot, CLOSE, tol=0.006), Pose(place, v.rot, OPEN)]
+        return _rise(v, above, travel) + [Pose(above, v.rot, CLOSE, tol=0.015), Pose(place, v.rot, CLOSE, tol=0.006),
+                                          Pose(place, v.rot, OPEN)]
+    pos, rot = grasp_pose(v)
+    above = pos + [0, 0, max(CLEARANCE, height)]
+    if v.grip > 0.0 and np.linalg.norm(v.eef - pos) > 0.012 or v.grip > 0.95:
+        up = v.eef + [0, 0, 0.02]
+        return [Pose(up, v.rot, OPEN, tol=0.02)]  # closed on nothing, or missed: open up and retry
+    near = np.linalg.norm(v.eef - pos)
+    if near < 0.008 and np.linalg.norm(rotvec(rot @ v.rot.T)) < GRASP_ROT_TOL:
+        return [Pose(pos, rot, CLOSE)]
+    xy = np.linalg.norm(v.eef[:2] - pos[:2])
+    if xy < 0.01 and v.eef[2] < above[2] + 0.01:
+        return [Pose(pos, rot, OPEN, tol=0.006), Pose(pos, rot, CLOSE)]
+    return _rise(v, above, max(above[2], v.travel_z)) + [Pose(above, rot, OPEN, tol=0.008), Pose(pos, rot, OPEN, tol=0.006),
+                                                        Pose(pos, rot, CLOSE)]
+
+
+# -- push --------------------------------------------------------------------------------
+def push(v: View) -> list[Pose]:
+    """Closed hand behind the object on the line to the goal, then along that line."""
+    to_goal = v.goal[:2] - v.obj[:2]
+    dist = np.linalg.norm(to_goal)
+    u = np.append(to_goal / max(dist, 1e-9), 0.0)
+    reach = np.max(v.corners[:, :2] @ u[:2]) - v.obj[:2] @ u[:2]  # object edge beyond its origin, along u
+    z = v.corners[:, 2].max() + 0.005
+    behind = np.array([*(v.obj[:2] - u[:2] * (reach + PUSH_GAP)), z])
+    rot = frame(DOWN, closest_fingers(v.rot, np.array([-u[1], u[0], 0.0])))
+    rel = v.eef - behind
+    along, across = rel @ u, np.linalg.norm(rel[:2] - (rel @ u) * u[:2])
+    if across < 0.015 and -0.03 < along < PUSH_GAP + 0.01 and abs(rel[2]) < 0.02:
+        return [Pose(behind + u * (PUSH_GAP + min(dist, 0.04)), rot, CLOSE, tol=0.004)]
+    return _descend(v, behind, rot, CLOSE)
+
+
+# -- articulated -------------------------------------------------------------------------
+def articulate(v: View) -> list[Pose]:
+    """A drawer: grasp its handle from the front (fingers closing vertically), move it to the goal."""
+    out = v.goal - v.obj  # where the handle must go
+    face = v.axis  # the slide's opening direction: the handle's front, away from the cabinet
+    approach = -face * np.cos(HANDLE_PITCH) + DOWN * np.sin(HANDLE_PITCH)
+    bar = np.cross(face, [0.0, 0.0, 1.0])  # the handle bar's long axis (horizontal)
+    rot = frame(approach, closest_fingers(v.rot, np.cross(bar, approach)))
+    pre = v.obj - approach * 0.08
+    if v.satisfied:  # done: back off while letting go (the opening rear finger would push the face)
+        return [Pose(v.eef + face * 0.04, v.rot, OPEN, tol=0.01)]
+    if v.touching and v.grip > 0.9:  # holding the handle: take it to the goal
+        # Past the goal: letting go of the handle pushes it back a little (the rear finger opens onto the face).
+        return [Pose(v.goal + out / max(np.linalg.norm(out), 1e-9) * OVERSHOOT, rot, CLOSE, tol=0.004)]
+    rel = v.eef - v.obj
+    if np.linalg.norm(rel) < 0.008:
+        return [Pose(v.obj, rot, CLOSE)]
+    along = rel @ -approach  # on the approach line, between the pre-grasp pose and the handle
+    if v.grip < 0.0 and -0.01 < along < 0.09 and np.linalg.norm(rel + along * approach) < 0.012:
+        return [Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
+    return [Pose(pre, rot, OPEN, tol=0.008), Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
+
+
+def turn(v: View) -> list[Pose]:
+    """A knob: the closed hand pushes a tab tangentially around the axis until the goal angle.
+
+    Of the knob's outer geoms (tabs) it takes the one at hand, or else the one furthest from the
+    robot (+x): the arm cannot reach low near its own base.
+    """
+    radial = v.corners - v.anchor
+    radial -= np.outer(radial @ v.axis, v.axis)
+    dist = np.linalg.norm(radial, axis=1)
+    outer = np.nonzero(dist > 0.7 * dist.max())[0]
+    near = np.linalg.norm(v.corners[outer] - v.eef, axis=1)
+    # Keep pushing the tab at hand; otherwise take the one furthest from the robot.
+    k = outer[np.argmin(near)] if near.min() < 0.04 else outer[np.argmax(v.corners[outer, 0])]
+    tab, out = v.corners[k], radial[k] / dist[k]
+    tangent = np.cross(v.axis, out) * (-np.sign(v.closure) or 1.0)  # where the tab must go
+    contact = tab - tangent * 0.02 + [0, 0, 0.005]
+    rot = frame(DOWN, closest_fingers(v.rot, tangent))
+    rel = v.eef - contact
+    if v.satisfied:  # done: lift off the knob
+        return [Pose(v.eef + [0, 0, 0.05], v.rot, CLOSE, tol=0.01)]
+    if np.linalg.norm(rel) < 0.012 or (v.touching and rel @ tangent > -0.01):
+        return [Pose(contact + tangent * 0.03, rot, CLOSE, tol=0.004)]
+    return _descend(v, contact, rot, CLOSE)
