@@ -131,15 +131,29 @@ class OrangeEstimator:
         joints = np.asarray(joints, np.float64)
         if joints.shape != (6,) or not np.all(np.isfinite(joints)):
             raise InputError(None, f"joints must be 6 finite follower positions, got shape {joints.shape}")
+        return self.combine(*self.camera_estimates(self.blobs(images), joints))
+
+    def blobs(self, images: Mapping[str, np.ndarray]) -> dict[str, Blob | None]:
+        """Each calibrated camera's orange blob (None: no orange seen), every frame checked first."""
         frames = {name: self._checked(images, calib) for name, calib in self.config.cameras.items()}
-        grasp, gripper = self._forward(joints)  # grasp: where a held orange's centre is
+        return {name: self._blob(frame) for name, frame in frames.items()}
+
+    def camera_estimates(self, blobs: Mapping[str, Blob | None],
+                         joints: np.ndarray) -> tuple[dict[str, CameraEstimate | None], np.ndarray]:
+        """Each camera's estimate from its orange blob (None: no blob), and the point where a held
+        orange's centre is: the steps after segmentation (the error model feeds it ray-cast blobs)."""
+        grasp, gripper = self._forward(joints)
         lo, hi = self.config.held_gripper
         closed = lo <= joints[5] <= hi
         per_cam: dict[str, CameraEstimate | None] = {}
         for name, calib in self.config.cameras.items():
             pose = calib.pose if calib.parent == "base" else gripper.compose(calib.pose)
-            blob = self._blob(frames[name])
+            blob = blobs.get(name)
             per_cam[name] = None if blob is None else self._camera_estimate(blob, calib, pose, grasp if closed else None)
+        return per_cam, grasp
+
+    def combine(self, per_cam: Mapping[str, CameraEstimate | None], grasp: np.ndarray) -> OrangeEstimate:
+        """One estimate from the cameras': held when one sees the orange at the grasp point."""
         seen = {n: e for n, e in per_cam.items() if e is not None}
         if any(e.at_grasp for e in seen.values()):
             # Held: every camera that sees the orange sees it at the held point.
