@@ -5,7 +5,10 @@ perception source:
 - `estimator`: the orange estimator (`cerevla_data.perception`) on the twin's rendered front
   and wrist frames, with the twin's own camera calibrations: what the arm will have;
 - `truth`: the simulator's object position and grasp contact, a privileged stand-in for fast
-  state-only work that every table using it names.
+  state-only work that every table using it names;
+- `error_model:FILE`: no rendering: ray casts of the cameras' views through the estimator's own
+  steps plus the estimator's errors sampled from a calibrated model (`cerevla-data
+  calibrate-error-model`; `cerevla_data.sim.error_view`), a stand-in every table names.
 The twin's true observation rides along in `RobotObs.sim` for the expert and named stand-ins.
 """
 
@@ -16,7 +19,8 @@ import numpy as np
 from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.twin import Observation, Twin
 
-PERCEPTION_SOURCES = ("truth", "estimator")
+PERCEPTION_SOURCES = ("truth", "estimator", "error_model:FILE")
+ERROR_MODEL = "error_model"
 DEFAULT_IMAGE_SIZE = (320, 240)  # (width, height) rendered per camera for live perception
 
 
@@ -24,19 +28,28 @@ class TwinView:
     """`view(observation) -> RobotObs` for one perception source on one twin."""
 
     def __init__(self, twin: Twin | None = None, source: str = "truth", image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
-        if source not in PERCEPTION_SOURCES:
+        kind, _, path = source.partition(":")
+        if source not in PERCEPTION_SOURCES[:2] and not (kind == ERROR_MODEL and path):
             raise ValueError(f"unknown perception source {source!r}; known: {', '.join(PERCEPTION_SOURCES)}")
         if source != "truth" and twin is None:
-            raise ValueError("the estimator renders the twin's cameras: give the twin")
+            raise ValueError(f"perception source {kind} sees the twin's cameras: give the twin")
         self.twin, self.source, self.image_size = twin, source, tuple(image_size)
-        self._cameras = self._estimator = None
+        self._cameras = self._estimator = self._model = None
+        if kind == ERROR_MODEL:
+            from cerevla_data.sim.error_view import ErrorModelView
+
+            self._model = ErrorModelView(twin, path)
 
     def reset(self, seed: int) -> None:
-        """Start an episode (the view keeps no state across ticks)."""
+        """Start an episode (only the error model keeps state: its per-episode seed)."""
+        if self._model is not None:
+            self._model.reset(seed)
 
     def __call__(self, o: Observation) -> RobotObs:
         if self.source == "truth":
             return self._truth(o)
+        if self._model is not None:
+            return self._model(o)
         return self._estimated(o)
 
     def _truth(self, o: Observation) -> RobotObs:
@@ -55,12 +68,15 @@ class TwinView:
             self._cameras = TwinCameras(width=w, height=h, scene=self.twin.task.scene)
             self._estimator = OrangeEstimator(twin_perception_config(self._cameras, self.twin.task.scene))
         images = self._cameras.render(self.twin.physics.data)
-        est = self._estimator.estimate(images, o.joints)
-        raw = {**o.as_dict(), **images}
-        return RobotObs(o.joints.copy(), raw, o.eef_pos.copy(), self._estimator.env_state(est),
-                        self._estimator.stage(est), est.held, est.features(), o)
+        return perceived(o, self._estimator, self._estimator.estimate(images, o.joints), images)
 
     def close(self) -> None:
         if self._cameras is not None:
             self._cameras.close()
             self._cameras = None
+
+
+def perceived(o: Observation, estimator, est, images: dict | None = None) -> RobotObs:
+    """The RobotObs of an estimate (`OrangeEstimate` of `estimator`) at the twin's observation."""
+    return RobotObs(o.joints.copy(), {**o.as_dict(), **(images or {})}, o.eef_pos.copy(), estimator.env_state(est),
+                    estimator.stage(est), est.held, est.features(), o)

@@ -1,0 +1,81 @@
+"""The `error_model:FILE` perception source: the orange estimator's output without rendering.
+
+Per tick, from the twin's true state: the render model (`TwinCameras`, whose renderer is never
+created) is posed, each calibrated camera's view of the orange is ray-cast
+(`perception.raycast`), the views go through the estimator's own steps after segmentation, and
+the calibrated `ErrorModel` turns those camera estimates into what the rendered estimator
+reports (misses, errors, held-test disagreements), drawing from a generator seeded by the
+episode seed and the tick: the same episode gives the same perception, and a restored tick
+draws what it drew before. A stand-in for the rendered estimator that every table names.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cerevla_data.execution.observation import RobotObs
+from cerevla_data.perception.error_model import ErrorModel, read_error_model
+from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.raycast import MAX_SAMPLES, RayCaster, View
+from cerevla_data.sim.twin import Observation, Twin
+from cerevla_data.sim.view import perceived
+
+SALT = 0x0E770  # keeps these draws apart from every other stream seeded by the episode seed
+RESTING_BAND = 0.005  # m above the rest height that still counts as on the table
+
+
+def place(twin: Twin, o: Observation) -> str:
+    """Where the orange truly is (a situation class of PLACES): held (the jaws grasp it), in the
+    basket, resting on the table, or in the air (lifted, falling, pushed up)."""
+    if o.grasped:
+        return "held"
+    if twin.task.in_basket(twin.physics):
+        return "basket"
+    return "table" if o.env_state[2] < twin.task.scene.orange_radius + RESTING_BAND else "air"
+
+
+class Emulation:
+    """The estimator's camera estimates from ray-cast views on the twin's render model."""
+
+    def __init__(self, twin: Twin, estimator: OrangeEstimator, cameras=None, max_samples: int = MAX_SAMPLES):
+        from cerevla_data.sim.render import TwinCameras
+
+        cfg = estimator.config
+        sizes = {(c.width, c.height) for c in cfg.cameras.values()}
+        if len(sizes) != 1:
+            raise ValueError(f"the cameras have different image sizes {sorted(sizes)}")
+        (w, h), = sizes
+        self.twin, self.estimator = twin, estimator
+        self.cameras = cameras or TwinCameras(tuple(cfg.cameras), w, h, scene=twin.task.scene)
+        self.caster = RayCaster(self.cameras.model, cfg.cameras, cfg.orange_radius, max_samples)
+
+    def __call__(self, o: Observation, posed: bool = False) -> tuple[dict[str, View], dict, np.ndarray]:
+        """(views, camera estimates, held point) at the twin's present state; `posed`: the
+        render model already shows it (a `TwinCameras.render` just ran)."""
+        if not posed:
+            self.cameras.set_state(self.twin.physics.data)
+        views = self.caster.views(self.cameras.data)
+        per_cam, grasp = self.estimator.camera_estimates({n: v.blob for n, v in views.items()}, o.joints)
+        return views, per_cam, grasp
+
+
+class ErrorModelView:
+    """`TwinView(twin, "error_model:FILE")` dispatches here."""
+
+    def __init__(self, twin: Twin, path: str):
+        self.twin = twin
+        self.model: ErrorModel = read_error_model(path)
+        self.estimator = OrangeEstimator(self.model.config)
+        self.emulation = Emulation(twin, self.estimator, max_samples=self.model.max_samples)
+        self.seed = 0
+
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def __call__(self, o: Observation) -> RobotObs:
+        views, per_cam, grasp = self.emulation(o)
+        rng = np.random.default_rng([SALT, self.seed, self.twin.tick])
+        per_cam = self.model.perturb(per_cam, {n: v.fraction for n, v in views.items()}, place(self.twin, o),
+                                     o.env_state[:3], rng)
+        return perceived(o, self.estimator, self.estimator.combine(per_cam, grasp))
+
