@@ -8,7 +8,7 @@ from cerevla_data.cli.runner import build_parser, run
 from cerevla_data.gl import use_headless_gl
 
 # Subcommands in data-flow order; each module registers its own parser and handler.
-COMMANDS = ("info", "convert", "collect", "perceive", "anchors", "label", "twin_check")
+COMMANDS = ("info", "convert", "collect", "perceive", "calibrate_error_model", "anchors", "label", "twin_check")
 
 
 def main(argv: list[str] | None = None) -> int:

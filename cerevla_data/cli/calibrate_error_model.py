@@ -1,0 +1,49 @@
+"""`cerevla-data calibrate-error-model`: fit the estimator's error model on rendered twin episodes."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from cerevla_data.cli.collect import _names, _size
+from cerevla_data.cli.runner import add_common
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate-error-model",
+        help="measure the rendered orange estimator on twin episodes -> error_model.json "
+             "(perception source error_model:FILE)",
+        description="Run seeded twin episodes (seeds S..S+N-1 under each mode: expert, base and frr with the "
+        "noisy_expert stand-in) with the orange estimator on rendered front and wrist frames, record per tick its "
+        "camera estimates beside their ray-cast emulation, and fit the error model (misses, errors, held-test "
+        "disagreements per camera and situation class). Writes JSON atomically. Needs GL and the `perception` extra.",
+    )
+    p.add_argument("--episodes", type=int, default=10, metavar="N", help="episodes per mode (default 10)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode (default 0)")
+    p.add_argument("--out", required=True, type=Path, metavar="FILE", help="error model JSON to write")
+    p.add_argument("--modes", type=_names, default=("expert", "base", "frr"), metavar="MODES",
+                   help="execution modes to run (default expert,base,frr)")
+    p.add_argument("--image-size", type=_size, default=(320, 240), metavar="WxH",
+                   help="camera image size the estimator sees (default 320x240, as TwinView renders)")
+    p.add_argument("--resume", action="store_true", help="keep the episodes an interrupted run finished")
+    add_common(p)
+    p.set_defaults(func=handle)
+
+
+def handle(args: argparse.Namespace) -> dict[str, Any]:
+    from cerevla_data.errors import InputError
+    from cerevla_data.execution.modes import SOURCE_MODES
+    from cerevla_data.sim.error_calibration import calibrate
+
+    unknown = [m for m in args.modes if m not in SOURCE_MODES]
+    if unknown or not args.modes:
+        raise InputError(None, f"unknown mode(s) {', '.join(unknown) or '(none)'}; known: {', '.join(SOURCE_MODES)}")
+    s = calibrate(args.episodes, args.seed, args.out, args.modes, args.image_size, args.resume)
+    if not args.json:
+        print(f"wrote {s['out']}: {s['episodes']} episodes, {s['ticks']} ticks ({', '.join(s['modes'])}); rendered "
+              f"estimator median {s['rendered_median_err_mm']} mm, p95 {s['rendered_p95_err_mm']} mm, miss "
+              f"{s['rendered_miss_rate']:.1%}; emulation held agreement {s['emulation_held_agreement']:.1%} "
+              f"({s['seconds']:.0f} s)")
+    return s
