@@ -27,9 +27,11 @@ def config():
     return twin_perception_config(TwinCameras(width=320, height=240))
 
 
-def synthetic(config, n: int = 3000, p_drop: float = 0.0, sigma: float = 0.0, seed: int = 0) -> dict:
+def synthetic(config, n: int = 3000, p_drop: float = 0.0, sigma: float = 0.0, p_flip: float = 0.0,
+              seed: int = 0) -> dict:
     """Calibration records of oranges on the table in full view of both cameras, where the
-    rendered estimator misses with `p_drop` and errs by N(0, sigma) per axis from the emulation."""
+    rendered estimator misses with `p_drop`, errs by N(0, sigma) per axis from the emulation and
+    passes the held test where the emulation does not with `p_flip`."""
     rng = np.random.default_rng(seed)
     truth = np.column_stack([rng.uniform(0.18, 0.27, n), rng.uniform(-0.13, 0.05, n), np.full(n, 0.025)])
     rec = {"place": np.zeros(n, int), "truth": truth}
@@ -38,7 +40,7 @@ def synthetic(config, n: int = 3000, p_drop: float = 0.0, sigma: float = 0.0, se
         rec.update({f"{cam}.fraction": np.ones(n), f"{cam}.e_seen": np.ones(n, bool), f"{cam}.e_xyz": truth,
                     f"{cam}.e_conf": np.ones(n), f"{cam}.e_at": np.zeros(n, bool), f"{cam}.r_seen": seen,
                     f"{cam}.r_xyz": np.where(seen[:, None], truth + rng.normal(0, sigma, (n, 3)), np.nan),
-                    f"{cam}.r_conf": np.where(seen, 1.0, 0.0), f"{cam}.r_at": np.zeros(n, bool),
+                    f"{cam}.r_conf": np.where(seen, 1.0, 0.0), f"{cam}.r_at": seen & (rng.random(n) < p_flip),
                     f"{cam}.r_pixels": np.where(seen, 400.0, 0.0)})
     return rec
 
@@ -178,14 +180,24 @@ def test_loaded_model_reproduces_its_calibration_stats(config, tmp_path):
     rng = np.random.default_rng(1)
     e = CameraEstimate(np.zeros(3), 1.0, False, 400.0)
     n = 4000
-    out = [again.perturb({"front": e, "wrist": e}, {"front": 1.0, "wrist": 1.0}, "table", np.zeros(3), rng)["front"]
-           for _ in range(n)]
+    fractions = {"front": 1.0, "wrist": 1.0}
+    out = [again.perturb({"front": e, "wrist": e}, fractions, "table", np.zeros(3), False, rng)["front"] for _ in range(n)]
     seen = [x for x in out if x is not None]
     assert abs((n - len(seen)) / n - st.p_drop) < 4 * np.sqrt(st.p_drop * (1 - st.p_drop) / n)
     median_mm = np.median([np.linalg.norm(x.xyz) for x in seen]) * 1e3
     assert abs(median_mm - st.stats()["residual_median_mm"]) < 0.1 * st.stats()["residual_median_mm"]
     # sigma 3 mm per axis: the 3-D error's median is about 1.54 sigma
     assert 4.0 < median_mm < 5.3
+
+
+def test_held_test_disagreements_pass_only_with_the_gripper_closed(config):
+    model = ErrorModel(config).fit(synthetic(config, p_flip=0.5))
+    rng = np.random.default_rng(2)
+    e = CameraEstimate(np.zeros(3), 1.0, False, 400.0)
+    held = {closed: np.mean([model.perturb({"front": e, "wrist": e}, {"front": 1.0, "wrist": 1.0}, "table",
+                                           np.zeros(3), closed, rng)["front"].at_grasp for _ in range(2000)])
+            for closed in (False, True)}
+    assert held[False] == 0.0 and 0.45 < held[True] < 0.55
 
 
 @pytest.mark.parametrize("case", ["missing", "not_json", "format", "counts", "pool", "no_camera_class"])

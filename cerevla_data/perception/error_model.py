@@ -152,9 +152,10 @@ class ErrorModel:
 
     # -- sampling -------------------------------------------------------------------------
     def perturb(self, per_cam: Mapping[str, CameraEstimate | None], fractions: Mapping[str, float], place: str,
-                truth: np.ndarray, rng: np.random.Generator) -> dict[str, CameraEstimate | None]:
+                truth: np.ndarray, closed: bool, rng: np.random.Generator) -> dict[str, CameraEstimate | None]:
         """Emulated camera estimates (before the estimator combines them) -> sampled rendered ones.
-        Two uniform draws per camera, whatever happens, so a tick's draws never shift."""
+        `closed`: the gripper is in its holding range (the held test can pass only then). Two
+        uniform draws per camera, whatever happens, so a tick's draws never shift."""
         out = {}
         for cam in self.config.cameras:
             u_event, u_pick = rng.random(2)
@@ -167,14 +168,15 @@ class ErrorModel:
                 elif len(st.residual):
                     d = st.residual[int(u_pick * len(st.residual))]
                     out[cam] = CameraEstimate(e.xyz + d[:3], float(np.clip(e.confidence + d[3], self.config.min_confidence, 1.0)),
-                                              bool(e.at_grasp) != bool(d[4]), e.pixels)
+                                              closed and bool(e.at_grasp) != bool(d[4]), e.pixels)
                 else:
                     out[cam] = e
             else:
                 st = self.resolved(cam, place, vis, "unseen")
                 if u_event < st.p_add and len(st.added):
                     d = st.added[int(u_pick * len(st.added))]
-                    out[cam] = CameraEstimate(np.asarray(truth, np.float64) + d[:3], float(d[3]), bool(d[4]), float(d[5]))
+                    out[cam] = CameraEstimate(np.asarray(truth, np.float64) + d[:3], float(d[3]), closed and bool(d[4]),
+                                              float(d[5]))
                 else:
                     out[cam] = None
         return out

@@ -143,14 +143,18 @@ class OrangeEstimator:
         """Each camera's estimate from its orange blob (None: no blob), and the point where a held
         orange's centre is: the steps after segmentation (the error model feeds it ray-cast blobs)."""
         grasp, gripper = self._forward(joints)
-        lo, hi = self.config.held_gripper
-        closed = lo <= joints[5] <= hi
+        closed = self.closed(joints)
         per_cam: dict[str, CameraEstimate | None] = {}
         for name, calib in self.config.cameras.items():
             pose = calib.pose if calib.parent == "base" else gripper.compose(calib.pose)
             blob = blobs.get(name)
             per_cam[name] = None if blob is None else self._camera_estimate(blob, calib, pose, grasp if closed else None)
         return per_cam, grasp
+
+    def closed(self, joints: np.ndarray) -> bool:
+        """The gripper is in the range it holds the orange in (the held test runs only then)."""
+        lo, hi = self.config.held_gripper
+        return bool(lo <= joints[5] <= hi)
 
     def combine(self, per_cam: Mapping[str, CameraEstimate | None], grasp: np.ndarray) -> OrangeEstimate:
         """One estimate from the cameras': held when one sees the orange at the grasp point."""

@@ -76,6 +76,6 @@ class ErrorModelView:
         views, per_cam, grasp = self.emulation(o)
         rng = np.random.default_rng([SALT, self.seed, self.twin.tick])
         per_cam = self.model.perturb(per_cam, {n: v.fraction for n, v in views.items()}, place(self.twin, o),
-                                     o.env_state[:3], rng)
+                                     o.env_state[:3], self.estimator.closed(o.joints), rng)
         return perceived(o, self.estimator, self.estimator.combine(per_cam, grasp))
 
