@@ -230,7 +230,8 @@ def test_unknown_source_is_refused():
 
 
 def test_calibrate_cli_bad_input_is_one_line(tmp_path, capsys):
-    assert cli(["calibrate-error-model", "--episodes", "1", "--modes", "expert,nope", "--out", str(tmp_path / "e.json")]) == 2
+    out = str(tmp_path / "e.json")
+    assert cli(["calibrate-error-model", "--episodes", "1", "--modes", "expert,nope", "--out", out]) == 2
     err = capsys.readouterr().err.strip()
     assert "unknown mode(s) nope" in err and "\n" not in err
     assert cli(["calibrate-error-model", "--episodes", "0", "--out", str(tmp_path / "e.json")]) == 2

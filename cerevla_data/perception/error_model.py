@@ -89,8 +89,10 @@ class ClassStats:
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(path, f"classes.{where}: missing or malformed entry ({type(err).__name__}: {err})") from None
         n_seen, n_drop, n_unseen, n_add = counts
-        if min(counts) < 0 or n_drop > n_seen or n_add > n_unseen or not (np.isfinite(residual).all() and np.isfinite(added).all()):
-            raise InputError(path, f"classes.{where}: counts must satisfy 0 <= drops <= seen, 0 <= adds <= unseen; pools finite")
+        finite = np.isfinite(residual).all() and np.isfinite(added).all()
+        if min(counts) < 0 or n_drop > n_seen or n_add > n_unseen or not finite:
+            raise InputError(path, f"classes.{where}: counts must satisfy 0 <= drops <= seen, 0 <= adds <= unseen; "
+                             "pools finite")
         return cls(n_seen, n_drop, n_unseen, n_add, residual, added)
 
 
@@ -124,7 +126,8 @@ class ErrorModel:
             for p in (*PLACES, ANY):
                 at = every if p == ANY else place == PLACES.index(p)
                 for v in (*VISIBILITY, ANY):
-                    self.classes_[class_key(cam, p, v)] = self._class(records, cam, at & (every if v == ANY else vis == v))
+                    sel = at & (every if v == ANY else vis == v)
+                    self.classes_[class_key(cam, p, v)] = self._class(records, cam, sel)
         return self
 
     @staticmethod
@@ -167,8 +170,8 @@ class ErrorModel:
                     out[cam] = None
                 elif len(st.residual):
                     d = st.residual[int(u_pick * len(st.residual))]
-                    out[cam] = CameraEstimate(e.xyz + d[:3], float(np.clip(e.confidence + d[3], self.config.min_confidence, 1.0)),
-                                              closed and bool(e.at_grasp) != bool(d[4]), e.pixels)
+                    conf = float(np.clip(e.confidence + d[3], self.config.min_confidence, 1.0))
+                    out[cam] = CameraEstimate(e.xyz + d[:3], conf, closed and bool(e.at_grasp) != bool(d[4]), e.pixels)
                 else:
                     out[cam] = e
             else:

@@ -111,7 +111,8 @@ def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAU
     identity = _identity(modes, image_size, view)
     stamp = work / "config.json"
     if stamp.exists() and json.loads(stamp.read_text()) != identity:
-        raise InputError(work, "--resume: these shards were made with other modes, image size or cameras; rerun without --resume")
+        raise InputError(work, "--resume: these shards were made with other modes, image size or cameras; "
+                         "rerun without --resume")
     write_json(identity, stamp)
     runner = Runner(twin, RESIDUAL, view=view)
     jobs = [(m, s) for m in modes for s in range(seed, seed + episodes)]
