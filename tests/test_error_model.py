@@ -200,7 +200,8 @@ def test_held_test_disagreements_pass_only_with_the_gripper_closed(config):
     assert held[False] == 0.0 and 0.45 < held[True] < 0.55
 
 
-@pytest.mark.parametrize("case", ["missing", "not_json", "format", "counts", "pool", "no_camera_class"])
+@pytest.mark.parametrize("case", ["missing", "not_json", "format", "counts", "pool", "no_camera_class", "stats",
+                                  "samples"])
 def test_bad_model_file_is_one_clear_error(case, exact_file, tmp_path):
     doc = json.loads(exact_file.read_text())
     path = tmp_path / f"{case}.json"
@@ -214,6 +215,10 @@ def test_bad_model_file_is_one_clear_error(case, exact_file, tmp_path):
         doc["classes"]["front/table/whole"]["residual"] = [[0.0, "x"]]
     elif case == "no_camera_class":
         del doc["classes"]["wrist/*/*"]
+    elif case == "stats":
+        doc["classes"]["front/table/whole"]["n_drop"] += 1  # a miss the stats do not know
+    elif case == "samples":
+        del doc["emulation"]
     if case not in ("missing", "not_json"):
         path.write_text(json.dumps(doc))
     with pytest.raises(InputError) as err:

@@ -35,6 +35,7 @@ VISIBILITY = ("whole", "partial", "hidden")  # ray-cast visible fraction >= WHOL
 ANY = "*"
 MIN_EVENTS = 30  # calibration ticks a class needs before its own statistics are used
 MAX_POOL = 2000  # pool entries kept per class (evenly spaced over the calibration ticks)
+POOL_DECIMALS = 6  # metres: 1 um
 RESIDUAL_COLS = ("dx", "dy", "dz", "dconf", "flip_held_test")
 ADDED_COLS = ("dx", "dy", "dz", "conf", "at_grasp", "pixels")
 
@@ -70,15 +71,16 @@ class ClassStats:
         err = np.linalg.norm(self.residual[:, :3], axis=1) * 1e3 if len(self.residual) else np.zeros(0)
         out = {"n_seen": self.n_seen, "n_drop": self.n_drop, "p_drop": round(self.p_drop, 5),
                "n_unseen": self.n_unseen, "n_add": self.n_add, "p_add": round(self.p_add, 5),
-               "residual_median_mm": None, "residual_p95_mm": None, "held_test_flips": int(self.residual[:, 4].sum())}
-        if len(err):
+               "residual_median_mm": None, "residual_p95_mm": None, "held_test_flip_rate": None}
+        if len(err):  # of the pool the model samples from
+            out["held_test_flip_rate"] = round(float(self.residual[:, 4].mean()), 5)
             out["residual_median_mm"] = round(float(np.median(err)), 3)
             out["residual_p95_mm"] = round(float(np.percentile(err, 95)), 3)
         return out
 
     def to_dict(self) -> dict[str, Any]:
         return {"n_seen": self.n_seen, "n_drop": self.n_drop, "n_unseen": self.n_unseen, "n_add": self.n_add,
-                "residual": np.round(self.residual, 6).tolist(), "added": np.round(self.added, 6).tolist()}
+                "residual": self.residual.tolist(), "added": self.added.tolist()}
 
     @classmethod
     def from_dict(cls, d: Any, where: str, path) -> "ClassStats":
@@ -97,10 +99,11 @@ class ClassStats:
 
 
 def _pool(rows: np.ndarray, width: int) -> np.ndarray:
+    """At most MAX_POOL rows, rounded as the JSON keeps them (so stats survive a round trip)."""
     rows = np.asarray(rows, np.float64).reshape(-1, width)
     if len(rows) > MAX_POOL:
         rows = rows[np.linspace(0, len(rows) - 1, MAX_POOL).round().astype(int)]
-    return rows
+    return np.round(rows, POOL_DECIMALS)
 
 
 class ErrorModel:
@@ -212,6 +215,8 @@ class ErrorModel:
         missing = [class_key(c, ANY, ANY) for c in model.config.cameras if class_key(c, ANY, ANY) not in model.classes_]
         if missing:
             raise InputError(path, f"classes lack {', '.join(missing)} (every camera needs its overall class)")
+        if d.get("stats") != model.stats():
+            raise InputError(path, "its stats do not match its class tables (edited or damaged file)")
         return model
 
 
