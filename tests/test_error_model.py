@@ -190,6 +190,23 @@ def test_loaded_model_reproduces_its_calibration_stats(config, tmp_path):
     assert 4.0 < median_mm < 5.3
 
 
+def test_each_class_samples_around_the_reference_its_errors_are_smaller_from(config):
+    rec = synthetic(config, sigma=0.0005)
+    truth = rec["truth"]
+    rec["front.e_xyz"] = truth + [0.004, 0.0, 0.0]  # an emulation 4 mm off, rendered near the truth
+    rec["wrist.e_xyz"] = truth + [0.0, 0.006, 0.0]  # an emulation 6 mm off, rendered near it
+    rec["wrist.r_xyz"] = rec["wrist.e_xyz"] + np.random.default_rng(3).normal(0, 0.0005, truth.shape)
+    model = ErrorModel(config).fit(rec)
+    assert model.resolved("front", "table", "whole", "seen").reference == "truth"
+    assert model.resolved("wrist", "table", "whole", "seen").reference == "emulation"
+    emulated = {"front": CameraEstimate(np.array([0.204, 0.0, 0.025]), 1.0, False, 400.0),
+                "wrist": CameraEstimate(np.array([0.2, 0.006, 0.025]), 1.0, False, 400.0)}
+    out = model.perturb(emulated, {"front": 1.0, "wrist": 1.0}, "table", np.array([0.2, 0.0, 0.025]), False,
+                        np.random.default_rng(0))
+    np.testing.assert_allclose(out["front"].xyz, [0.2, 0.0, 0.025], atol=0.002)
+    np.testing.assert_allclose(out["wrist"].xyz, [0.2, 0.006, 0.025], atol=0.002)
+
+
 def test_held_test_disagreements_pass_only_with_the_gripper_closed(config):
     model = ErrorModel(config).fit(synthetic(config, p_flip=0.5))
     rng = np.random.default_rng(2)

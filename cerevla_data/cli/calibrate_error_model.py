@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="execution modes to run (default expert,base,frr)")
     p.add_argument("--image-size", type=_size, default=(320, 240), metavar="WxH",
                    help="camera image size the estimator sees (default 320x240, as TwinView renders)")
+    p.add_argument("--records", type=Path, metavar="FILE",
+                   help="also write the per-tick measurements (rendered beside emulated, Parquet)")
     p.add_argument("--resume", action="store_true", help="keep the episodes an interrupted run finished")
     add_common(p)
     p.set_defaults(func=handle)
@@ -40,7 +42,7 @@ def handle(args: argparse.Namespace) -> dict[str, Any]:
     unknown = [m for m in args.modes if m not in SOURCE_MODES]
     if unknown or not args.modes:
         raise InputError(None, f"unknown mode(s) {', '.join(unknown) or '(none)'}; known: {', '.join(SOURCE_MODES)}")
-    s = calibrate(args.episodes, args.seed, args.out, args.modes, args.image_size, args.resume)
+    s = calibrate(args.episodes, args.seed, args.out, args.modes, args.image_size, args.resume, args.records)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes, {s['ticks']} ticks ({', '.join(s['modes'])}); rendered "
               f"estimator median {s['rendered_median_err_mm']} mm, p95 {s['rendered_p95_err_mm']} mm, miss "

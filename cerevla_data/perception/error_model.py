@@ -6,8 +6,11 @@ basket floor, held test, confidence threshold, choice of camera). This model is 
 the rendered estimator departs from that emulation, measured per camera and situation class
 (`place/visibility`, e.g. `front/table/partial`) on calibration episodes:
 - `p_drop`: the emulation sees the orange, the rendered estimator does not (a miss);
-- `residual`: where both see it, (rendered - emulated) xyz, confidence, and whether the held
-  test disagrees: an empirical pool, sampled;
+- `residual`: where both see it, the rendered position's error from a reference, the
+  confidence error and whether the held test disagrees: an empirical pool, sampled. The
+  reference is the emulated position where the emulation explains the error (occlusion, the
+  held point), the truth where its own error is noise that a pool would only add to (a whole
+  orange on the table): per class, the one the rendered positions lie closer to (median);
 - `p_add` / `added`: the emulation sees nothing, the rendered estimator sees the orange (its
   error from the truth, confidence, held test, pixels).
 A class with fewer than MIN_EVENTS calibration ticks falls back to the camera's visibility class
@@ -37,6 +40,7 @@ MIN_EVENTS = 30  # calibration ticks a class needs before its own statistics are
 MAX_POOL = 2000  # pool entries kept per class (evenly spaced over the calibration ticks)
 POOL_DECIMALS = 6  # metres: 1 um
 RESIDUAL_COLS = ("dx", "dy", "dz", "dconf", "flip_held_test")
+REFERENCES = ("emulation", "truth")  # what a class's residual positions are relative to
 ADDED_COLS = ("dx", "dy", "dz", "conf", "at_grasp", "pixels")
 
 
@@ -58,6 +62,7 @@ class ClassStats:
     n_add: int  # ... of which the rendered estimator did
     residual: np.ndarray  # (m, 5) RESIDUAL_COLS
     added: np.ndarray  # (k, 6) ADDED_COLS
+    reference: str = "emulation"  # of the residual positions, one of REFERENCES
 
     @property
     def p_drop(self) -> float:
@@ -69,7 +74,7 @@ class ClassStats:
 
     def stats(self) -> dict[str, Any]:
         err = np.linalg.norm(self.residual[:, :3], axis=1) * 1e3 if len(self.residual) else np.zeros(0)
-        out = {"n_seen": self.n_seen, "n_drop": self.n_drop, "p_drop": round(self.p_drop, 5),
+        out = {"reference": self.reference, "n_seen": self.n_seen, "n_drop": self.n_drop, "p_drop": round(self.p_drop, 5),
                "n_unseen": self.n_unseen, "n_add": self.n_add, "p_add": round(self.p_add, 5),
                "residual_median_mm": None, "residual_p95_mm": None, "held_test_flip_rate": None}
         if len(err):  # of the pool the model samples from
@@ -80,7 +85,7 @@ class ClassStats:
 
     def to_dict(self) -> dict[str, Any]:
         return {"n_seen": self.n_seen, "n_drop": self.n_drop, "n_unseen": self.n_unseen, "n_add": self.n_add,
-                "residual": self.residual.tolist(), "added": self.added.tolist()}
+                "reference": self.reference, "residual": self.residual.tolist(), "added": self.added.tolist()}
 
     @classmethod
     def from_dict(cls, d: Any, where: str, path) -> "ClassStats":
@@ -88,6 +93,7 @@ class ClassStats:
             counts = [int(d[k]) for k in ("n_seen", "n_drop", "n_unseen", "n_add")]
             residual = np.asarray(d["residual"], np.float64).reshape(-1, len(RESIDUAL_COLS))
             added = np.asarray(d["added"], np.float64).reshape(-1, len(ADDED_COLS))
+            reference = str(d["reference"])
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(path, f"classes.{where}: missing or malformed entry ({type(err).__name__}: {err})") from None
         n_seen, n_drop, n_unseen, n_add = counts
@@ -95,7 +101,9 @@ class ClassStats:
         if min(counts) < 0 or n_drop > n_seen or n_add > n_unseen or not finite:
             raise InputError(path, f"classes.{where}: counts must satisfy 0 <= drops <= seen, 0 <= adds <= unseen; "
                              "pools finite")
-        return cls(n_seen, n_drop, n_unseen, n_add, residual, added)
+        if reference not in REFERENCES:
+            raise InputError(path, f"classes.{where}.reference is {reference!r}, expected one of {', '.join(REFERENCES)}")
+        return cls(n_seen, n_drop, n_unseen, n_add, residual, added, reference)
 
 
 def _pool(rows: np.ndarray, width: int) -> np.ndarray:
@@ -137,14 +145,17 @@ class ErrorModel:
     def _class(r: Mapping[str, np.ndarray], cam: str, sel: np.ndarray) -> ClassStats:
         e_seen, r_seen = r[f"{cam}.e_seen"].astype(bool), r[f"{cam}.r_seen"].astype(bool)
         both = sel & e_seen & r_seen
-        residual = np.column_stack([r[f"{cam}.r_xyz"][both] - r[f"{cam}.e_xyz"][both],
-                                    r[f"{cam}.r_conf"][both] - r[f"{cam}.e_conf"][both],
+        r_xyz = r[f"{cam}.r_xyz"][both]
+        errors = {"emulation": r_xyz - r[f"{cam}.e_xyz"][both], "truth": r_xyz - r["truth"][both]}
+        spread = {k: float(np.median(np.linalg.norm(v, axis=1))) if len(v) else 0.0 for k, v in errors.items()}
+        reference = "truth" if spread["truth"] < spread["emulation"] else "emulation"
+        residual = np.column_stack([errors[reference], r[f"{cam}.r_conf"][both] - r[f"{cam}.e_conf"][both],
                                     r[f"{cam}.r_at"][both] != r[f"{cam}.e_at"][both]])
         add = sel & ~e_seen & r_seen
         added = np.column_stack([r[f"{cam}.r_xyz"][add] - r["truth"][add], r[f"{cam}.r_conf"][add],
                                  r[f"{cam}.r_at"][add], r[f"{cam}.r_pixels"][add]])
         return ClassStats(int((sel & e_seen).sum()), int((sel & e_seen & ~r_seen).sum()), int((sel & ~e_seen).sum()),
-                          int(add.sum()), _pool(residual, len(RESIDUAL_COLS)), _pool(added, len(ADDED_COLS)))
+                          int(add.sum()), _pool(residual, len(RESIDUAL_COLS)), _pool(added, len(ADDED_COLS)), reference)
 
     def resolved(self, camera: str, place: str, vis: str, event: str) -> ClassStats:
         """The class's statistics for `event` ("seen": drops and residuals, "unseen": adds), or
@@ -174,7 +185,8 @@ class ErrorModel:
                 elif len(st.residual):
                     d = st.residual[int(u_pick * len(st.residual))]
                     conf = float(np.clip(e.confidence + d[3], self.config.min_confidence, 1.0))
-                    out[cam] = CameraEstimate(e.xyz + d[:3], conf, closed and bool(e.at_grasp) != bool(d[4]), e.pixels)
+                    base = e.xyz if st.reference == "emulation" else np.asarray(truth, np.float64)
+                    out[cam] = CameraEstimate(base + d[:3], conf, closed and bool(e.at_grasp) != bool(d[4]), e.pixels)
                 else:
                     out[cam] = e
             else:

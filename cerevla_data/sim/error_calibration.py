@@ -95,8 +95,9 @@ def _identity(modes, image_size, view: RecordingView) -> dict[str, Any]:
 
 
 def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAULT_IMAGE_SIZE,
-              resume: bool = False) -> dict[str, Any]:
-    """`episodes` seeds (seed, seed+1, ...) under each mode -> the error model at `out`."""
+              resume: bool = False, records_out: Path | None = None) -> dict[str, Any]:
+    """`episodes` seeds (seed, seed+1, ...) under each mode -> the error model at `out` (and the
+    per-tick measurements at `records_out`)."""
     if episodes < 1:
         raise InputError(None, f"--episodes must be at least 1, got {episodes}")
     t0 = time.perf_counter()
@@ -139,6 +140,8 @@ def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAU
                    "ticks": table.height, "episodes": episodes_meta, "figures": figures}
     calibration.pop("perception"), calibration.pop("max_samples")
     model = ErrorModel(view.estimator.config, calibration, identity["max_samples"]).fit(records(table))
+    if records_out is not None:
+        write_parquet(table.to_arrow(), records_out)
     write_error_model(model, out)
     shutil.rmtree(work)
     own = sum(1 for k, st in model.classes_.items() if ANY not in k and st.n_seen >= MIN_EVENTS)
