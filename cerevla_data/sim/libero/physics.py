@@ -141,7 +141,7 @@ class LiberoPhysics:
         return np.concatenate([m.body_pos[self._fixture_bodies], m.body_quat[self._fixture_bodies]], axis=1)
 
     def set_state(self, state: np.ndarray) -> None:
-        state = np.asarray(state, dtype=np.float64)
+        state = np.array(state, dtype=np.float64)  # a writeable copy: the MuJoCo LIBERO pins wants one
         if state.shape != (self.state_size,):
             raise ValueError(f"state has shape {state.shape}, this LIBERO task needs ({self.state_size},)")
         integration, gripper, goal_ori, timestep, fixtures = self.layout.split(state)
