@@ -92,7 +92,8 @@ def build_step(cfg, robot, explicit: set[str] = frozenset()):
         import cerevla_models  # noqa: F401  (registers learned H1 providers such as rssm:DIR)
         from cerevla_deploy.governed import GovernedEvaluator
 
-        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=governor_config(cfg.governor, explicit))
+        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=governor_config(cfg.governor, explicit),
+                                           gates=cfg.execution_mode.gates)
     nominal = make_nominal(cfg, robot)
     residual = make_residual(cfg, robot, nominal)
     safety = SafetyLayer.from_config(cfg.safety, use_degrees=robot.use_degrees)

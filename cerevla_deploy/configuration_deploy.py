@@ -20,7 +20,11 @@ from pathlib import Path
 import draccus
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.modes import MODES, ExecutionMode
+from cerevla_data.execution.future_rtc import FutureRTCConfig
+from cerevla_data.execution.modes import MODES, ExecutionMode, get_mode
+from cerevla_data.execution.planners import PlanningConfig, check_models
+from cerevla_data.execution.rtc import RTCConfig
+from cerevla_data.execution.vla_corrector import VLACorrectorConfig
 from cerevla_data.execution.safety import GRIPPER_MAX_STEP, MAX_STEP
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.residual import NoisyExpertConfig
@@ -193,7 +197,12 @@ class DeployConfig:
     governor: GovernorSection = field(default_factory=GovernorSection)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     log: LogConfig = field(default_factory=LogConfig)
-    mode: str = "base"  # an execution mode of cerevla_data.execution.modes (base, frequent, frr, frr_mod, cerevla, expert)
+    mode: str = "base"  # an execution mode of cerevla_data.execution.modes (base, frr, cerevla, vla_corrector, future_rtc@4, ...)
+    # Planning parameters of the comparison modes (defaults in their dataclasses; see cerevla_data.execution.planners)
+    delay: int = PlanningConfig.delay  # simulated inference delay of future_rtc / rtc, ticks (1..R)
+    vla_corrector: VLACorrectorConfig = field(default_factory=VLACorrectorConfig)
+    future_rtc: FutureRTCConfig = field(default_factory=FutureRTCConfig)
+    rtc: RTCConfig = field(default_factory=RTCConfig)
     h5: str | None = None  # H5 artifact (`cerevla-models fit-h5` -> DIR/h5.json)
     fps: float = 30.0
     max_ticks: int = 600
@@ -205,8 +214,12 @@ class DeployConfig:
     threads: int = 1
 
     @property
+    def planning(self) -> PlanningConfig:
+        return PlanningConfig(self.delay, self.vla_corrector, self.future_rtc, self.rtc)
+
+    @property
     def execution_mode(self) -> ExecutionMode:
-        return MODES[self.mode]
+        return get_mode(self.mode).configured(self.planning)
 
     @property
     def uses_evaluator(self) -> bool:
@@ -219,7 +232,7 @@ class DeployConfig:
         return isinstance(self.robot, SimRobotConfig)
 
     def validate(self) -> "DeployConfig":
-        if self.mode not in MODES:
+        if self.mode.partition("@")[0] not in MODES:
             raise InputError(None, f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if not (math.isfinite(self.fps) and self.fps > 0):
             raise InputError(None, f"--fps must be positive, got {self.fps}")
@@ -230,6 +243,7 @@ class DeployConfig:
             self.policy = ExpertPolicyConfig(replan_every=self.policy.replan_every)
         self._validate_policy()
         self._validate_residual()
+        self._validate_planning()
         if m.governed and not self.h5:
             raise InputError(None, f"--mode={self.mode} needs an H5 artifact: --h5=DIR/h5.json")
         if self.h5 and not Path(self.h5).is_file():
@@ -268,6 +282,12 @@ class DeployConfig:
                 raise InputError(None, "--residual.type=frr needs --residual.path=DIR")
             if not Path(r.path).exists():
                 raise InputError(r.path, "FRR checkpoint not found")
+
+    def _validate_planning(self) -> None:
+        m, r = self.execution_mode, self.policy.replan_every
+        if m.delay is not None and not 0 <= m.delay <= r:
+            raise InputError(None, f"--mode={self.mode}: the delay must lie in 0..R = {r} ticks, got {m.delay}")
+        check_models(m, self.planning)
 
     def _validate_safety(self) -> None:
         s = self.safety

@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cerevla_data.execution.modes import GATES
 from cerevla_data.execution.tick import TickInput
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
 from cerevla_data.labels.h1 import H1Provider, make_h1, relations
@@ -73,17 +74,18 @@ class GovernedEvaluator:
     """One per control loop; holds the rolling feature history and the H1 provider's belief."""
 
     def __init__(self, h5: H5Scorer, h1: H1Provider, config: GovernorConfig = GovernorConfig(),
-                 time_limit: int = TIME_LIMIT_TICKS):
+                 time_limit: int = TIME_LIMIT_TICKS, gates=GATES):
         self.h5, self.h1, self.config = h5, h1, config
-        self.governor = Governor(config)
+        self.governor = Governor(config, gates)  # gates: the eq:veto terms of the mode (Table II)
         self.features = OnlineFeatures(time_limit)
 
     @classmethod
     def load(cls, h5_path: str | Path, h1: str | H1Provider = "geometric",
-             config: GovernorConfig = GovernorConfig(), time_limit: int = TIME_LIMIT_TICKS) -> GovernedEvaluator:
+             config: GovernorConfig = GovernorConfig(), time_limit: int = TIME_LIMIT_TICKS,
+             gates=GATES) -> GovernedEvaluator:
         """From an `h5.json` (raises InputError naming the file) and an H1 spec or provider."""
         provider = make_h1(h1) if isinstance(h1, str) else h1
-        return cls(H5Scorer.load(h5_path), provider, config, time_limit)
+        return cls(H5Scorer.load(h5_path), provider, config, time_limit, gates)
 
     def reset(self) -> None:
         self.features.reset()

@@ -4,6 +4,13 @@
 
 with ``d = [||a_S - a_N||_2 > d_min]``. Recomputed every tick, no episode budget, no state.
 
+Gates (Table II). `gates` names the terms of eq:veto that apply; d always does. The full
+governor is all three (``cerevla``); the paper's component rows are ``h1_only`` =
+d * [q1 < tau1] * [||dr_CF|| >= delta] (H1 alone: its score and the size of the change it
+predicts, both from the one-step model), ``h5_only`` = d * [qK < tauK], and ``h1_h5`` =
+d * [q1 < tau1] * [qK < tauK] (the two consequence scores without the relation-change floor).
+A term that is left out is True, so the thresholds stay the chosen ones (no infinities).
+
 Non-finite inputs. A non-finite native action is never executed: the nominal action is
 returned, flagged. A non-finite evidence term (q1, qK or the relation change) is read as the
 worst case for the residual: q as -inf, ||dr_CF|| as +inf, so its gate fires and the decision
@@ -19,6 +26,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+
+from cerevla_data.execution.modes import CF, GATES, H1, H5
 
 RETAIN = "retain"
 VETO = "veto"
@@ -42,11 +51,21 @@ class Decision(NamedTuple):  # a tuple: ~5x cheaper to build per tick than a fro
     reason: str
 
 
-class Governor:
-    __slots__ = ("config", "_delta2", "_d_min2")
+def check_gates(gates) -> tuple[str, ...]:
+    gates = tuple(gates)
+    unknown = [g for g in gates if g not in GATES]
+    if unknown or len(set(gates)) != len(gates):
+        raise ValueError(f"gates must be distinct terms of {GATES}, got {gates}")
+    return gates
 
-    def __init__(self, config: GovernorConfig = GovernorConfig()):
+
+class Governor:
+    __slots__ = ("config", "gates", "_h1", "_h5", "_cf", "_delta2", "_d_min2")
+
+    def __init__(self, config: GovernorConfig = GovernorConfig(), gates=GATES):
         self.config = config
+        self.gates = check_gates(gates)
+        self._h1, self._h5, self._cf = H1 in self.gates, H5 in self.gates, CF in self.gates
         # squared thresholds: compare squared norms and skip a sqrt per tick
         self._delta2 = config.delta * abs(config.delta)
         self._d_min2 = config.d_min * abs(config.d_min)
@@ -61,14 +80,16 @@ class Governor:
             return Decision(True, a_nominal, NATIVE_NONFINITE)
         if gap2 <= self._d_min2:
             return Decision(False, a_native, NO_DIFFERENCE)
-        cf2 = float(np.dot(cf_relation_change, cf_relation_change))
-        finite = math.isfinite(q1) and math.isfinite(qK) and math.isfinite(cf2)
+        cf2 = float(np.dot(cf_relation_change, cf_relation_change)) if self._cf else 0.0
+        # only the terms that apply can make the evidence non-finite
+        finite = (not self._h1 or math.isfinite(q1)) and (not self._h5 or math.isfinite(qK)) and math.isfinite(cf2)
         if not finite:
             q1 = q1 if math.isfinite(q1) else -math.inf
             qK = qK if math.isfinite(qK) else -math.inf
             cf2 = cf2 if math.isfinite(cf2) else math.inf
         c = self.config
-        veto = q1 < c.tau1 and qK < c.tauK and cf2 >= self._delta2
+        veto = ((not self._h1 or q1 < c.tau1) and (not self._h5 or qK < c.tauK)
+                and (not self._cf or cf2 >= self._delta2))
         if finite:
             return Decision(veto, a_nominal if veto else a_native, VETO if veto else RETAIN)
         reason = VETO_NONFINITE_EVIDENCE if veto else RETAIN_NONFINITE_EVIDENCE
@@ -76,10 +97,17 @@ class Governor:
 
 
 def veto_mask(
-    config: GovernorConfig, q1: np.ndarray, qK: np.ndarray, cf_norm: np.ndarray, differs: np.ndarray | bool = True
+    config: GovernorConfig, q1: np.ndarray, qK: np.ndarray, cf_norm: np.ndarray, differs: np.ndarray | bool = True,
+    gates=GATES,
 ) -> np.ndarray:
-    """Vectorized `eq:veto` over many anchors, with the same non-finite reading as `decide`."""
-    q1 = np.where(np.isfinite(q1), q1, -np.inf)
-    qK = np.where(np.isfinite(qK), qK, -np.inf)
-    cf_norm = np.where(np.isfinite(cf_norm), cf_norm, np.inf)
-    return np.asarray(differs) & (q1 < config.tau1) & (qK < config.tauK) & (cf_norm >= config.delta)
+    """Vectorized `eq:veto` over many anchors (the terms in `gates`), with the same non-finite
+    reading as `decide`."""
+    gates = check_gates(gates)
+    veto = np.asarray(differs) & np.ones(np.shape(q1), dtype=bool)
+    if H1 in gates:
+        veto &= np.where(np.isfinite(q1), q1, -np.inf) < config.tau1
+    if H5 in gates:
+        veto &= np.where(np.isfinite(qK), qK, -np.inf) < config.tauK
+    if CF in gates:
+        veto &= np.where(np.isfinite(cf_norm), cf_norm, np.inf) >= config.delta
+    return veto

@@ -1,6 +1,7 @@
 """The one tick step of every execution mode, on the twin and on the arm:
 
-    observation -> nominal chunk (every R ticks) -> native a_S = a_N + alpha * delta (FRR)
+    observation -> nominal chunk (the mode's planning strategy: every R ticks, or on a trigger,
+    or from a delayed / predicted observation) -> native a_S = a_N + alpha * delta (FRR)
     -> evidence (H1, H5) -> governor (eq:veto, eq:governed_action) -> safety layer
 
 `TickStep.propose` makes the model calls (the deploy loop runs it under a deadline on a worker
@@ -26,6 +27,8 @@ import numpy as np
 
 from cerevla_data.execution.modes import ExecutionMode
 from cerevla_data.execution.observation import RobotObs
+from cerevla_data.execution.planners import make_planner
+from cerevla_data.execution.planning import TRIGGER, Plan
 from cerevla_data.execution.safety import SafetyLayer, SafetyResult
 
 
@@ -98,6 +101,7 @@ class Proposal:
     alpha: Any
     chunk_ms: float
     residual_ms: float
+    plan: Plan | None = None  # the planning strategy's outcome (installed by `decide`)
 
 
 @dataclass
@@ -117,6 +121,7 @@ class Tick:
     decision: Any  # the evaluator's decision, None when it did not run or failed
     safety: SafetyResult
     timings: dict[str, float]
+    plan_reason: str | None = None  # why a chunk was planned this tick (schedule, first, trigger)
 
     @property
     def a_native_executable(self) -> np.ndarray:
@@ -149,12 +154,13 @@ class TickStep:
         self.residual = residual if mode.residual else None
         self.evaluator = evaluator if mode.evaluated else None
         self.replan_every = mode.replan_every or replan_every
+        self.planner = make_planner(mode, nominal, self.replan_every)
         self.counts: dict[str, int] = {}
         self.first_evaluator_error: str | None = None
         self.reset(0)
 
     def reset(self, seed: int) -> None:
-        for part in (self.nominal, self.residual):
+        for part in (self.nominal, self.residual, self.planner):
             if part is not None:
                 part.reset(seed)
         if self.evaluator is not None:
@@ -162,25 +168,27 @@ class TickStep:
         self.chunk: np.ndarray | None = None
         self.age = 0
         self.counts = dict.fromkeys(("replans", "vetoes", "shadow_vetoes", "nonfinite_nominal", "nonfinite_native",
-                                     "evaluator_errors"), 0)
+                                     "evaluator_errors", "triggers"), 0)
         self.first_evaluator_error = None
         self.safety.counts = dict.fromkeys(self.safety.counts, 0)
         self._scored = False
 
     # -------------------------------------------------------------------------------- models
     def propose(self, obs: RobotObs) -> Proposal:
-        """The nominal chunk when one is due, then the residual's proposal. Changes no state."""
+        """The nominal chunk when the planning strategy asks for one, then the residual's
+        proposal. Changes no state (the strategy's outcome is installed by `decide`)."""
         t0 = time.perf_counter()
-        replanned = self.chunk is None or self.age >= min(self.replan_every, len(self.chunk))
+        plan = self.planner.propose(obs, self.chunk, self.age)
+        replanned = plan.chunk is not None
         chunk, age = self.chunk, self.age
         if replanned:
-            chunk, age = np.asarray(self.nominal.chunk(obs), dtype=np.float64), 0
+            chunk, age = np.asarray(plan.chunk, dtype=np.float64), 0
             if chunk.ndim != 2 or chunk.shape[1] != len(obs.state) or len(chunk) == 0:
                 raise ValueError(f"nominal chunk must have shape (T, {len(obs.state)}), got {chunk.shape}")
         t1 = time.perf_counter()
         delta, alpha = (None, 0.0) if self.residual is None else self.residual.propose(obs, chunk, age)
         t2 = time.perf_counter()
-        return Proposal(chunk, replanned, delta, alpha, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+        return Proposal(chunk, replanned, delta, alpha, (t1 - t0) * 1e3, (t2 - t1) * 1e3, plan)
 
     # ------------------------------------------------------------------------------ decision
     def decide(self, index: int, obs: RobotObs, p: Proposal, extra: Mapping[str, Any] | None = None) -> Tick:
@@ -189,23 +197,30 @@ class TickStep:
         if p.replanned:
             self.chunk, self.age = p.chunk, 0
             self.counts["replans"] += 1
+        reason = None
+        if p.plan is not None:
+            self.planner.commit(p.plan, obs)
+            reason = p.plan.reason
+            self.counts["triggers"] += reason == TRIGGER
         age = self.age
         present = np.asarray(obs.state, dtype=np.float64)
         a_nom, a_nat, alpha = self._nominal_and_native(present, p, age)
         t1 = time.perf_counter()
         decision = self._evidence(index, obs, a_nom, a_nat, alpha, age, extra)
         t2 = time.perf_counter()
-        veto, a_gov, reason = self._govern(decision, a_nom, a_nat)
+        veto, a_gov, why = self._govern(decision, a_nom, a_nat)
         res = self.safety.filter(a_gov, a_nom, present)
         t3 = time.perf_counter()
         self.age += 1
         timings = {"chunk_ms": p.chunk_ms, "residual_ms": p.residual_ms, "native_ms": (t1 - t0) * 1e3,
                    "evaluator_ms": (t2 - t1) * 1e3, "governor_safety_ms": (t3 - t2) * 1e3}
-        return Tick(index, age, p.replanned, a_nom, a_nat, a_gov, as_recorded(res.action), alpha, veto, reason,
-                    decision, res, timings)
+        return Tick(index, age, p.replanned, a_nom, a_nat, a_gov, as_recorded(res.action), alpha, veto, why,
+                    decision, res, timings, reason)
 
     def executed(self, action: np.ndarray) -> None:
-        """The action actually sent this tick (the evaluator's recurrent H1 belief advances on it)."""
+        """The action actually sent this tick (the evaluator's recurrent H1 belief and the
+        planning strategy's history advance on it)."""
+        self.planner.executed(action)
         if self.evaluator is not None and self._scored:
             self.evaluator.record_executed(action)
 

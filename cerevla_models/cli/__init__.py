@@ -7,11 +7,12 @@ import importlib
 from cerevla_data.cli.runner import build_parser, run
 
 # Subcommands in data-flow order; each module registers its own parser and handler.
-COMMANDS = ("fit_h5", "choose_thresholds", "train_frr", "train_rssm", "train_nominal")
+COMMANDS = ("fit_h5", "choose_thresholds", "train_frr", "train_rssm", "train_nominal", "train_dynamics",
+            "train_handoff")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser("cerevla-models", "Fit H5, choose governor thresholds, train FRR / RSSM / nominal models.")
+    parser = build_parser("cerevla-models", "Fit H5, choose governor thresholds, train FRR / RSSM / nominal / peer models.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         try:

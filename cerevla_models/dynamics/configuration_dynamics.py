@@ -1,0 +1,21 @@
+"""Configuration of VLA-Corrector's dynamics model f (a typed dataclass, `config.json`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from cerevla_data.execution.vla_corrector import Z_DIM
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    z_dim: int = Z_DIM  # grasp point (3), gripper (1), perceived object (3)
+    action_dim: int = 6
+    k: int = 10  # the prediction is due k ticks later (the original's --safety_k=10)
+    width: int = 128  # residual MLP width (the original: 1024..4096 on SigLIP tokens)
+    blocks: int = 2
+    action_embed_dim: int = 32
+    # training loss: "cosine" (the original's published training command, --train-loss-type
+    # cosine) or "both" (MSE + cosine_weight * cosine, its script default)
+    loss: str = "cosine"
+    cosine_weight: float = 1.0

@@ -1,0 +1,52 @@
+"""VLA-Corrector's dynamics model f(z_t, a_t) -> dz (the change k ticks later), as the original's
+per-token residual MLP (`SiglipResidualMLP`) on a single low-dimensional token: the action is
+embedded and concatenated to the token, projected, passed through pre-norm residual blocks
+(LayerNorm -> Linear -> SiLU -> Linear, plus the input), normalized and projected out.
+
+Inputs and output are standardized with the training statistics (`normalization.json`): z and a
+by their mean and spread, dz by its spread (`dz_scale`), the units the cosine is taken in.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
+
+STAT_KEYS = ("z_mean", "z_std", "a_mean", "a_std", "dz_scale")
+
+
+class _Block(nn.Module):
+    def __init__(self, width: int):
+        super().__init__()
+        self.norm, self.fc1, self.fc2 = nn.LayerNorm(width), nn.Linear(width, width), nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.fc2(nn.functional.silu(self.fc1(self.norm(x))))
+
+
+class DynamicsModel(nn.Module):
+    def __init__(self, cfg: DynamicsConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.action_proj = nn.Linear(cfg.action_dim, cfg.action_embed_dim)
+        self.in_proj = nn.Linear(cfg.z_dim + cfg.action_embed_dim, cfg.width)
+        self.blocks = nn.ModuleList([_Block(cfg.width) for _ in range(cfg.blocks)])
+        self.out_norm = nn.LayerNorm(cfg.width)
+        self.out_proj = nn.Linear(cfg.width, cfg.z_dim)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Standardized z (B, z_dim) and a (B, action_dim) -> dz / dz_scale (B, z_dim)."""
+        x = self.in_proj(torch.cat([z, self.action_proj(a)], dim=-1))
+        for block in self.blocks:
+            x = block(x)
+        return self.out_proj(self.out_norm(x))
+
+
+def cosine_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return 1.0 - nn.functional.cosine_similarity(pred, target, dim=-1).mean()

@@ -1,0 +1,68 @@
+"""FutureRTC's handoff predictor (`cerevla-models train-handoff`), found by the spec `handoff:DIR`
+(entry point group `cerevla.planning_models`; importing this package registers it too)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cerevla_data.execution.future_rtc import handoff_inputs, right_aligned
+from cerevla_data.execution.observation import RobotObs
+from cerevla_data.execution.planning import register_model
+from cerevla_data.sim.tasks.base import PLACE
+from cerevla_models.handoff.configuration_handoff import HandoffConfig
+from cerevla_models.handoff.modeling_handoff import STAT_KEYS, HandoffModel
+from cerevla_models.small_models import load_pretrained, save_pretrained
+
+
+class HandoffPredictor:
+    """For `cerevla_data.execution.future_rtc.FutureRTCPlanner`: the observation at the handoff."""
+
+    def __init__(self, model: HandoffModel, stats: dict[str, np.ndarray], path: str | None = None):
+        self.model, self.stats, self.path = model.eval(), stats, path
+        self.cfg = model.cfg
+        self.max_delay = self.cfg.max_delay
+
+    @classmethod
+    def load(cls, path: str | Path) -> "HandoffPredictor":
+        model, _, stats = load_pretrained(path, HandoffConfig, HandoffModel, STAT_KEYS, "handoff")
+        return cls(model, stats, str(path))
+
+    def save(self, out: Path) -> None:
+        save_pretrained(out, self.model, self.cfg, self.stats)
+
+    def predict(self, stale: RobotObs, committed: np.ndarray, delay: int):
+        """(joints, grasp point or None, object or None) at the handoff, from the stale
+        observation and the d committed goal positions (d, J)."""
+        c, s = self.cfg, self.stats
+        state = np.asarray(stale.state, dtype=np.float64)[None]
+        buf = right_aligned(np.asarray(committed, dtype=np.float64), c.max_delay, c.joints)[None]
+        eef = None if stale.eef_pos is None else np.asarray(stale.eef_pos, dtype=np.float64)[None]
+        obj = None if stale.env_state is None else np.asarray(stale.env_state, dtype=np.float64)[None, :3]
+        place = np.array([stale.stage == PLACE])
+        robot, objects, proxy = handoff_inputs(state, buf, np.array([delay]), c.max_delay, eef, obj, place)
+        r = torch.as_tensor((robot - s["robot_mean"]) / s["robot_std"], dtype=torch.float32)
+        with torch.no_grad():
+            out_r = self.model.robot(r)[0].double().numpy()
+            out_o = None
+            if objects is not None:
+                o = torch.as_tensor((np.nan_to_num(objects) - s["object_mean"]) / s["object_std"], dtype=torch.float32)
+                out_o = self.model.object(o)[0].double().numpy()
+        scale = s["target_scale"]
+        j = c.joints
+        joints = proxy[0] + out_r[:j] * scale[:j]
+        eef_hat = None if eef is None else eef[0] + out_r[j:] * scale[j:j + 3]
+        obj_hat = None if out_o is None else obj[0] + out_o * scale[j + 3:]  # NaN stays NaN (unseen)
+        return joints, eef_hat, obj_hat
+
+
+def from_spec(arg: str) -> HandoffPredictor:
+    """Entry point `handoff`: `handoff:DIR`."""
+    return HandoffPredictor.load(arg)
+
+
+register_model("handoff", from_spec)
+
+__all__ = ["HandoffConfig", "HandoffModel", "HandoffPredictor", "from_spec"]

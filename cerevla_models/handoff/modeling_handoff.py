@@ -1,0 +1,37 @@
+"""FutureRTC's handoff predictor for a joint-space arm: two small MLPs (2 x 128, SiLU, as the
+original's `FullStateResidualMLP`) on standardized `handoff_inputs`.
+
+- robot head: the residual of the joints at the handoff from the proxy (the last committed goal),
+  and the change of the grasp point since the stale observation;
+- object head: the change of the perceived object since the stale observation.
+Targets are divided by one spread per group (arm joints, gripper, grasp point, object), as the
+original divides by one std per position / rotation / gripper group.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cerevla_models.handoff.configuration_handoff import HandoffConfig
+
+STAT_KEYS = ("robot_mean", "robot_std", "object_mean", "object_std", "target_scale")
+
+
+def mlp(inputs: int, hidden: int, layers: int, outputs: int) -> nn.Sequential:
+    parts: list[nn.Module] = []
+    for i in range(layers):
+        parts += [nn.Linear(inputs if i == 0 else hidden, hidden), nn.SiLU()]
+    return nn.Sequential(*parts, nn.Linear(hidden, outputs))
+
+
+class HandoffModel(nn.Module):
+    def __init__(self, cfg: HandoffConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.robot = mlp(cfg.robot_features, cfg.hidden, cfg.layers, cfg.joints + 3)
+        self.object = mlp(cfg.object_features, cfg.hidden, cfg.layers, 3)
+
+    def forward(self, robot: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
+        """Standardized features -> scaled (joint residual, grasp-point change, object change)."""
+        return torch.cat([self.robot(robot), self.object(objects)], dim=-1)

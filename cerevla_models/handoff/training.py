@@ -1,0 +1,74 @@
+"""frames table -> (stale tick t - d, committed actions t - d .. t - 1, handoff tick t) samples for
+every d in 1..max_delay within episodes -> a seeded fit of the handoff predictor.
+
+The committed actions are the executed `action` rows (the previous chunk's rows up to the
+safety layer's clipping); stale joints, grasp point and perceived object come from the same
+columns the robot has. Samples whose object is non-finite (unseen) are dropped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import torch
+
+from cerevla_data.errors import InputError
+from cerevla_data.execution.future_rtc import handoff_inputs
+from cerevla_data.sim.tasks.base import PLACE
+from cerevla_models.dynamics.training import episode_pairs, matrices
+from cerevla_models.handoff.configuration_handoff import HandoffConfig
+from cerevla_models.handoff.modeling_handoff import HandoffModel
+from cerevla_models.small_models import FitConfig, FitResult, fit, spread
+
+
+def group_scale(target: np.ndarray, joints: int) -> np.ndarray:
+    """One spread per group: arm joints, gripper, grasp point (3), object (3)."""
+    groups = [range(joints - 1), range(joints - 1, joints), range(joints, joints + 3), range(joints + 3, joints + 6)]
+    scale = np.empty(target.shape[1])
+    for g in groups:
+        scale[list(g)] = max(float(target[:, list(g)].std()), 1e-6)
+    return scale
+
+
+def prepare(frames: pl.DataFrame, cfg: HandoffConfig, path=None) -> dict[str, np.ndarray]:
+    if "stage" not in frames.columns:
+        raise InputError(path, "needs the frames column 'stage'")
+    frames = frames.sort("episode_index", "frame_index")
+    m = matrices(frames, ("state", "eef_pos", "env_state", "action"), path)
+    if m["state"].shape[1] != cfg.joints:
+        raise InputError(path, f"state has {m['state'].shape[1]} components, expected {cfg.joints}")
+    episode = frames.get_column("episode_index").to_numpy()
+    place = frames.get_column("stage").to_numpy() == PLACE
+    parts: dict[str, list[np.ndarray]] = {"robot": [], "objects": [], "target": []}
+    for d in range(1, cfg.max_delay + 1):
+        s, t = episode_pairs(episode, d)
+        committed = np.zeros((len(s), cfg.max_delay, cfg.joints))
+        for j in range(d):  # committed rows s .. s + d - 1, right-aligned
+            committed[:, cfg.max_delay - d + j] = m["action"][s + j]
+        robot, objects, proxy = handoff_inputs(m["state"][s], committed, np.full(len(s), d), cfg.max_delay,
+                                               m["eef_pos"][s], m["env_state"][s, :3], place[s])
+        target = np.concatenate([m["state"][t] - proxy, m["eef_pos"][t] - m["eef_pos"][s],
+                                 m["env_state"][t, :3] - m["env_state"][s, :3]], axis=1)
+        keep = np.isfinite(objects).all(1) & np.isfinite(target).all(1)
+        for name, value in (("robot", robot), ("objects", objects), ("target", target)):
+            parts[name].append(value[keep])
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    if len(data["target"]) == 0:
+        raise InputError(path, "no finite (stale, handoff) pair within an episode")
+    return data
+
+
+def train(data: dict[str, np.ndarray], cfg: HandoffConfig, fit_cfg: FitConfig,
+          progress: bool = True) -> tuple[HandoffModel, dict[str, np.ndarray], FitResult]:
+    stats = {"robot_mean": data["robot"].mean(0), "robot_std": spread(data["robot"]),
+             "object_mean": data["objects"].mean(0), "object_std": spread(data["objects"]),
+             "target_scale": group_scale(data["target"], cfg.joints)}
+    arrays = {"robot": (data["robot"] - stats["robot_mean"]) / stats["robot_std"],
+              "objects": (data["objects"] - stats["object_mean"]) / stats["object_std"],
+              "target": data["target"] / stats["target_scale"]}
+
+    def loss(model: HandoffModel, b: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.nn.functional.mse_loss(model(b["robot"], b["objects"]), b["target"])
+
+    model, result = fit(lambda: HandoffModel(cfg), arrays, loss, fit_cfg, "train-handoff", progress)
+    return model, stats, result
