@@ -3,8 +3,11 @@
 Every mode runs the same seeds S..S+N-1, so episode pairs share initial conditions. Episodes run
 through the one tick step of `cerevla-deploy run` (`cerevla_data.execution.tick.TickStep`, with
 the same safety layer), so a seed and mode execute here what the deploy loop executes; `cerevla`
-is native FRR governed per tick by `GovernedEvaluator`. Episodes are independent and seeded, so the table is the same for any `--workers` (only the
-measured overhead columns vary). Outputs in --out: episodes.parquet, report.md, success.png,
+is native FRR governed per tick by `GovernedEvaluator` (`h1_only`, `h5_only`, `h1_h5`: the same
+evaluator with a subset of the terms of eq:veto), and the comparison rows `vla_corrector`,
+`future_rtc`, `rtc` (`NAME@D` for a delay of D ticks) take their parameters from the planning
+flags (`--delay`, `--vla_corrector.*`, `--future_rtc.*`, `--rtc.*`). Episodes are independent and
+seeded, so the table is the same for any `--workers` (only the measured overhead columns vary). Outputs in --out: episodes.parquet, report.md, success.png,
 recovery_harm.png.
 """
 
@@ -25,7 +28,9 @@ from tqdm import tqdm
 from cerevla_data.atomic import write_parquet
 from cerevla_data.cli.runner import add_common, build_parser, run
 from cerevla_data.errors import InputError
-from cerevla_data.execution.modes import MODES
+from cerevla_data.execution.modes import GATES, MODES, get_mode
+from cerevla_data.execution.planners import PlanningConfig, check_models, make_planner
+from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.execution.sources import STAND_IN, describe, make_residual
 from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.rollout import Runner
@@ -33,6 +38,7 @@ from cerevla_data.sim.tasks import TASKS
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_deploy.governed import GovernedEvaluator
+from cerevla_deploy.planning_flags import add_planning_flags, planning_config
 from cerevla_deploy.report import GOVERNED, write_report
 from cerevla_models.governor import GovernorConfig, veto_mask
 from cerevla_models.h5_artifact import H5Scorer
@@ -46,6 +52,7 @@ EPISODE_SCHEMA = {
     "action_d3": pl.Float64, "eef_jerk": pl.Float64,
     "span_s": pl.Float64, "command_jerk": pl.Float64, "accel_rms": pl.Float64,  # Table III
     "overhead_ms": pl.Float64, "overhead_p50_ms": pl.Float64,  # evaluator wall time per tick: mean, median
+    "replans": pl.Int64, "triggers": pl.Int64,  # nominal queries; VLA-Corrector triggers among them
 }
 
 
@@ -56,20 +63,39 @@ class EvalConfig:
     h5: str | None
     h1: str | None
     governor: GovernorConfig
+    planning: PlanningConfig = PlanningConfig()
 
 
 class _Worker:
     """One twin and runner (the tick step of `cerevla-deploy run`) per process."""
 
     def __init__(self, cfg: EvalConfig):
+        self.cfg = cfg
         self.twin = Twin(cfg.task)
-        evaluator = GovernedEvaluator.load(cfg.h5, cfg.h1, cfg.governor) if cfg.h5 else None
-        if evaluator is not None:
-            evaluator.warm_up()  # keep one-time setup out of the first episode's overhead
-        self.runner = Runner(self.twin, cfg.residual, evaluator=evaluator)
+        self.evaluators: dict[tuple[str, ...], GovernedEvaluator] = {}
+        self.runner = Runner(self.twin, cfg.residual, evaluator=self.evaluator(GATES))
+
+    def evaluator(self, gates: tuple[str, ...]) -> GovernedEvaluator | None:
+        """The consequence layer applying `gates` of eq:veto (one per gate set, built once)."""
+        if not self.cfg.h5:
+            return None
+        if gates not in self.evaluators:
+            ev = GovernedEvaluator.load(self.cfg.h5, self.cfg.h1, self.cfg.governor, gates=gates)
+            ev.warm_up()  # keep one-time setup out of the first episode's overhead
+            self.evaluators[gates] = ev
+        return self.evaluators[gates]
+
+    def episode(self, mode: str, seed: int, max_ticks: int | None = None):
+        """One recorded episode of a mode (its planning parameters and gates from the config)."""
+        m = get_mode(mode).configured(self.cfg.planning)
+        check_models(m, self.cfg.planning)  # loads a strategy's models (once) before the episode
+        if "torch" in sys.modules:  # small per-tick models: one thread each (measured: 0.4 ms vs 12 ms
+            sys.modules["torch"].set_num_threads(1)  # a call with two threads on a loaded 2-core box)
+        self.runner.evaluator = self.evaluator(m.gates)
+        return self.runner.run(seed, m, record=True, record_expert=False, max_ticks=max_ticks)
 
     def run(self, mode: str, seed: int) -> dict:
-        res = self.runner.run(seed, mode, record=True, record_expert=False)
+        res = self.episode(mode, seed)
         log = res.log.arrays()
         overhead = res.evaluator_ms
         stamps = np.arange(res.ticks) * self.twin.control_dt
@@ -83,6 +109,7 @@ class _Worker:
             "accel_rms": acceleration_rms(self.twin.units.to_radians(log["state"]), stamps),
             "overhead_ms": float(np.mean(overhead)) if overhead else None,
             "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
+            "replans": res.counts["replans"], "triggers": res.counts["triggers"],
         }
 
 
@@ -111,9 +138,11 @@ def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1) 
     return pl.DataFrame(rows, schema=EPISODE_SCHEMA).sort("mode", "seed")
 
 
-def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, thresholds: ThresholdsFile | None) -> LocalMetrics:
-    """BR / HR / veto precision of eq:veto on labelled anchors (d = 1 there: native != nominal),
-    refused when the anchors come from the frames that fitted H5 or chose the thresholds."""
+def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, thresholds: ThresholdsFile | None,
+                   gates: tuple[str, ...] = GATES) -> LocalMetrics:
+    """BR / HR / veto precision of eq:veto (its terms `gates`) on labelled anchors (d = 1 there:
+    native != nominal), refused when the anchors come from the frames that fitted H5 or chose
+    the thresholds."""
     from cerevla_models.cli.fit_h5 import read_labels  # validates the table; pulls in sklearn only here
 
     labels = read_labels(labels_path)
@@ -122,7 +151,7 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
              ("chose the thresholds", None if thresholds is None else thresholds.anchors))
     x = labels.features
     q1, lc = x[:, FEATURE_NAMES.index("h1_score")], x[:, FEATURE_NAMES.index("log_cf_relation_norm")]
-    veto = veto_mask(config, q1, scorer.score(x), np.exp(lc) - CF_LOG_EPS)
+    veto = veto_mask(config, q1, scorer.score(x), np.exp(lc) - CF_LOG_EPS, gates=gates)
     return local_decision_metrics(labels.label, veto)
 
 
@@ -135,12 +164,28 @@ def _governor_config(args: argparse.Namespace, thresholds: ThresholdsFile | None
 
 def _modes(text: str) -> list[str]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
-    unknown = [m for m in modes if m not in MODES]
+    unknown = [m for m in modes if m.partition("@")[0] not in MODES]
     if unknown or not modes:
         raise InputError(None, f"--modes: unknown mode(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(MODES)}")
+    modes = [get_mode(m).name for m in modes]  # `NAME@D` checked and normalized (future_rtc@02 -> future_rtc@2)
     if len(set(modes)) != len(modes):
         raise InputError(None, f"--modes: a mode is repeated in {text!r}")
     return modes
+
+
+def _planning(modes: list[str], planning: PlanningConfig) -> dict[str, dict]:
+    """Check the comparison modes' delays and models (one line here, not in a worker) and say
+    what each strategy runs with (the report records it)."""
+    r = NominalConfig.replan_every
+    out = {}
+    for name in modes:
+        m = get_mode(name).configured(planning)
+        if m.delay is not None and not 0 <= m.delay <= r:
+            raise InputError(None, f"--modes {name}: the delay must lie in 0..R = {r} ticks, got {m.delay}")
+        check_models(m, planning)
+        if m.planning != "schedule" or m.delay:
+            out[name] = make_planner(m, None, m.replan_every or r).describe()
+    return out
 
 
 def handle(args: argparse.Namespace) -> dict:
@@ -150,25 +195,30 @@ def handle(args: argparse.Namespace) -> dict:
     if args.episodes < 1 or args.workers < 1:
         raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
     residual = None
-    if any(MODES[m].residual for m in modes):
+    if any(get_mode(m).residual for m in modes):
         if not args.residual:
             raise InputError(None, f"--modes {args.modes} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
         from cerevla_data.sim.policies import Expert
 
         residual = describe(make_residual(args.residual, Expert(Twin(args.task))))  # one line here, not in a worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
-    if GOVERNED in modes and h5 is None:
-        raise InputError(None, "mode cerevla needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
-    if args.labels is not None and GOVERNED not in modes:
-        raise InputError(args.labels, "--labels scores the cerevla mode's veto rule; add cerevla to --modes")
+    governed = [m for m in modes if MODES[m.partition("@")[0]].governed]
+    if governed and h5 is None:
+        raise InputError(None, f"mode {governed[0]} needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
+    if args.labels is not None and not governed:
+        raise InputError(args.labels, "--labels scores the governed modes' veto rules; add cerevla to --modes")
+    planning = planning_config(args)
+    strategies = _planning(modes, planning)
     thresholds = read_thresholds(args.thresholds) if args.thresholds else None
     config = _governor_config(args, thresholds)
     if any(math.isnan(v) for v in asdict(config).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
-    cfg = EvalConfig(args.task, args.residual, None if GOVERNED not in modes else str(h5), args.h1, config)
+    cfg = EvalConfig(args.task, args.residual, str(h5) if governed else None, args.h1, config, planning)
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
         cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config).h1_spec)
-    local = anchor_metrics(args.labels, cfg.h5, config, thresholds) if args.labels is not None else None
+    local_by_mode = {m: anchor_metrics(args.labels, cfg.h5, config, thresholds, MODES[m].gates)
+                     for m in governed} if args.labels is not None else {}
+    local = local_by_mode.get(GOVERNED)
 
     seeds = range(args.seed, args.seed + args.episodes)
     episodes = evaluate(cfg, modes, seeds, args.workers)
@@ -183,11 +233,16 @@ def handle(args: argparse.Namespace) -> dict:
                                                             "noise)" if residual["stand_in"] else ""))
     if cfg.h5:
         setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}")
-    summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5")
+        setup += [f"{m}: the same evaluator and thresholds with the eq:veto terms {' * '.join(('d',) + MODES[m].gates)}"
+                  for m in governed if m != GOVERNED]
+    setup += [f"{m}: {', '.join(f'{k} {v}' for k, v in d.items() if v is not None)}" for m, d in strategies.items()]
+    summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5",
+                           local_by_mode=local_by_mode)
     summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
                    governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
-                   else residual["stand_in"])
+                   else residual["stand_in"], planning=strategies,
+                   local_by_mode={m: v.as_dict() for m, v in local_by_mode.items()})
     if not args.json:
         print((args.out / "report.md").read_text())
     return summary
@@ -196,7 +251,8 @@ def handle(args: argparse.Namespace) -> dict:
 def build() -> argparse.ArgumentParser:
     p = build_parser("cerevla-eval", __doc__.splitlines()[0].split(": ", 1)[1])
     p.add_argument("--task", default="so101_orange_basket")
-    p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla", help=f"comma-separated from {', '.join(MODES)}")
+    p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla",
+                   help=f"comma-separated from {', '.join(MODES)}; NAME@D runs a delayable mode at a delay of D ticks")
     p.add_argument("--episodes", type=int, default=20, help="paired episodes per mode")
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seeds S..S+N-1")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -212,6 +268,7 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--governor.d_min", dest="d_min", type=float, help=f"min ||a_S - a_N|| that counts as a difference (default {d.d_min})")
     p.add_argument("--labels", type=Path, help="labels.parquet (held out from H5 fitting) for BR / HR / veto precision")
     p.add_argument("--workers", type=int, default=1, help="processes (spawn; one twin each)")
+    add_planning_flags(p)
     add_common(p)
     p.set_defaults(func=handle)
     return p

@@ -1,8 +1,10 @@
 """Tables and plots of `cerevla-eval`, in the layout of the paper's Tables I and II.
 
 Table I: success with a Wilson 95 % interval and paired R/H/Net against Base (same seeds).
-Table II (the governed mode): local BR/HR/veto precision on labelled anchors when given, and
-steps, action D3, EEF jerk relative to native FRR, plus the evaluator's overhead per tick.
+Table II (the governed modes: the ablations h1_only, h5_only, h1_h5 and the full cerevla): local
+BR/HR/veto precision on labelled anchors when given, and steps, action D3, EEF jerk relative to
+native FRR, plus the evaluator's overhead per tick.
+Row names are the mode registry's titles (`NAME@D` rows: the title with the delay).
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from pathlib import Path
 import polars as pl
 
 from cerevla_data.atomic import atomic_path
-from cerevla_data.execution.modes import MODES
+from cerevla_data.errors import InputError
+from cerevla_data.execution.modes import MODES, get_mode
 from cerevla_models.metrics import LocalMetrics, paired_recovery_harm, success_rate
 
 REFERENCE, NATIVE, GOVERNED = "base", "frr", "cerevla"
@@ -43,14 +46,14 @@ def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
     return sorted(counts.filter(pl.col("len") == len(modes)).get_column("seed").to_list())
 
 
-def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | None:
-    """Table II for the governed mode: percentages; steps and motion deltas relative to frr over the
-    common-success subset of frr and cerevla (null without frr or without a common success)."""
-    gov = episodes.filter(pl.col("mode") == GOVERNED)
+def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None, mode: str = GOVERNED) -> dict | None:
+    """Table II for a governed mode: percentages; steps and motion deltas relative to frr over the
+    common-success subset of frr and that mode (null without frr or without a common success)."""
+    gov = episodes.filter(pl.col("mode") == mode)
     if gov.height == 0:
         return None
     native = episodes.filter(pl.col("mode") == NATIVE)
-    common = common_success(episodes, (NATIVE, GOVERNED)) if native.height else []
+    common = common_success(episodes, (NATIVE, mode)) if native.height else []
 
     def delta(column: str) -> float | None:
         if not common:
@@ -74,7 +77,10 @@ def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None) -> dict | N
 
 
 def _title(mode: str) -> str:
-    return MODES[mode].title if mode in MODES else mode
+    try:
+        return get_mode(mode).title
+    except InputError:
+        return mode
 
 
 def _fmt(value: float | None, digits: int = 2, sign: bool = False) -> str:
@@ -97,12 +103,18 @@ def table1_markdown(table: pl.DataFrame, task: str) -> str:
     return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "n"], rows)
 
 
-def table2_markdown(row: dict, evaluator: str) -> str:
-    cells = [_fmt(row[k]) for k in ("br", "hr", "veto_precision")]
-    cells += [_fmt(row[k], sign=True) for k in ("steps_delta", "action_d3_delta", "eef_jerk_delta")]
+def table2_markdown(row: dict, evaluator: str, more: list[tuple[str, dict]] = ()) -> str:
+    """Table II: `row` of the evaluator named `evaluator`, after the (name, row) pairs of `more`
+    (the ablation rows, in the paper's order before the full governor)."""
+    def cells(r: dict) -> list[str]:
+        out = [_fmt(r[k]) for k in ("br", "hr", "veto_precision")]
+        return out + [_fmt(r[k], sign=True) for k in ("steps_delta", "action_d3_delta", "eef_jerk_delta")] + [
+            _fmt(r["overhead_ms"], 3)]
+
     header = ["Evaluator", "BR (%)", "HR (%)", "Veto Prec. (%)", "Steps Δ (%)", "Action D3 Δ (%)",
               "EEF Pos. Jerk Δ (%)", "Eval. Overhead (ms)"]
-    return _markdown(header, [[evaluator, *cells, _fmt(row["overhead_ms"], 3)]])
+    rows = [[name, *cells(r)] for name, r in more] + ([[evaluator, *cells(row)]] if row is not None else [])
+    return _markdown(header, rows)
 
 
 MOTION = ("ticks", "span_s", "command_jerk", "accel_rms")  # Table III, over successful trials
@@ -178,10 +190,16 @@ def _save(fig, target: Path) -> Path:
 
 
 def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str], setup: list[str],
-                 local: LocalMetrics | None, evaluator: str) -> dict:
-    """report.md (+ plots) in `out`; returns the JSON-able summary."""
+                 local: LocalMetrics | None, evaluator: str,
+                 local_by_mode: dict[str, LocalMetrics] | None = None) -> dict:
+    """report.md (+ plots) in `out`; returns the JSON-able summary. `local_by_mode` holds the
+    local metrics of the ablation modes (Table II rows before the full governor)."""
     table = paired_table(episodes, modes)
     gov = governed_row(episodes, local)
+    local_by_mode = local_by_mode or {}
+    ablations = {m: governed_row(episodes, local_by_mode.get(m), m) for m in modes
+                 if m != GOVERNED and m in MODES and MODES[m].governed}
+    ablations = {m: r for m, r in ablations.items() if r is not None}
     motion = motion_table(episodes, modes)
     plots = write_plots(table, out)
     lines = ["# cerevla-eval report", "", *[f"- {s}" for s in setup], "",
@@ -189,9 +207,17 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
              "Success in %, Wilson 95 % interval in brackets; R, H in % of paired episodes, Net in points."]
     if REFERENCE not in modes:
         lines.append("No `base` mode ran, so there is no paired R/H/Net.")
+    more = [(_title(m), r) for m, r in ablations.items()]
+    if gov is not None or more:
+        lines += ["", "## Table II: evaluator", "", table2_markdown(gov, f"CereVLA ({evaluator})" if more else evaluator,
+                                                                   more), ""]
+    if more:
+        lines.append("Component rows: the same H5, H1 and thresholds, applying the eq:veto terms "
+                     + "; ".join(f"{_title(m)} d * {' * '.join(MODES[m].gates)}" for m in ablations)
+                     + " (the full governor: d * h1 * h5 * cf). Vetoed ticks: "
+                     + ", ".join(f"{_title(m)} {_fmt(r['veto_rate'])} %" for m, r in ablations.items()) + ".")
     if gov is not None:
-        lines += ["", "## Table II: evaluator", "", table2_markdown(gov, evaluator), "",
-                  f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR over the "
+        lines += [f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR over the "
                   f"common-success subset ({gov['common_success']} seeds where both succeeded); overhead: ms per "
                   f"tick of the evaluator (H1 + features + H5 + governor; mean, median episode median "
                   f"{_fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {_fmt(gov['veto_rate'])} % of ticks."]
@@ -210,5 +236,5 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text("\n".join(lines))
     return {"report": str(out / "report.md"), "plots": [str(p) for p in plots],
-            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov,
+            "modes": {r.pop("mode"): r for r in table.to_dicts()}, GOVERNED: gov, "ablations": ablations,
             "motion": {r.pop("mode"): r for r in motion.to_dicts()}}

@@ -50,7 +50,7 @@ def test_outputs_exist(run):
 def test_episode_table(run):
     ep = run["episodes"]
     assert ep.columns == ["mode", "seed", "success", "ticks", "vetoes", "action_d3", "eef_jerk", "span_s", "command_jerk",
-                          "accel_rms", "overhead_ms", "overhead_p50_ms"]
+                          "accel_rms", "overhead_ms", "overhead_p50_ms", "replans", "triggers"]
     assert ep.height == 9 and ep.equals(ep.sort("mode", "seed"))
     for mode in MODES:
         assert ep.filter(pl.col("mode") == mode)["seed"].to_list() == [0, 1, 2]

@@ -173,26 +173,39 @@ def h5_path(tmp_path_factory):
     return save_h5(model, tmp_path_factory.mktemp("h5") / "h5.json")
 
 
-@pytest.mark.parametrize("mode, seed", [("base", 3), ("frequent", 4), ("frr", 2), ("frr_mod", 5), ("cerevla", 2)])
-def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, mode, seed, capsys):
+@pytest.mark.parametrize("mode, seed", [("base", 3), ("frequent", 4), ("frr", 2), ("frr_mod", 5), ("cerevla", 2),
+                                        ("h1_only", 2), ("h5_only", 6), ("h1_h5", 2), ("vla_corrector", 3),
+                                        ("vla_corrector_ogg", 1), ("future_rtc@2", 3), ("future_rtc_oracle@4", 5),
+                                        ("rtc@2", 4), ("base@3", 3)])
+def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, peer_models, mode, seed, capsys):
     """`cerevla-eval`'s worker and `cerevla-deploy run --robot.type=sim` on one seed and mode."""
+    from cerevla_data.execution.future_rtc import FutureRTCConfig
+    from cerevla_data.execution.planners import PlanningConfig
+    from cerevla_data.execution.vla_corrector import VLACorrectorConfig
     from cerevla_deploy.cli import main
     from cerevla_deploy.evaluate import EvalConfig, _Worker
     from cerevla_deploy.runlog import read_ticks
     from cerevla_models.governor import GovernorConfig
 
     gov = GovernorConfig(delta=1e-3)
-    worker = _Worker(EvalConfig("so101_orange_basket", "noisy_expert", str(h5_path) if mode == "cerevla" else None,
-                                "geometric", gov))
-    ref = worker.runner.run(seed, mode, record=True, record_expert=False, max_ticks=150)
+    governed = get_mode(mode).governed
+    planning = PlanningConfig(vla_corrector=VLACorrectorConfig(dynamics=str(peer_models["dynamics"])),
+                              future_rtc=FutureRTCConfig(handoff=str(peer_models["handoff"])))
+    worker = _Worker(EvalConfig("so101_orange_basket", "noisy_expert", str(h5_path) if governed else None,
+                                "geometric", gov, planning))
+    ref = worker.episode(mode, seed, max_ticks=150)
     argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--mode={mode}", "--residual.type=noisy_expert",
-            "--realtime=false", "--max_ticks=150", f"--log.dir={tmp_path}", "--log.name=run", "--governor.delta=1e-3"]
-    if mode == "cerevla":
+            "--realtime=false", "--max_ticks=150", f"--log.dir={tmp_path}", "--log.name=run", "--governor.delta=1e-3",
+            f"--vla_corrector.dynamics={peer_models['dynamics']}", f"--future_rtc.handoff={peer_models['handoff']}"]
+    if governed:
         argv.append(f"--h5={h5_path}")
     assert main(argv) == 0
     capsys.readouterr()
-    sent = np.array([t["a_exec"] for t in read_ticks(tmp_path / "run.mcap")])
+    ticks = read_ticks(tmp_path / "run.mcap")
+    sent = np.array([t["a_exec"] for t in ticks])
     np.testing.assert_array_equal(sent, ref.log.arrays()["action"])
-    if mode == "cerevla":
-        vetoes = [t["veto"] for t in read_ticks(tmp_path / "run.mcap")]
-        assert sum(vetoes) == ref.counts["vetoes"] and 0 < sum(vetoes) < len(vetoes)
+    assert sum(t["replanned"] for t in ticks) == ref.counts["replans"]
+    if governed:
+        vetoes = [t["veto"] for t in ticks]
+        assert sum(vetoes) == ref.counts["vetoes"] and 0 < sum(vetoes)
+        assert mode != "cerevla" or sum(vetoes) < len(vetoes)

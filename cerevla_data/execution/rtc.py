@@ -9,13 +9,13 @@ toward that leftover with a soft mask over its rows, 1 on [0, d), falling linear
 and runs from index d (LeRobot's `ActionQueue.merge` drops the first d rows). The first chunk
 of an episode has no leftover and is not guided.
 
-Two ways to inpaint:
-- a nominal with `chunk_rtc(obs, left_over, delay, horizon, max_guidance_weight)` (a LeRobot flow
-  policy, `cerevla_models.nominal.rtc`) runs LeRobot's guided denoising (guidance weight clipped
-  at beta = 10);
-- any other nominal (the twin's scripted one has no denoiser) gets RTC's *prefix blending*:
-  new = w * left_over + (1 - w) * new with the same mask w, the fixed point that the guided
-  inpainting pulls toward. The strategy names which one ran (`describe`).
+What runs here is RTC's *prefix blending*: new = w * left_over + (1 - w) * new with that mask w,
+the target LeRobot's guided inpainting pulls the denoised chunk toward (its guidance weight,
+clipped at beta = `max_guidance_weight` = 10, only sets how hard, so blending has no beta). It is the equivalent for a
+nominal without a denoising loop (the twin's scripted one, an ACT policy). LeRobot's guided
+denoising itself (`predict_action_chunk(..., inference_delay=, prev_chunk_left_over=,
+execution_horizon=)` on SmolVLA / pi0 / pi0.5 with `config.rtc_config` set) is not wired in: no
+flow policy can be loaded offline here to test it. The strategy names what ran (`describe`).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cerevla_data.errors import InputError
 from cerevla_data.execution.observation import RobotObs
 from cerevla_data.execution.planning import FIRST, SCHEDULE, Plan, SchedulePlanner, advance
 
@@ -31,14 +32,14 @@ from cerevla_data.execution.planning import FIRST, SCHEDULE, Plan, SchedulePlann
 @dataclass(frozen=True)
 class RTCConfig:
     horizon: int = 10  # LeRobot RTCConfig.execution_horizon
-    max_guidance_weight: float = 10.0  # beta, LeRobot's clip of the guidance weight (guided path only)
 
 
 def prefix_weights(delay: int, horizon: int, total: int) -> np.ndarray:
     """LeRobot's LINEAR prefix mask: ones on [0, d), linspace(1, 0) without its ends on [d, H),
-    zeros on [H, total); d is clipped to H."""
+    zeros on [H, total); d is clipped to H and the ramp ends at the chunk's end if that comes first."""
     delay = min(delay, horizon)
-    ramp = np.linspace(1.0, 0.0, max(horizon - delay, 0) + 2)[1:-1] if horizon > delay else np.zeros(0)
+    end = min(horizon, total)
+    ramp = np.linspace(1.0, 0.0, end - delay + 2)[1:-1] if end > delay else np.zeros(0)
     w = np.concatenate([np.ones(delay), ramp, np.zeros(max(total - horizon, 0))])
     return w[:total]
 
@@ -58,10 +59,9 @@ class RTCPlanner(SchedulePlanner):
 
     def __init__(self, nominal, replan_every: int, delay: int, cfg: RTCConfig = RTCConfig()):
         super().__init__(nominal, replan_every, delay)
-        if cfg.horizon < 1 or not cfg.max_guidance_weight > 0:
-            raise ValueError(f"RTC needs horizon >= 1 and max_guidance_weight > 0, got {cfg}")
+        if cfg.horizon < 1:
+            raise InputError(None, f"--rtc.horizon must be >= 1, got {cfg.horizon}")
         self.cfg = cfg
-        self.guided = callable(getattr(nominal, "chunk_rtc", None))
 
     def propose(self, obs: RobotObs, chunk: np.ndarray | None, age: int) -> Plan:
         if not self.due(chunk, age):
@@ -71,15 +71,9 @@ class RTCPlanner(SchedulePlanner):
         stale = self.line.stale()
         d = self.delay if stale is not None else 0
         source = stale if stale is not None else obs
-        left_over = chunk[age - d:]
-        if self.guided:
-            new = np.asarray(self.nominal.chunk_rtc(source, left_over, d, self.cfg.horizon,
-                                                    self.cfg.max_guidance_weight), dtype=np.float64)
-        else:
-            new = blend_prefix(self._query(source), left_over, d, self.cfg.horizon)
+        new = blend_prefix(self._query(source), chunk[age - d:], d, self.cfg.horizon)
         return Plan(advance(new, d), SCHEDULE)
 
     def describe(self) -> dict:
         return {**super().describe(), "strategy": self.name, "horizon": self.cfg.horizon,
-                "inpainting": "guided denoising (LeRobot RTC)" if self.guided else "prefix blending",
-                "max_guidance_weight": self.cfg.max_guidance_weight if self.guided else None}
+                "inpainting": "prefix blending (RTC's soft mask; no guided denoising)"}

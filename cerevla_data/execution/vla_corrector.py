@@ -21,6 +21,7 @@ original's does.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -236,4 +237,5 @@ class VLACorrectorPlanner(SchedulePlanner):
     def describe(self) -> dict:
         return {"strategy": "vla_corrector_ogg" if self.guided else self.name, "replan_every": self.replan_every,
                 "k": self.k, "dynamics": getattr(self.model, "path", None),
-                "guidance_eta": self.cfg.guidance_eta if self.guided else None}
+                "guidance_eta": self.cfg.guidance_eta if self.guided else None,
+                "detector": dataclasses.asdict(self.cfg.detector)}
