@@ -50,10 +50,6 @@ class ExecutionMode:
         """Whether the consequence layer (H1, H5, governor) runs in this mode."""
         return self.governed or self.shadow
 
-    @property
-    def base_name(self) -> str:
-        return self.name.partition("@")[0]
-
     def configured(self, params) -> "ExecutionMode":
         """This mode with its planning parameters (a `PlanningConfig`); the default delay of the
         delayed peers comes from there unless the name gave one."""
@@ -83,7 +79,6 @@ MODES: dict[str, ExecutionMode] = {m.name: m for m in (
 
 # Modes `collect` records source trajectories under (a governed run or a peer's is an evaluation).
 SOURCE_MODES = tuple(name for name, m in MODES.items() if not m.governed and m.planning == "schedule")
-GOVERNED_MODES = tuple(name for name, m in MODES.items() if m.governed)
 
 
 def get_mode(name: str | ExecutionMode) -> ExecutionMode:

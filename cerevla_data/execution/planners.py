@@ -43,8 +43,9 @@ def check_models(mode: ExecutionMode, cfg: PlanningConfig, flag_prefix: str = "-
 
 def make_planner(mode: ExecutionMode, nominal, replan_every: int) -> SchedulePlanner:
     """The strategy of a mode with its parameters (`mode.params`, defaults when unset)."""
-    cfg = mode.params if mode.params is not None else PlanningConfig()
-    delay = mode.delay if mode.delay is not None else (cfg.delay if mode.planning != "schedule" else 0)
+    if mode.params is None:
+        mode = mode.configured(PlanningConfig())
+    cfg, delay = mode.params, mode.delay or 0
     if mode.planning == "schedule":
         return SchedulePlanner(nominal, replan_every, delay)
     if mode.planning == "rtc":

@@ -197,25 +197,25 @@ class TickStep:
         if p.replanned:
             self.chunk, self.age = p.chunk, 0
             self.counts["replans"] += 1
-        reason = None
+        plan_reason = None
         if p.plan is not None:
             self.planner.commit(p.plan, obs)
-            reason = p.plan.reason
-            self.counts["triggers"] += reason == TRIGGER
+            plan_reason = p.plan.reason
+            self.counts["triggers"] += plan_reason == TRIGGER
         age = self.age
         present = np.asarray(obs.state, dtype=np.float64)
         a_nom, a_nat, alpha = self._nominal_and_native(present, p, age)
         t1 = time.perf_counter()
         decision = self._evidence(index, obs, a_nom, a_nat, alpha, age, extra)
         t2 = time.perf_counter()
-        veto, a_gov, why = self._govern(decision, a_nom, a_nat)
+        veto, a_gov, reason = self._govern(decision, a_nom, a_nat)
         res = self.safety.filter(a_gov, a_nom, present)
         t3 = time.perf_counter()
         self.age += 1
         timings = {"chunk_ms": p.chunk_ms, "residual_ms": p.residual_ms, "native_ms": (t1 - t0) * 1e3,
                    "evaluator_ms": (t2 - t1) * 1e3, "governor_safety_ms": (t3 - t2) * 1e3}
-        return Tick(index, age, p.replanned, a_nom, a_nat, a_gov, as_recorded(res.action), alpha, veto, why,
-                    decision, res, timings, reason)
+        return Tick(index, age, p.replanned, a_nom, a_nat, a_gov, as_recorded(res.action), alpha, veto, reason,
+                    decision, res, timings, plan_reason)
 
     def executed(self, action: np.ndarray) -> None:
         """The action actually sent this tick (the evaluator's recurrent H1 belief and the
