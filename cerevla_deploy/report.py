@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from cerevla_data.atomic import atomic_path
@@ -155,7 +156,8 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
     written = []
     fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
     s, lo, hi = (table[c].to_numpy() for c in ("success", "low", "high"))
-    ax.bar(names, s, yerr=[s - lo, hi - s], capsize=4, color="tab:blue")
+    # clipped at 0: at 100 % (0 %) success the Wilson bound equals the rate up to rounding
+    ax.bar(names, s, yerr=[np.maximum(s - lo, 0.0), np.maximum(hi - s, 0.0)], capsize=4, color="tab:blue")
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)
     ax.set_title("Success with Wilson 95 % interval")

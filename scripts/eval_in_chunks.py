@@ -4,7 +4,7 @@
         --episodes/--seed/--out>
 
 Chunk S..S+C-1 runs as `cerevla-eval ... --seed S --episodes C --out EVAL_DIR/chunks/S` and is skipped
-when its episodes.parquet exists (rerun the same command to resume). Episodes are seeded and
+when its summary.json exists (rerun the same command to resume). Episodes are seeded and
 independent, so the concatenated table is the table one 200-seed run gives; the combined
 report.md is written by `cerevla_deploy.report.write_report` from it, with the last chunk's setup
 lines (seed range corrected) and local metrics (they do not depend on the seeds).
@@ -41,10 +41,12 @@ def main() -> int:
     for start in range(args.seed, args.seed + args.episodes, args.chunk):
         n = min(args.chunk, args.seed + args.episodes - start)
         folder = chunks / str(start)
-        if not (folder / "episodes.parquet").exists():
+        if not (folder / "summary.json").exists():  # written last: the chunk is complete
             cmd = [sys.executable, "-m", "cerevla_deploy.evaluate", *flags, "--seed", str(start), "--episodes", str(n),
                    "--out", str(folder), "--json"]
-            done = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True)
+            done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+            if done.returncode:  # cerevla-eval printed its one-line error
+                return done.returncode
             (folder / "summary.json").write_text(done.stdout.strip().splitlines()[-1] + "\n")
         summary = json.loads((folder / "summary.json").read_text())
         print(f"seeds {start}..{start + n - 1} done", flush=True)

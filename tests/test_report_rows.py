@@ -1,0 +1,40 @@
+"""report.py: the Table I / II rows of the comparison and ablation modes, and the plots at 100 %."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from cerevla_deploy.evaluate import EPISODE_SCHEMA
+from cerevla_deploy.report import paired_table, write_plots, write_report
+
+
+def _episodes(modes: dict[str, list[bool]]) -> pl.DataFrame:
+    rows = []
+    for mode, success in modes.items():
+        for seed, ok in enumerate(success):
+            rows.append({"mode": mode, "seed": seed, "success": ok, "ticks": 300 + seed, "vetoes": 3 * seed,
+                         "action_d3": 1.0 + seed, "eef_jerk": 2.0, "span_s": 10.0, "command_jerk": 1.0, "accel_rms": 5.0,
+                         "overhead_ms": 0.5 if "1" in mode or mode == "cerevla" else None,
+                         "overhead_p50_ms": 0.5 if "1" in mode or mode == "cerevla" else None,
+                         "replans": 60, "triggers": 0})
+    return pl.DataFrame(rows, schema=EPISODE_SCHEMA)
+
+
+def test_plots_survive_a_mode_at_100_percent(tmp_path):
+    """The Wilson bound at 10/10 is 1 - 1e-16: the error bar must not go negative."""
+    table = paired_table(_episodes({"base": [True] * 10, "rtc@2": [False] * 10}), ["base", "rtc@2"])
+    assert len(write_plots(table, tmp_path)) == 2
+
+
+def test_rows_use_the_registry_titles_and_the_ablations_fill_table_ii(tmp_path):
+    modes = ["base", "frr", "future_rtc@4", "base@2", "h1_only", "cerevla"]
+    ep = _episodes({m: [True, False, True, True] for m in modes})
+    summary = write_report(tmp_path, "so101_orange_basket", ep, modes, ["setup line"], None, "H1 geometric + H5")
+    text = (tmp_path / "report.md").read_text()
+    for title in ("| FutureRTC (d = 4) |", "| Base (d = 2, uncompensated) |", "| H1 only |",
+                  "| CereVLA (H1 geometric + H5) |"):
+        assert title in text, title
+    assert set(summary["ablations"]) == {"h1_only"} and summary["cerevla"] is not None
+    assert np.isclose(summary["ablations"]["h1_only"]["veto_rate"], 100 * ep.filter(pl.col("mode") == "h1_only")["vetoes"].sum()
+                      / ep.filter(pl.col("mode") == "h1_only")["ticks"].sum())
