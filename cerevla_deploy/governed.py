@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cerevla_data.execution.modes import GATES
 from cerevla_data.execution.tick import TickInput
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
 from cerevla_data.labels.h1 import H1Provider, make_h1, relations
@@ -74,15 +75,16 @@ class GovernedEvaluator:
     """One per control loop; holds the rolling feature history and the H1 provider's belief."""
 
     def __init__(self, h5: H5Scorer, h1: H1Provider, config: GovernorConfig = GovernorConfig(),
-                 time_limit: int = TIME_LIMIT_TICKS, delta_actions: bool = False):
+                 time_limit: int = TIME_LIMIT_TICKS, delta_actions: bool = False, gates=GATES):
         self.h5, self.h1, self.config = h5, h1, config
         self.h1_spec = h1.name  # the spec it was made from, when `load` made it
-        self.governor = Governor(config)
+        self.governor = Governor(config, gates)  # gates: the eq:veto terms of the mode (Table II)
         self.features = OnlineFeatures(time_limit, delta_actions)
 
     @classmethod
     def load(cls, h5_path: str | Path, h1: str | H1Provider | None = None, config: GovernorConfig = GovernorConfig(),
-             time_limit: int | None = None, perception: str | None = None, task: str | None = None) -> GovernedEvaluator:
+             time_limit: int | None = None, perception: str | None = None, task: str | None = None,
+             gates=GATES) -> GovernedEvaluator:
         """From an `h5.json` (raises InputError naming the file) and an H1 spec or provider.
 
         The artifact's feature contract (`cerevla_models.contract`) fills what is not given (the
@@ -100,7 +102,7 @@ class GovernedEvaluator:
         from cerevla_data.sim.backends import delta_actions
 
         evaluator = cls(h5, provider, config, run["time_limit"] or TIME_LIMIT_TICKS,
-                        task is not None and delta_actions(task))
+                        task is not None and delta_actions(task), gates)
         evaluator.h1_spec = spec or provider.name
         return evaluator
 
