@@ -40,7 +40,8 @@ from cerevla_data.labels.replay import FULLPHYSICS, LabelConfig, Replayer, Rollo
 from cerevla_data.sim.physics import STATE_SPEC
 
 CACHE = Path(tempfile.gettempdir()) / "cerevla-bench" / "frr24"
-COLLECT = ["collect", "--task", "so101_orange_basket", "--mode", "frr", "--episodes", "24", "--seed", "0"]
+COLLECT = ["collect", "--task", "so101_orange_basket", "--mode", "frr", "--residual", "noisy_expert", "--perception", "truth",
+           "--episodes", "24", "--seed", "0"]  # a kernel benchmark: the fast state-only stand-ins, named
 
 
 def dataset(path: Path | None) -> Path:

@@ -1,4 +1,4 @@
-"""Column contracts of the tables that flow between the tools (see DESIGN.md, "Tables").
+"""Column contracts of the tables that flow between the tools (docs/architecture.md, "Tables and artifacts").
 
 `frames`: one row per control tick. `labels`: one row per labelled anchor.
 Vectors are fixed-size list columns so polars and pyarrow read them without copies.
@@ -75,7 +75,7 @@ FRAMES_VECTORS: dict[str, pa.DataType] = {
 }
 
 # -- labels -------------------------------------------------------------------------------
-# The 21 features of xi_t, in the paper's order (DESIGN.md, "The math we rely on").
+# The 21 features of xi_t, in the paper's order (the paper, section "Interval-Level Counterfactual Supervision", xi_t in R^21).
 WINDOWS = (10, 25, 50)
 FEATURE_NAMES: tuple[str, ...] = (
     "h1_score",

@@ -24,7 +24,7 @@ from typing import Any
 from cerevla_data.errors import InputError
 
 PROG = "cerevla-deploy"
-USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=base|frequent|frr|frr_mod|cerevla|expert] [--json]
+USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=MODE (base, frr, cerevla, vla_corrector, future_rtc@D, ...)] [--json]
        {PROG} calibrate-camera --images=DIR --pose_image=FILE --board.origin=[x,y] [--board.* ...] --out=FILE
 
 The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run logs.
@@ -33,8 +33,11 @@ The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run l
 _BARE_BOOLS = ("--json", "--realtime")
 # `--SECTION.path=...` without `--SECTION.type` picks the choice that has a path.
 _PATH_TYPES = {"policy": "lerobot", "residual": "frr"}
-# Old spellings, kept for one release: flag value -> (new value, deprecation line).
+# Old spellings, kept for one release (a deprecation line each): whole flags, and flag names.
 _RENAMED = {"--residual.type=stand_in": "--residual.type=noisy_expert"}
+_RENAMED_KEYS = {"--governor.tauK": "--governor.tau_k"}
+# GovernorConfig fields by their flag names (the flag is spelled like cerevla-eval's).
+_GOVERNOR_FIELDS = {"tau1": "tau1", "tau_k": "tauK", "delta": "delta", "d_min": "d_min"}
 
 
 def _normalize(argv: list[str]) -> list[str]:
@@ -43,6 +46,10 @@ def _normalize(argv: list[str]) -> list[str]:
     their new spelling with a deprecation line."""
     out = []
     for a in argv:
+        key, eq, value = a.partition("=")
+        if key in _RENAMED_KEYS:
+            print(f"{PROG}: warning: {key} is deprecated; use {_RENAMED_KEYS[key]}", file=sys.stderr)
+            a = _RENAMED_KEYS[key] + eq + value
         if a in _RENAMED:
             print(f"{PROG}: warning: {a} is deprecated; use {_RENAMED[a]}", file=sys.stderr)
             a = _RENAMED[a]
@@ -63,10 +70,11 @@ def governor_config(section, explicit: set[str]):
     from cerevla_models.governor import GovernorConfig
     from cerevla_models.thresholds import read_thresholds
 
-    values = {k: getattr(section, k) for k in ("tau1", "tauK", "delta", "d_min")}
+    values = {field: getattr(section, flag) for flag, field in _GOVERNOR_FIELDS.items()}
+    flag_of = {field: flag for flag, field in _GOVERNOR_FIELDS.items()}
     if section.thresholds:
         for k, v in read_thresholds(section.thresholds).governor.items():
-            if f"governor.{k}" not in explicit:
+            if f"governor.{flag_of.get(k, k)}" not in explicit:
                 values[k] = v
     return GovernorConfig(**values)
 
@@ -90,7 +98,6 @@ def build_step(cfg, robot, explicit: set[str] = frozenset()):
 
     evaluator = None
     if cfg.uses_evaluator:
-        import cerevla_models  # noqa: F401  (registers learned H1 providers such as rssm:DIR)
         from cerevla_deploy.governed import GovernedEvaluator
 
         perception = cfg.robot.perception if cfg.is_sim else ("estimator" if cfg.robot.perception else "none")

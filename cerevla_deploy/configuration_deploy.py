@@ -26,9 +26,13 @@ from cerevla_data.execution.planners import PlanningConfig, check_models
 from cerevla_data.execution.rtc import RTCConfig
 from cerevla_data.execution.vla_corrector import VLACorrectorConfig
 from cerevla_data.execution.safety import GRIPPER_MAX_STEP, MAX_STEP
+from cerevla_data.labels.features import TIME_LIMIT_TICKS
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.residual import NoisyExpertConfig
+from cerevla_data.sim.scene import SceneConfig
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, PERCEPTION_DEFAULT, check_source
+from cerevla_models.governor import GovernorConfig
 
 
 # ----------------------------------------------------------------------------------------- robot
@@ -50,7 +54,7 @@ class RobotConfig(draccus.ChoiceRegistry):
 class SimRobotConfig(RobotConfig):
     """The MuJoCo SO-101 twin (`cerevla_data.sim.twin.Twin`): one seeded episode per run."""
 
-    task: str = "so101_orange_basket"
+    task: str = DEFAULT_TASK
     seed: int = 0  # episode seed (initial orange position, nominal and residual noise)
     stop_on_success: bool = True
     # Where the robot's view of the orange comes from: `estimator` (the twin's rendered cameras,
@@ -161,14 +165,17 @@ class NoisyExpertResidualConfig(ResidualConfig):
     alpha: float = NoisyExpertConfig.alpha
 
 
+_GOVERNOR = GovernorConfig()  # the defaults (a slotted dataclass has no class-level values)
+
+
 @dataclass
 class GovernorSection:
     """`eq:veto` thresholds; `--governor.thresholds=FILE` reads a `choose-thresholds --out` file."""
 
-    tau1: float = 0.0
-    tauK: float = 0.0
-    delta: float = 0.0
-    d_min: float = 0.0
+    tau1: float = _GOVERNOR.tau1
+    tau_k: float = _GOVERNOR.tauK  # tauK of eq:veto
+    delta: float = _GOVERNOR.delta
+    d_min: float = _GOVERNOR.d_min
     thresholds: str | None = None  # JSON with a "governor" section; explicit flags still win
     h1: str | None = None  # H1 provider: geometric | rssm:DIR (default: the one the H5 artifact was fitted with)
 
@@ -176,7 +183,7 @@ class GovernorSection:
 # ---------------------------------------------------------------------------------------- safety
 @dataclass
 class SafetyConfig:
-    """Applied to every command on every robot, after the governor (see `cerevla_deploy.safety`)."""
+    """Applied to every command on every robot, after the governor (`cerevla_data.execution.safety`)."""
 
     max_step: float = MAX_STEP  # arm joints: |goal - present| per tick, follower units
     gripper_max_step: float = GRIPPER_MAX_STEP
@@ -211,8 +218,8 @@ class DeployConfig:
     future_rtc: FutureRTCConfig = field(default_factory=FutureRTCConfig)
     rtc: RTCConfig = field(default_factory=RTCConfig)
     h5: str | None = None  # H5 artifact (`cerevla-models fit-h5` -> DIR/h5.json)
-    fps: float = 30.0
-    max_ticks: int = 600
+    fps: float = SceneConfig.control_hz
+    max_ticks: int = TIME_LIMIT_TICKS
     realtime: bool = True  # pace to fps with monotonic deadlines; false: as fast as possible (twin)
     json: bool = False  # print a one-line JSON summary last
     # CPU threads of numpy's BLAS (threadpoolctl) and torch's intra-op pool for the run. 1 keeps

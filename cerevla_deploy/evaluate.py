@@ -31,12 +31,14 @@ from cerevla_data.errors import InputError
 from cerevla_data.execution.modes import GATES, MODES, get_mode
 from cerevla_data.execution.planners import PlanningConfig, check_models, make_planner
 from cerevla_data.sim.policies.nominal import NominalConfig
+from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_data.execution.sources import STAND_IN, describe, make_residual
 from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.backends import check_task, make_env, parts
 from cerevla_data.sim.libero.suites import is_libero_name
-from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
+from cerevla_data.sim.tasks import DEFAULT_TASK
+from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source, perception_kind
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.planning_flags import add_planning_flags, planning_config
@@ -81,7 +83,7 @@ class _Worker:
         if cfg.policy:
             from cerevla_models.nominal import LeRobotChunkPolicy
 
-            nominal = LeRobotChunkPolicy.from_pretrained(cfg.policy, 5, self.twin.task.instruction, cfg.device,
+            nominal = LeRobotChunkPolicy.from_pretrained(cfg.policy, REPLAN_EVERY, self.twin.task.instruction, cfg.device,
                                                          action_dim=getattr(self.twin, "action_dim", 6))
         view = None if is_libero_name(cfg.task) else TwinView(self.twin, cfg.perception)
         self.runner = Runner(self.twin, cfg.residual, nominal=nominal, evaluator=self.evaluator(GATES), view=view)
@@ -192,6 +194,19 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
     return local_decision_metrics(labels.label, veto)
 
 
+def _h5_sources(h5: str) -> str:
+    """What the H5's training labels were collected with, stand-ins named."""
+    contract = H5Scorer.load(h5).meta.get("contract") or {}
+    residual, perception = contract.get("residual"), contract.get("perception")
+    parts = []
+    if residual:
+        parts.append(f"residual `{residual['source']}`" + (" (STAND-IN)" if residual.get("stand_in") else ""))
+    if perception:
+        parts.append(f"perception `{perception}`" + (" (STAND-IN)" if perception_kind(perception) != perception
+                                                      or perception == "truth" else ""))
+    return f"; fitted on labels collected with {', '.join(parts)}" if parts else ""
+
+
 def _governor_config(args: argparse.Namespace, thresholds: ThresholdsFile | None) -> GovernorConfig:
     """Defaults, then the thresholds file, then explicit flags."""
     values = thresholds.governor if thresholds else {}
@@ -276,7 +291,7 @@ def handle(args: argparse.Namespace) -> dict:
         setup.append(f"residual `{residual['source']}`" + (" (a privileged STAND-IN for FRR: the expert's correction plus "
                                                             "noise)" if residual["stand_in"] else ""))
     if cfg.h5:
-        setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}")
+        setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}" + _h5_sources(cfg.h5))
         setup += [f"{m}: the same evaluator and thresholds with the eq:veto terms {' * '.join(('d',) + MODES[m].gates)}"
                   for m in governed if m != GOVERNED]
     setup += [f"{m}: {', '.join(f'{k} {v}' for k, v in d.items() if v is not None)}" for m, d in strategies.items()]
@@ -296,7 +311,7 @@ def handle(args: argparse.Namespace) -> dict:
 
 def build() -> argparse.ArgumentParser:
     p = build_parser("cerevla-eval", __doc__.splitlines()[0].split(": ", 1)[1])
-    p.add_argument("--task", default="so101_orange_basket")
+    p.add_argument("--task", default=DEFAULT_TASK)
     p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla",
                    help=f"comma-separated from {', '.join(MODES)}; NAME@D runs a delayable mode at a delay of D ticks")
     p.add_argument("--episodes", type=int, default=20, help="paired episodes per mode")

@@ -15,6 +15,7 @@ import numpy as np
 
 from cerevla_data.errors import InputError
 from cerevla_data.execution.observation import RobotObs
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.units import ACTION_NAMES
 
 MOTORS = tuple(name.removesuffix(".pos") for name in ACTION_NAMES)
@@ -51,7 +52,7 @@ class SimRobot(Robot):
     name = "sim"
     is_sim = True
 
-    def __init__(self, twin=None, seed: int = 0, task: str = "so101_orange_basket", perception: str = "truth",
+    def __init__(self, twin=None, seed: int = 0, task: str = DEFAULT_TASK, perception: str = "truth",
                  image_size: tuple[int, int] | None = None):
         from cerevla_data.sim.twin import Twin
         from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, TwinView
@@ -199,7 +200,7 @@ class _TwinKinematics:
     """Grasp point (m) of a follower-units joint reading, from the twin's MJCF (same calibration
     ranges as LeRobot's `RANGE_M100_100`); ~10 us per call on a scratch MjData."""
 
-    def __init__(self, task: str = "so101_orange_basket"):
+    def __init__(self, task: str = DEFAULT_TASK):
         from cerevla_data.sim.kinematics import Kinematics
         from cerevla_data.sim.scene import build_model
         from cerevla_data.sim.tasks import make_task

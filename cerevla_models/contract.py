@@ -45,7 +45,15 @@ def contract_from_labels(labels_path: Path) -> dict[str, Any]:
         "time_limit": _time_limit(label.get("task")),
         "perception": source.get("cerevla.perception"),
         "frames": prov.get("frames"),  # fingerprint of the frames table the anchors come from
+        "residual": _json(source.get("cerevla.residual")),  # {source, stand_in} of the collection; not checked
     }
+
+
+def _json(raw: str | None) -> Any:
+    try:
+        return json.loads(raw) if raw else None
+    except ValueError:
+        return None
 
 
 def _time_limit(task: str | None) -> int:

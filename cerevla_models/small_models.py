@@ -68,6 +68,18 @@ def load_pretrained(path: str | Path, config_cls, build: Callable, stat_keys: tu
     return module.eval(), cfg, stats
 
 
+# Standardized inputs are clipped here: a feature nearly constant in the training rollouts (the
+# wrist roll of nominal episodes) would otherwise turn a small deviation at run time into hundreds
+# of standard deviations, and the MLP's extrapolation into predictions metres away.
+CLIP_STD = 6.0
+
+
+def standardize(x, mean, std):
+    """(x - mean) / std, clipped to +-CLIP_STD (numpy arrays or torch tensors)."""
+    z = (x - mean) / std
+    return z.clip(-CLIP_STD, CLIP_STD)
+
+
 def spread(x: np.ndarray) -> np.ndarray:
     """Per-column standard deviation, 1 where a column is (nearly) constant."""
     s = x.std(axis=0)

@@ -65,7 +65,7 @@ def test_missing_columns_are_a_clear_error():
 def test_cli_caps_per_episode_and_names_a_missing_input(tmp_path, capsys):
     src, out = tmp_path / "frames.parquet", tmp_path / "anchors.parquet"
     _frames().write_parquet(src)
-    assert main(["anchors", str(src), "--out", str(out), "--per-episode", "4", "--json"]) == 0
+    assert main(["anchors", str(src), "--out", str(out), "--per_episode", "4", "--json"]) == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["anchors"] == 8 == pl.read_parquet(out).height
     assert main(["anchors", str(tmp_path / "nope.parquet"), "--out", str(out)]) == 2

@@ -109,6 +109,10 @@ def test_convert_maps_every_column(collected, expected_success, tmp_path, capsys
     assert table.schema.field("sim_state").type == pa.list_(pa.float64(), Twin().physics.state_size)
     success = table.group_by("episode_index").aggregate([("success", "all")]).sort_by("episode_index")
     assert success["success_all"].to_pylist() == expected_success
+    # the table names its stand-ins, so the labels and the H5 fitted on them do too
+    meta = table.schema.metadata
+    assert json.loads(meta[b"cerevla.residual"]) == {"source": "noisy_expert", "stand_in": True}
+    assert meta[b"cerevla.perception"] == b"truth" and meta[b"cerevla.mode"] == MODE.encode()
 
 
 @pytest.mark.slow

@@ -144,7 +144,7 @@ def test_map_override(tmp_path, capsys):
 def test_drop_nonfinite(tmp_path, capsys):
     src = write_v30(tmp_path / "v30", LENGTHS)
     _poke_state(src, row=LENGTHS[0] + 3, value=np.inf)
-    summary = _convert(capsys, src, tmp_path / "f.parquet", "--drop-nonfinite")
+    summary = _convert(capsys, src, tmp_path / "f.parquet", "--drop_nonfinite")
     assert summary["episodes"] == 4
     assert summary["dropped_episodes"] == [{"episode_index": 1, "frame_index": 3,
                                             "file": "data/chunk-000/file-000.parquet"}]

@@ -27,7 +27,7 @@ def artifacts(tmp_path_factory) -> dict[str, Path]:
         frames = root / f"{name}_frames.parquet"
         frames_from_runs(Twin(), seeds, "frr").write_parquet(frames)
         paths[name] = root / f"{name}_labels.parquet"
-        assert data_main(["label", str(frames), "--out", str(paths[name]), "--workers", "1", "--per-episode", "40"]) == 0
+        assert data_main(["label", str(frames), "--out", str(paths[name]), "--workers", "1", "--per_episode", "40"]) == 0
     assert models_main(["fit-h5", str(paths["fit"]), "--out", str(root / "h5"), "--folds", "0"]) == 0
     return {"root": root, "fit_labels": paths["fit"], "labels": paths["held_out"], "h5": root / "h5" / "h5.json"}
 

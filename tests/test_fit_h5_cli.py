@@ -124,7 +124,7 @@ def test_choose_thresholds_cli(tmp_path, labels_path, capsys):
     held_out = write_labels(synthetic_labels(seed=6), tmp_path / "held.parquet")
     out = tmp_path / "governor.json"
     h5 = str(tmp_path / "h5.json")
-    argv = ["choose-thresholds", str(held_out), "--h5", h5, "--min-br", "0.9", "--out", str(out), "--json"]
+    argv = ["choose-thresholds", str(held_out), "--h5", h5, "--min_br", "0.9", "--out", str(out), "--json"]
     assert main(argv) == 0
     summary = _last_json(capsys)
     assert summary["metrics"]["br"] >= 0.9 and summary["metrics"]["hr"] > 0.3

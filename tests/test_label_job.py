@@ -114,9 +114,9 @@ def test_real_robot_recording_gets_a_clear_message_and_features_only(tmp_path, c
     out = tmp_path / "labels.parquet"
     assert main(["label", str(FIXTURE), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "sim_state" in err[0] and "--features-only" in err[0]
+    assert len(err) == 1 and "sim_state" in err[0] and "--features_only" in err[0]
     assert not out.exists()
-    s = _run(FIXTURE, out, "--features-only", capsys=capsys)
+    s = _run(FIXTURE, out, "--features_only", capsys=capsys)
     feats = pl.read_parquet(out)
     assert s["rows"] == feats.height == 1492
     assert feats["episode_progress"].null_count() == 0

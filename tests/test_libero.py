@@ -182,7 +182,7 @@ def test_labels_include_the_closure_stage(drawer_dataset, tmp_path):
 
     out, _ = drawer_dataset
     labels = tmp_path / "labels.parquet"
-    rc = main(["label", str(out), "--out", str(labels), "--task", DRAWER, "--per-episode", "12", "--workers", "1",
+    rc = main(["label", str(out), "--out", str(labels), "--task", DRAWER, "--per_episode", "12", "--workers", "1",
                "--audit", "2", "--json"])
     assert rc == 0
     table = pl.read_parquet(labels)

@@ -120,8 +120,8 @@ def test_runner_drives_twin_with_act(trained):
 @pytest.mark.slow
 def test_cli_trains_and_reports_json(dataset, tmp_path, capsys):
     out = tmp_path / "cli_act"
-    rc = main(["train-nominal", str(dataset), "--out", str(out), "--steps", "5", "--batch", "4", "--dim-model", "32",
-               "--dim-feedforward", "64", "--json"])
+    rc = main(["train-nominal", str(dataset), "--out", str(out), "--steps", "5", "--batch", "4", "--dim_model", "32",
+               "--dim_feedforward", "64", "--json"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["steps"] == 5 and summary["chunk"] == 50 and summary["episodes"] == 2

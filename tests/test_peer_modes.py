@@ -149,3 +149,23 @@ def test_eval_refuses_a_peer_mode_without_its_model(tmp_path, capsys):
     assert main(["--modes", "base,future_rtc@2", "--episodes", "1", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--future_rtc.handoff" in err[0]
+
+
+def test_the_handoff_prediction_stays_inside_what_the_rollouts_showed(peer_models):
+    """A wrist roll far from the nominal rollouts' (near-constant there) must not send the grasp
+    point metres away: inputs are clipped in standard deviations, outputs to the training range."""
+    from cerevla_models.handoff import HandoffPredictor
+
+    model = HandoffPredictor.load(peer_models["handoff"])
+    frames = pl.read_parquet(peer_models["frames"]).sort("episode_index", "frame_index")
+    row = frames.row(40, named=True)
+    state = np.array(row["state"], dtype=np.float64)
+    state[4] += 60.0  # wrist roll, follower units
+    stale = RobotObs(state, {}, np.array(row["eef_pos"]), np.array(row["env_state"]), int(row["stage"]), False, None)
+    committed = np.repeat(state[None], 3, axis=0)
+    joints, eef, obj = model.predict(stale, committed, 3)
+    scale, low, high = model.stats["target_scale"], model.stats["target_low"], model.stats["target_high"]
+    bound = np.maximum(np.abs(low), np.abs(high)) * scale
+    assert np.all(np.abs(eef - stale.eef_pos) <= bound[6:9] + 1e-12)
+    assert np.all(np.abs(obj - stale.env_state[:3]) <= bound[9:12] + 1e-12)
+    assert np.linalg.norm(eef - stale.eef_pos) < 0.1  # metres: a few ticks of arm motion at most

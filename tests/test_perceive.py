@@ -37,7 +37,7 @@ def dataset(tmp_path_factory, gl) -> Path:
     out = tmp_path_factory.mktemp("cams") / "twin_cams"
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["collect", "--mode", "expert", "--episodes", "1", "--seed", "1", "--out", str(out),
-                     "--cameras", "front,wrist", "--image-size", "320x240", "--json"]) == 0
+                     "--cameras", "front,wrist", "--image_size", "320x240", "--json"]) == 0
     return out
 
 
@@ -77,7 +77,7 @@ def test_perceive_gives_real_features(dataset, tmp_path, capsys):
     np.testing.assert_allclose(env[:, 3:], np.broadcast_to(twin_perception_config(TwinCameras(("front",), *SIZE)).basket_goal, (106, 3)), atol=1e-6)
     assert set(frames["stage"].unique().to_list()) == {0, 1}
     labels = tmp_path / "features.parquet"
-    rc, stdout, err = run_cli(["label", str(out), "--features-only", "--out", str(labels), "--json"], capsys)
+    rc, stdout, err = run_cli(["label", str(out), "--features_only", "--out", str(labels), "--json"], capsys)
     assert rc == 0, err
     feats = pl.read_parquet(labels)
     for col in ("dist_obj_eef", "dist_obj_goal", "stage_onehot_approach", "stage_progress_10"):

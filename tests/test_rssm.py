@@ -120,7 +120,7 @@ def test_cli_train_rssm(frames, tmp_path, capsys):
     path = tmp_path / "frames.parquet"
     frames.write_parquet(path)
     out = tmp_path / "ck"
-    assert main(["train-rssm", str(path), "--out", str(out), "--steps", "3", "--hidden-dim", "16", "--latent-dim", "4", "--json"]) == 0
+    assert main(["train-rssm", str(path), "--out", str(out), "--steps", "3", "--hidden_dim", "16", "--latent_dim", "4", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["steps"] == 3 and summary["params"] > 0 and (out / "model.safetensors").is_file()
     assert main(["train-rssm", str(tmp_path / "nope.parquet"), "--out", str(out)]) == 2
@@ -213,7 +213,7 @@ def test_cli_train_rssm_on_a_perception_table(perceived, tmp_path, capsys):
 
     path = tmp_path / "frames.parquet"
     perceived.write_parquet(path)
-    args = ["train-rssm", str(path), "--steps", "3", "--hidden-dim", "16", "--latent-dim", "4", "--json"]
+    args = ["train-rssm", str(path), "--steps", "3", "--hidden_dim", "16", "--latent_dim", "4", "--json"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (summary["visual_column"], summary["visual_dim"]) == ("perception", 9)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 
 from cerevla_data.cli.runner import build_parser, run
@@ -11,16 +12,15 @@ from cerevla_data.gl import use_headless_gl
 COMMANDS = ("info", "convert", "collect", "perceive", "calibrate_error_model", "anchors", "label", "twin_check")
 
 
-def main(argv: list[str] | None = None) -> int:
-    use_headless_gl()  # before the subcommands import mujoco: `collect --cameras` renders
+def build() -> argparse.ArgumentParser:
+    """The parser of every subcommand."""
     parser = build_parser("cerevla-data", "LeRobot episodes -> labelled Parquet tables, and the SO-101 twin.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"cerevla_data.cli.{name}")
-        except ModuleNotFoundError as err:  # a command not written yet must not break the others
-            if err.name != f"cerevla_data.cli.{name}":
-                raise
-            continue
-        module.register(sub)
-    return run(parser, argv)
+        importlib.import_module(f"cerevla_data.cli.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    use_headless_gl()  # before the subcommands import mujoco: `collect --cameras` renders
+    return run(build(), argv)

@@ -14,11 +14,11 @@ from cerevla_data.tables_io import read_table
 def add_anchor_flags(p) -> None:
     d = AnchorConfig()
     p.add_argument("--k", type=int, default=d.k, help="prefix length K (ticks)")
-    p.add_argument("--min-correction", type=float, default=None,
+    p.add_argument("--min_correction", type=float, default=None,
                    help=f"smallest ||a_native - a_nominal||_2 that makes an anchor, in action units (default "
                         f"{d.min_correction} follower units on the twin, {LIBERO_MIN_CORRECTION} on LIBERO's OSC actions)")
     p.add_argument("--stride", type=int, default=d.stride, help="keep every n-th candidate")
-    p.add_argument("--per-episode", type=int, default=None, help="at most this many anchors per episode (stratified by stage)")
+    p.add_argument("--per_episode", type=int, default=None, help="at most this many anchors per episode (stratified by stage)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the per-episode sampling")
 
 

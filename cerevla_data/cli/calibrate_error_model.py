@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="error model JSON to write")
     p.add_argument("--modes", type=_names, default=("expert", "base", "frr"), metavar="MODES",
                    help="execution modes to run (default expert,base,frr)")
-    p.add_argument("--image-size", type=_size, default=(320, 240), metavar="WxH",
+    p.add_argument("--image_size", type=_size, default=(320, 240), metavar="WxH",
                    help="camera image size the estimator sees (default 320x240, as TwinView renders)")
     p.add_argument("--records", type=Path, metavar="FILE",
                    help="also write the per-tick measurements (rendered beside emulated, Parquet)")

@@ -9,6 +9,7 @@ from typing import Any
 from cerevla_data.cli.runner import add_common
 from cerevla_data.execution.modes import SOURCE_MODES
 from cerevla_data.sim.backends import describe_tasks
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT
 
 
@@ -21,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "meta/cerevla.json). Needs the `deploy` extra.",
     )
     # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
-    p.add_argument("--task", default="so101_orange_basket", help=f"task: {describe_tasks()}")
+    p.add_argument("--task", default=DEFAULT_TASK, help=f"task: {describe_tasks()}")
     p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(SOURCE_MODES)})")
     p.add_argument("--residual", metavar="SPEC",
                    help="residual of the frr modes: frr:DIR (a `cerevla-models train-frr` checkpoint: native FRR "
@@ -31,16 +32,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset root to write")
     p.add_argument("--resume", action="store_true",
                    help="continue a dataset collected with the same task, mode and seed up to N episodes")
-    p.add_argument("--commit-every", type=int, default=50, metavar="K",
+    p.add_argument("--commit_every", type=int, default=50, metavar="K",
                    help="finalize and commit the dataset every K episodes (what a killed run keeps; default 50)")
     p.add_argument("--perception", default=PERCEPTION_DEFAULT, metavar="SOURCE",
                    help="the robot's view of the orange, which the nominal, FRR and the recorded "
                         "observation.environment_state / observation.perception read: estimator (the twin's rendered "
                         "cameras, default), truth (the simulator's, a named stand-in) or error_model:FILE")
     p.add_argument("--cameras", type=_names, default=(), metavar="NAMES",
-                   help="record these cameras as videos: the twin's front,wrist (rendered at --image-size); "
+                   help="record these cameras as videos: the twin's front,wrist (rendered at --image_size); "
                         "LIBERO's agentview,eye_in_hand (default: none, state-only)")
-    p.add_argument("--image-size", type=_size, default=(640, 480), metavar="WxH",
+    p.add_argument("--image_size", type=_size, default=(640, 480), metavar="WxH",
                    help="the twin's camera image size (default 640x480)")
     add_common(p)
     p.set_defaults(func=handle)

@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="frames Parquet file to write (atomically)")
     p.add_argument("--map", action="append", default=[], metavar="COLUMN=FEATURE",
                    help=f"take COLUMN from a LeRobot FEATURE (repeatable); columns: {', '.join(FEATURE_CANDIDATES)}")
-    p.add_argument("--drop-nonfinite", action="store_true",
+    p.add_argument("--drop_nonfinite", action="store_true",
                    help="drop episodes with NaN/inf in state or action instead of failing")
     add_common(p)
     p.set_defaults(func=handle)

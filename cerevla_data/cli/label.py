@@ -33,7 +33,7 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true", help="keep finished shards of an interrupted run")
     p.add_argument("--audit", type=int, default=0, metavar="N",
                    help="also replay N random anchors from their episode start and check X_t bit-exactly")
-    p.add_argument("--features-only", action="store_true",
+    p.add_argument("--features_only", action="store_true",
                    help="no replays: write the 21-d features for every frame (e.g. a real-robot recording)")
     add_common(p)
     p.set_defaults(func=run)

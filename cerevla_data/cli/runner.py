@@ -3,6 +3,11 @@
 A handler takes the parsed args and returns a summary dict. The runner prints it as one JSON
 line with `--json`, turns `InputError` into one line on stderr with exit code 2, and Ctrl-C
 into exit code 130: never a traceback for bad input.
+
+Flags follow LeRobot's spelling (draccus, as `cerevla-deploy run` parses them): underscores
+inside a name, dots between a section and its field (`--min_br`, `--governor.tau_k`,
+`--policy.path`); `--flag value` and `--flag=value` both work. The hyphenated spellings of
+release 0.x (`--min_br`) still work for one release, with a deprecation line on stderr.
 """
 
 from __future__ import annotations
@@ -24,8 +29,33 @@ def add_common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
+def _option_strings(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option of a parser and its subcommands."""
+    found = set(parser._option_string_actions)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found |= _option_strings(sub)
+    return found
+
+
+def modern_spellings(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """`argv` with each deprecated hyphenated flag (`--min_br`) spelled as today (`--min_br`)."""
+    known = _option_strings(parser)
+    out = []
+    for token in argv:
+        name, eq, value = token.partition("=")
+        new = "--" + name[2:].replace("-", "_")
+        if name.startswith("--") and name not in known and new in known:
+            print(f"{parser.prog}: {name} is deprecated and will be removed in the next release; use {new}",
+                  file=sys.stderr)
+            token = new + eq + value
+        out.append(token)
+    return out
+
+
 def run(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
-    args = parser.parse_args(argv)
+    args = parser.parse_args(modern_spellings(parser, sys.argv[1:] if argv is None else list(argv)))
     try:
         summary = args.func(args)
     except InputError as err:

@@ -6,16 +6,18 @@ from __future__ import annotations
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
 from cerevla_data.execution.modes import SOURCE_MODES
+from cerevla_data.labels.anchors import HORIZON
 from cerevla_data.sim.backends import check_task, describe_tasks
 from cerevla_data.sim.libero.suites import is_libero_name
+from cerevla_data.sim.tasks import DEFAULT_TASK
 
 
 def register(sub) -> None:
     p = sub.add_parser("twin-check", help="check exact save/restore of a simulation backend and measure its speed")
-    p.add_argument("--task", default="so101_orange_basket", help=f"task: {describe_tasks()}")
+    p.add_argument("--task", default=DEFAULT_TASK, help=f"task: {describe_tasks()}")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--anchors", type=int, default=None, help="random anchors to check (twin 8, LIBERO 4)")
-    p.add_argument("--k", type=int, default=5, help="ticks replayed from each anchor")
+    p.add_argument("--k", type=int, default=HORIZON, help="ticks replayed from each anchor")
     p.add_argument("--mode", default="frr", choices=SOURCE_MODES)
     add_common(p)
     p.set_defaults(func=run)

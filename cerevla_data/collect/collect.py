@@ -59,7 +59,7 @@ def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: in
     if MODES[mode].residual and not residual:
         raise InputError(None, f"--mode {mode} needs --residual: frr:DIR (a trained FRR) or noisy_expert (the stand-in)")
     if episodes < 1 or seed < 0 or commit_every < 1:
-        raise InputError(None, "--episodes and --commit-every must be >= 1 and --seed >= 0")
+        raise InputError(None, "--episodes and --commit_every must be >= 1 and --seed >= 0")
 
 
 def _old(out: Path) -> Path:

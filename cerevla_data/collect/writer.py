@@ -19,10 +19,11 @@ from cerevla_data.atomic import write_json
 from cerevla_data.errors import InputError
 from cerevla_data.perception.orange import PERCEPTION_NAMES
 from cerevla_data.sim.rollout import EpisodeResult
+from cerevla_data.sim.scene import SceneConfig
 from cerevla_data.sim.units import ACTION_NAMES
 from cerevla_data.tables import image_key
 
-FPS = 30
+FPS = round(SceneConfig.control_hz)  # the twin records one frame per control tick
 ROBOT_TYPE = "so101_follower"
 XYZ = ["x", "y", "z"]
 
@@ -146,7 +147,7 @@ def twin_cameras(cameras: Sequence[str], image_size: tuple[int, int]):
     if unknown or len(set(cameras)) != len(cameras):
         raise InputError(None, f"--cameras {','.join(cameras)}: the twin's cameras are {', '.join(CAMERAS)} (each once)")
     if min(image_size) < 16 or max(image_size) > 4096:
-        raise InputError(None, f"--image-size {image_size[0]}x{image_size[1]} is out of range (16-4096 pixels)")
+        raise InputError(None, f"--image_size {image_size[0]}x{image_size[1]} is out of range (16-4096 pixels)")
     from cerevla_data.gl import gl_problem
 
     problem = gl_problem()

@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cerevla_data.sim.units import ARM_RANGE, GRIPPER_RANGE
+
 from cerevla_data.errors import InputError
 
-ARM_RANGE = (-100.0, 100.0)
-GRIPPER_RANGE = (0.0, 100.0)
 ARM_RANGE_DEGREES = (-180.0, 180.0)
 
 # Default maximum step per tick from the present position, follower units. The gripper squeezes

@@ -29,6 +29,7 @@ from cerevla_data.execution.modes import ExecutionMode
 from cerevla_data.execution.observation import RobotObs
 from cerevla_data.execution.planners import make_planner
 from cerevla_data.execution.planning import TRIGGER, Plan
+from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_data.execution.safety import SafetyLayer, SafetyResult
 
 
@@ -145,7 +146,7 @@ class TickStep:
     """One mode's decision, tick after tick. Build one per run; `reset(seed)` per episode."""
 
     def __init__(self, mode: ExecutionMode, nominal: ChunkSource, residual: ResidualSource | None = None,
-                 evaluator: Evaluator | None = None, safety: SafetyLayer | None = None, replan_every: int = 5):
+                 evaluator: Evaluator | None = None, safety: SafetyLayer | None = None, replan_every: int = REPLAN_EVERY):
         if mode.residual and residual is None:
             raise ValueError(f"mode {mode.name!r} needs a residual source")
         if mode.governed and evaluator is None:

@@ -1,4 +1,4 @@
-"""Anchor selection: the ticks worth labelling (DESIGN.md, `cerevla-data anchors`).
+"""Anchor selection: the ticks worth labelling (docs/architecture.md, "Data flow"; `cerevla-data anchors`).
 
 An anchor is a tick with a nontrivial native correction (||a_native - a_nominal||_2 above a
 threshold) that leaves K recorded ticks after it. Optionally every `stride`-th candidate, and
@@ -15,13 +15,14 @@ import polars as pl
 from cerevla_data.errors import InputError
 
 
+HORIZON = 5  # K: the ticks each branch of a label is replayed (the paper's K)
 # LIBERO's OSC actions live in [-1, 1] (0.05 m per unit): a correction of 0.1 is ~5 mm of goal offset.
 LIBERO_MIN_CORRECTION = 0.1
 
 
 @dataclass(frozen=True)
 class AnchorConfig:
-    k: int = 5
+    k: int = HORIZON
     min_correction: float = 0.5  # follower units (~0.5 % of a joint's range); LIBERO: LIBERO_MIN_CORRECTION
     stride: int = 1
     per_episode: int | None = None

@@ -39,10 +39,11 @@ import polars as pl
 
 from cerevla_data.errors import InputError
 from cerevla_data.labels.h1 import RELATION_COLUMNS, H1Provider, column_matrix, relations, score_h1
+from cerevla_data.sim.tasks.orange_basket import OrangeBasket
 from cerevla_data.tables import FEATURE_NAMES, STAGES, WINDOWS
 
 KEYS = ("episode_index", "frame_index")
-TIME_LIMIT_TICKS = 600  # the twin's episode limit (20 s at 30 Hz)
+TIME_LIMIT_TICKS = OrangeBasket.time_limit_ticks  # the default task's episode limit
 CF_LOG_EPS = 1e-6
 COS_EPS = 1e-6  # follower units: an increment below this is "no motion"
 _EP = "episode_index"

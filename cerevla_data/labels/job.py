@@ -83,7 +83,7 @@ def _check_replayable(frames: pl.DataFrame, path: Path, rep_state_size: int) -> 
             path,
             f"no {', '.join(missing)}: replay labelling needs the twin's sim_state snapshots and native/nominal "
             "actions (recorded by `cerevla-data collect`); a real-robot recording can still get its 21-d features "
-            "with --features-only",
+            "with --features_only",
         )
     sizes = frames.select(pl.col("sim_state").list.len().unique())["sim_state"].to_list()
     if sizes != [rep_state_size]:

@@ -22,7 +22,9 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
+from cerevla_data.labels.anchors import HORIZON
 from cerevla_data.sim.physics import STATE_SPEC
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.tasks.base import RELATION_DIM, utility
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.units import clip_units
@@ -33,9 +35,9 @@ FULLPHYSICS = int(S.mjSTATE_FULLPHYSICS)
 
 @dataclass(frozen=True)
 class LabelConfig:
-    k: int = 5
+    k: int = HORIZON
     eps: float = 1e-3  # m of utility: the dead band (see README, "Labels")
-    task: str = "so101_orange_basket"
+    task: str = DEFAULT_TASK
 
 
 def state_columns(model: mujoco.MjModel, spec: int, within: int = int(STATE_SPEC)) -> np.ndarray:
@@ -198,7 +200,7 @@ class EnvReplayer(Replayer):
 
 # Kernel per task: MuJoCo twins use rollout; LIBERO (robosuite's controllers run in Python)
 # replays through its env (`EnvReplayer`).
-KERNELS: dict[str, type[Replayer]] = {"so101_orange_basket": RolloutReplayer}
+KERNELS: dict[str, type[Replayer]] = {DEFAULT_TASK: RolloutReplayer}
 
 
 def make_replayer(task: str, threads: int = 1) -> Replayer:

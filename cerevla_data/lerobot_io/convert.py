@@ -219,7 +219,7 @@ class _Stream:
             if not finite.all() and not self.drop_nonfinite:
                 row = int(np.argmin(finite))
                 raise InputError(file_of(row), f"non-finite {column} ({name!r}) at {self._where(batch, row)} "
-                                 "(--drop-nonfinite drops such episodes)")
+                                 "(--drop_nonfinite drops such episodes)")
         return pa.FixedSizeListArray.from_arrays(values, size), finite
 
     def _check_lengths(self, episodes: np.ndarray, lengths: np.ndarray, files: list[Path]) -> None:
@@ -246,20 +246,27 @@ class _Stream:
         self.out, self.out_rows = [], 0
 
 
-def _perception(meta: DatasetMeta) -> dict[str, str]:
-    """The dataset's perception source (where its environment_state came from) when a
-    `cerevla-data collect` sidecar says; collect datasets without the key predate perception:
-    the simulator's truth."""
+def _collected(meta: DatasetMeta) -> dict[str, str]:
+    """What a `cerevla-data collect` sidecar says about the run, carried into the table so every
+    table downstream names its stand-ins: the perception source (where environment_state came
+    from; collect datasets without the key predate perception: the simulator's truth), the mode,
+    and the residual (`source`, `stand_in`) when one ran."""
     try:
         sidecar = json.loads((meta.root / "meta" / "cerevla.json").read_text())
     except (OSError, ValueError):
         return {}
-    return {"cerevla.perception": str(sidecar.get("perception", "truth"))} if isinstance(sidecar, dict) else {}
+    if not isinstance(sidecar, dict):
+        return {}
+    out = {"cerevla.perception": str(sidecar.get("perception", "truth")), "cerevla.mode": str(sidecar.get("mode"))}
+    residual = sidecar.get("residual")
+    if isinstance(residual, dict):
+        out["cerevla.residual"] = json.dumps({"source": residual.get("source"), "stand_in": bool(residual.get("stand_in"))})
+    return out
 
 
 def _provenance(meta: DatasetMeta, mapping: Mapping) -> dict[str, str]:
     return {
-        **_perception(meta),
+        **_collected(meta),
         "cerevla.table": "frames",
         "cerevla.source": str(meta.root.resolve()),
         "cerevla.codebase_version": meta.version,

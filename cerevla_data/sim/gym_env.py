@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.twin import Observation, Twin
 from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW
 
@@ -20,7 +21,7 @@ ENV_ID = "cerevla/SO101OrangeBasket-v0"
 class OrangeBasketEnv(gym.Env):
     metadata = {"render_modes": [], "render_fps": 30}
 
-    def __init__(self, task: str = "so101_orange_basket"):
+    def __init__(self, task: str = DEFAULT_TASK):
         self.twin = Twin(task)
         self.action_space = spaces.Box(UNIT_LOW.astype(np.float32), UNIT_HIGH.astype(np.float32), dtype=np.float32)
         self.observation_space = spaces.Dict(

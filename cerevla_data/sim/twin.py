@@ -13,7 +13,7 @@ import numpy as np
 
 from cerevla_data.sim.physics import Physics, Snapshot
 from cerevla_data.sim.scene import build_model
-from cerevla_data.sim.tasks import Task, make_task
+from cerevla_data.sim.tasks import DEFAULT_TASK, Task, make_task
 from cerevla_data.sim.units import ACTION_NAMES, JointUnits, clip_units
 
 
@@ -34,7 +34,7 @@ class Observation:
 
 
 class Twin:
-    def __init__(self, task: Task | str = "so101_orange_basket"):
+    def __init__(self, task: Task | str = DEFAULT_TASK):
         self.task = make_task(task) if isinstance(task, str) else task
         self.model = build_model(self.task.scene)
         self.physics = Physics(self.model, self.task.scene.substeps)

@@ -12,8 +12,10 @@ import time
 import mujoco
 import numpy as np
 
+from cerevla_data.labels.anchors import HORIZON
 from cerevla_data.sim.physics import Snapshot
 from cerevla_data.sim.rollout import Runner
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.twin import Twin
 
 
@@ -24,7 +26,7 @@ def replay(twin: Twin, start: Snapshot, actions: np.ndarray) -> np.ndarray:
     return twin.physics.get_state()
 
 
-def twin_check(seed: int = 0, anchors: int = 8, k: int = 5, mode: str = "frr", task: str = "so101_orange_basket") -> dict:
+def twin_check(seed: int = 0, anchors: int = 8, k: int = HORIZON, mode: str = "frr", task: str = DEFAULT_TASK) -> dict:
     twin = Twin(task)
     log = Runner(twin, "noisy_expert").run(seed, mode, record=True).log.arrays()
     states, actions = log["sim_state"], log["action"]

@@ -18,8 +18,10 @@ from cerevla_data.sim.scene import ARM_JOINTS
 # LeRobot feature names of the SO-101 follower (`<motor>.pos`).
 ACTION_NAMES = tuple(f"{j}.pos" for j in ARM_JOINTS)
 # Normalized range per joint: arm [-100, 100], gripper [0, 100].
-UNIT_LOW = np.array([-100.0] * 5 + [0.0])
-UNIT_HIGH = np.full(6, 100.0)
+ARM_RANGE = (-100.0, 100.0)
+GRIPPER_RANGE = (0.0, 100.0)
+UNIT_LOW = np.array([ARM_RANGE[0]] * 5 + [GRIPPER_RANGE[0]])
+UNIT_HIGH = np.array([ARM_RANGE[1]] * 5 + [GRIPPER_RANGE[1]])
 
 
 @dataclass(frozen=True)

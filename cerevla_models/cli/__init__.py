@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 
 from cerevla_data.cli.runner import build_parser, run
@@ -11,15 +12,14 @@ COMMANDS = ("fit_h5", "choose_thresholds", "train_frr", "train_rssm", "train_nom
             "train_handoff", "export")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build() -> argparse.ArgumentParser:
+    """The parser of every subcommand."""
     parser = build_parser("cerevla-models", "Fit H5, choose governor thresholds, train FRR / RSSM / nominal / peer models, export them to ONNX.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"cerevla_models.cli.{name}")
-        except ModuleNotFoundError as err:  # a command not written yet must not break the others
-            if err.name != f"cerevla_models.cli.{name}":
-                raise
-            continue
-        module.register(sub)
-    return run(parser, argv)
+        importlib.import_module(f"cerevla_models.cli.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build(), argv)

@@ -1,4 +1,4 @@
-"""`cerevla-models choose-thresholds labels.parquet --h5 DIR/h5.json --min-br 0.9`: pick (tau1, tauK, delta).
+"""`cerevla-models choose-thresholds labels.parquet --h5 DIR/h5.json --min_br 0.9`: pick (tau1, tauK, delta).
 
 Use labelled anchors held out from H5 fitting. q1 is the table's h1_score, ||dr_CF|| comes from
 log_cf_relation_norm, and qK is the H5 artifact's margin on the table's features.
@@ -22,7 +22,7 @@ from cerevla_models.thresholds import choose_thresholds
 
 def handle(args: argparse.Namespace) -> dict:
     if not 0.0 <= args.min_br <= 1.0:
-        raise InputError(None, f"--min-br must lie in [0, 1], got {args.min_br}")
+        raise InputError(None, f"--min_br must lie in [0, 1], got {args.min_br}")
     if args.grid < 2:
         raise InputError(None, f"--grid must be at least 2, got {args.grid}")
     labels = read_labels(args.labels)
@@ -62,9 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("choose-thresholds", help=help_, description=__doc__)
     p.add_argument("labels", type=Path, help="held-out labels.parquet")
     p.add_argument("--h5", type=Path, required=True, help="h5.json written by `cerevla-models fit-h5`")
-    p.add_argument("--min-br", type=float, default=0.9, help="keep at least this fraction of beneficial anchors")
+    p.add_argument("--min_br", type=float, default=0.9, help="keep at least this fraction of beneficial anchors")
     p.add_argument("--grid", type=int, default=21, help="quantile grid points per threshold")
-    p.add_argument("--d-min", type=float, default=0.0, help="d_t threshold on ||a_S - a_N||_2, passed through")
+    p.add_argument("--d_min", type=float, default=0.0, help="d_t threshold on ||a_S - a_N||_2, passed through")
     p.add_argument("--out", type=Path, help="write the choice as JSON (its 'governor' section is a GovernorConfig)")
     add_common(p)
     p.set_defaults(func=handle)

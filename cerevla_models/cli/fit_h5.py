@@ -135,6 +135,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder; writes h5.json")
     p.add_argument("--folds", type=int, default=5, help="GroupKFold folds by episode, capped by #episodes; 0 skips CV")
     p.add_argument("--alpha", type=float, default=1.0, help="ridge penalty lambda on standardized weights")
-    p.add_argument("--tau-k", type=float, default=0.0, help="veto threshold on the margin for the CV report")
+    p.add_argument("--tau_k", type=float, default=0.0, help="veto threshold on the margin for the CV report")
     add_common(p)
     p.set_defaults(func=handle)

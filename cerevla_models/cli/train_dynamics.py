@@ -25,7 +25,7 @@ from cerevla_models.small_models import FitConfig
 def add_fit_flags(p: argparse.ArgumentParser, steps: int) -> None:
     d = FitConfig()
     p.add_argument("--steps", type=int, default=steps)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--batch_size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--seed", type=int, default=d.seed)
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_models.frr.configuration_frr import FRRTrainConfig
 
 
 def handle(args: argparse.Namespace) -> dict:
@@ -31,7 +32,7 @@ def handle(args: argparse.Namespace) -> dict:
     frames = read_table(args.frames)
     visual = None if args.visual_column == "none" else args.visual_column
     if args.flow_width is not None and args.flow_width < 1:
-        raise InputError(None, f"--flow-width must be at least 1, got {args.flow_width}")
+        raise InputError(None, f"--flow_width must be at least 1, got {args.flow_width}")
     width = {"flow_width": args.flow_width} if args.flow_width else {}
     cfg = config_for_frames(frames, args.frames, visual_column=visual, **width)
     data = frames_to_data(frames, cfg, args.frames)
@@ -59,20 +60,23 @@ def handle(args: argparse.Namespace) -> dict:
     return summary
 
 
+_T = FRRTrainConfig()  # the defaults, read once (the configuration module needs no torch)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train-frr", help="train the FRR residual model on a frames table", description=__doc__)
     p.add_argument("frames", type=Path, help="frames.parquet from `cerevla-data convert` (with chunk columns)")
     p.add_argument("--out", type=Path, required=True, help="output folder: model.safetensors, config.json, training.json")
-    p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
-    p.add_argument("--batch", type=int, default=256, help="ticks per batch")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak AdamW learning rate")
-    p.add_argument("--seed", type=int, default=0, help="weight init, batch order and flow noise")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads; bit-exact reruns need the same number")
-    p.add_argument("--flow-width", type=int, default=None,
+    p.add_argument("--steps", type=int, default=_T.steps, help="optimizer steps")
+    p.add_argument("--batch", type=int, default=_T.batch_size, help="ticks per batch")
+    p.add_argument("--lr", type=float, default=_T.lr, help="peak AdamW learning rate")
+    p.add_argument("--seed", type=int, default=_T.seed, help="weight init, batch order and flow noise")
+    p.add_argument("--device", default=_T.device, help="torch device (cpu, cuda, cuda:1)")
+    p.add_argument("--threads", type=int, default=_T.threads, help="torch threads; bit-exact reruns need the same number")
+    p.add_argument("--flow_width", type=int, default=None,
                    help="channels per flow token (default: FRRConfig.flow_width = 64; 128 was a little closer to "
                         "the expert at 1.6x the latency on one core)")
-    p.add_argument("--visual-column", default="auto",
+    p.add_argument("--visual_column", default="auto",
                    help="frames column read as the visual context z_vis: auto (`perception` if the table has it), "
                         "none, or a column name")
     p.add_argument("--quiet", action="store_true", help="no progress bar or closing line")

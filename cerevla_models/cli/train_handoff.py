@@ -2,7 +2,7 @@
 
 From the observation of tick t - d and the d committed goal positions it predicts the joints
 (proxy: the last committed goal, plus an MLP residual), the grasp point and the perceived object
-at tick t, for d in 1..--max-delay, trained on nominal rollouts (`cerevla-data collect --mode base
+at tick t, for d in 1..--max_delay, trained on nominal rollouts (`cerevla-data collect --mode base
 ...` then `cerevla-data convert`). Writes DIR/model.safetensors, config.json, normalization.json,
 training.json; then `cerevla-eval --modes future_rtc@2 --future_rtc.handoff DIR`. Same input and
 seed -> identical weights.
@@ -25,7 +25,7 @@ from cerevla_models.handoff.training import prepare, train
 def handle(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     if args.max_delay < 1:
-        raise InputError(None, f"--max-delay must be >= 1, got {args.max_delay}")
+        raise InputError(None, f"--max_delay must be >= 1, got {args.max_delay}")
     fit_cfg = fit_config(args)
     cfg = HandoffConfig(max_delay=args.max_delay, hidden=args.hidden)
     data = prepare(read_table(args.frames), cfg, args.frames)
@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("frames", type=Path, help="frames.parquet of nominal rollouts (state, eef_pos, env_state, action, stage)")
     p.add_argument("--out", type=Path, required=True, help="checkpoint folder")
     d = HandoffConfig()
-    p.add_argument("--max-delay", type=int, default=d.max_delay, help=f"largest delay, ticks (default {d.max_delay})")
+    p.add_argument("--max_delay", type=int, default=d.max_delay, help=f"largest delay, ticks (default {d.max_delay})")
     p.add_argument("--hidden", type=int, default=d.hidden)
     add_fit_flags(p, steps=3000)
     add_common(p)

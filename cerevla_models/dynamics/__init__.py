@@ -12,7 +12,7 @@ import torch
 from cerevla_data.execution.planning import register_model
 from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
 from cerevla_models.dynamics.modeling_dynamics import STAT_KEYS, DynamicsModel, cosine_loss
-from cerevla_models.small_models import load_pretrained, save_pretrained
+from cerevla_models.small_models import load_pretrained, save_pretrained, standardize
 
 
 class DynamicsPredictor:
@@ -34,8 +34,8 @@ class DynamicsPredictor:
 
     def _inputs(self, z: np.ndarray, a: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         s = self._t
-        z = (torch.as_tensor(np.asarray(z, dtype=np.float32))[None] - s["z_mean"]) / s["z_std"]
-        return z, (torch.as_tensor(np.asarray(a, dtype=np.float32))[None] - s["a_mean"]) / s["a_std"]
+        z = standardize(torch.as_tensor(np.asarray(z, dtype=np.float32))[None], s["z_mean"], s["z_std"])
+        return z, standardize(torch.as_tensor(np.asarray(a, dtype=np.float32))[None], s["a_mean"], s["a_std"])
 
     def predict(self, z: np.ndarray, a: np.ndarray) -> np.ndarray:
         """dz_hat (7,): the change of z k ticks after executing `a` at z."""
@@ -52,8 +52,8 @@ class DynamicsPredictor:
         with torch.enable_grad():
             loss = cosine_loss(self.model(zt, at), goal)
             (grad,) = torch.autograd.grad(loss, at)
-        step = (at.detach() - eta * grad)[0].double().numpy()
-        return step * self.stats["a_std"] + self.stats["a_mean"]
+        # the step moves the action itself (not its clipped standardized copy)
+        return np.asarray(a, dtype=np.float64) - eta * grad[0].double().numpy() * self.stats["a_std"]
 
 
 def from_spec(arg: str) -> DynamicsPredictor:

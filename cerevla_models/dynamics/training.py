@@ -17,7 +17,7 @@ from cerevla_data.execution.vla_corrector import consequence_states
 from cerevla_data.labels.h1 import column_matrix
 from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
 from cerevla_models.dynamics.modeling_dynamics import DynamicsModel, cosine_loss
-from cerevla_models.small_models import FitConfig, FitResult, fit, spread
+from cerevla_models.small_models import FitConfig, FitResult, fit, spread, standardize
 
 REQUIRED = ("episode_index", "frame_index", "state", "eef_pos", "env_state", "action")
 
@@ -69,7 +69,8 @@ def train(data: dict[str, np.ndarray], cfg: DynamicsConfig, fit_cfg: FitConfig,
     if cfg.loss not in ("cosine", "both"):
         raise InputError(None, f"--loss must be cosine or both, got {cfg.loss!r}")
     stats = stats_of(data)
-    arrays = {"z": (data["z"] - stats["z_mean"]) / stats["z_std"], "a": (data["a"] - stats["a_mean"]) / stats["a_std"],
+    arrays = {"z": standardize(data["z"], stats["z_mean"], stats["z_std"]),
+              "a": standardize(data["a"], stats["a_mean"], stats["a_std"]),
               "dz": data["dz"] / stats["dz_scale"]}
 
     def loss(model: DynamicsModel, b: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -7,17 +7,19 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY
+from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW
 from cerevla_models.perception import DERIVED_DIM, PERCEPTION_COLUMN, PERCEPTION_DIM
 
-# SO-101 follower action bounds: arm joints [-100, 100], gripper [0, 100].
-SO101_ACTION_LOW = (-100.0,) * 5 + (0.0,)
-SO101_ACTION_HIGH = (100.0,) * 6
+# SO-101 follower action bounds (follower units).
+SO101_ACTION_LOW = tuple(UNIT_LOW.tolist())
+SO101_ACTION_HIGH = tuple(UNIT_HIGH.tolist())
 
 
 @dataclass
 class FRRConfig:
     # -- shapes (set from the frames table at training time) -------------------------------
-    chunk_len: int = 50
+    chunk_len: int = CHUNK
     action_dim: int = 6
     state: str = "joints"  # s_t layout (frr/arm_state.py): "joints" (q + FK grasp point) or "paper" (8-d)
     state_dim: int = 9  # 9 for "joints", 8 for "paper"
@@ -25,7 +27,7 @@ class FRRConfig:
     n_tasks: int = 1
     visual_dim: int = 0  # z_vis width: 9 for the `perception` column, 0 without visual context
     visual_column: str | None = None  # frames column read as z_vis ("perception"), if any
-    replan_every: int = 5  # R: plan age is divided by R - 1
+    replan_every: int = REPLAN_EVERY  # R: plan age is divided by R - 1
     action_low: tuple[float, ...] = SO101_ACTION_LOW
     action_high: tuple[float, ...] = SO101_ACTION_HIGH
     # -- network ---------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from cerevla_data.execution.planning import register_model
 from cerevla_data.sim.tasks.base import PLACE
 from cerevla_models.handoff.configuration_handoff import HandoffConfig
 from cerevla_models.handoff.modeling_handoff import STAT_KEYS, HandoffModel
-from cerevla_models.small_models import load_pretrained, save_pretrained
+from cerevla_models.small_models import load_pretrained, save_pretrained, standardize
 
 
 class HandoffPredictor:
@@ -43,15 +43,18 @@ class HandoffPredictor:
         obj = None if stale.env_state is None else np.asarray(stale.env_state, dtype=np.float64)[None, :3]
         place = np.array([stale.stage == PLACE])
         robot, objects, proxy = handoff_inputs(state, buf, np.array([delay]), c.max_delay, eef, obj, place)
-        r = torch.as_tensor((robot - s["robot_mean"]) / s["robot_std"], dtype=torch.float32)
+        r = torch.as_tensor(standardize(robot, s["robot_mean"], s["robot_std"]), dtype=torch.float32)
         with torch.no_grad():
             out_r = self.model.robot(r)[0].double().numpy()
             out_o = None
             if objects is not None:
-                o = torch.as_tensor((np.nan_to_num(objects) - s["object_mean"]) / s["object_std"], dtype=torch.float32)
+                o = torch.as_tensor(standardize(np.nan_to_num(objects), s["object_mean"], s["object_std"]),
+                                    dtype=torch.float32)
                 out_o = self.model.object(o)[0].double().numpy()
-        scale = s["target_scale"]
         j = c.joints
+        out_r = out_r.clip(s["target_low"][:j + 3], s["target_high"][:j + 3])
+        out_o = None if out_o is None else out_o.clip(s["target_low"][j + 3:], s["target_high"][j + 3:])
+        scale = s["target_scale"]
         joints = proxy[0] + out_r[:j] * scale[:j]
         eef_hat = None if eef is None else eef[0] + out_r[j:] * scale[j:j + 3]
         obj_hat = None if out_o is None else obj[0] + out_o * scale[j + 3:]  # NaN stays NaN (unseen)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cerevla_data.sim.policies.base import REPLAN_EVERY
+
 
 @dataclass(frozen=True)
 class HandoffConfig:
     joints: int = 6
-    max_delay: int = 5  # delays 1..max_delay (R of the twin's nominal)
+    max_delay: int = REPLAN_EVERY  # delays 1..max_delay (R of the twin's nominal)
     hidden: int = 128  # FutureRTC's corrector: 2 x 128 SiLU
     layers: int = 2
 

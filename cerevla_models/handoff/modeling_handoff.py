@@ -15,7 +15,7 @@ from torch import nn
 
 from cerevla_models.handoff.configuration_handoff import HandoffConfig
 
-STAT_KEYS = ("robot_mean", "robot_std", "object_mean", "object_std", "target_scale")
+STAT_KEYS = ("robot_mean", "robot_std", "object_mean", "object_std", "target_scale", "target_low", "target_high")
 
 
 def mlp(inputs: int, hidden: int, layers: int, outputs: int) -> nn.Sequential:

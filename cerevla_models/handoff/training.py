@@ -18,7 +18,7 @@ from cerevla_data.sim.tasks.base import PLACE
 from cerevla_models.dynamics.training import episode_pairs, matrices
 from cerevla_models.handoff.configuration_handoff import HandoffConfig
 from cerevla_models.handoff.modeling_handoff import HandoffModel
-from cerevla_models.small_models import FitConfig, FitResult, fit, spread
+from cerevla_models.small_models import FitConfig, FitResult, fit, spread, standardize
 
 
 def group_scale(target: np.ndarray, joints: int) -> np.ndarray:
@@ -63,9 +63,12 @@ def train(data: dict[str, np.ndarray], cfg: HandoffConfig, fit_cfg: FitConfig,
     stats = {"robot_mean": data["robot"].mean(0), "robot_std": spread(data["robot"]),
              "object_mean": data["objects"].mean(0), "object_std": spread(data["objects"]),
              "target_scale": group_scale(data["target"], cfg.joints)}
-    arrays = {"robot": (data["robot"] - stats["robot_mean"]) / stats["robot_std"],
-              "objects": (data["objects"] - stats["object_mean"]) / stats["object_std"],
-              "target": data["target"] / stats["target_scale"]}
+    target = data["target"] / stats["target_scale"]
+    # The scaled targets' range: a prediction is kept inside what the rollouts ever showed.
+    stats.update(target_low=target.min(0), target_high=target.max(0))
+    arrays = {"robot": standardize(data["robot"], stats["robot_mean"], stats["robot_std"]),
+              "objects": standardize(data["objects"], stats["object_mean"], stats["object_std"]),
+              "target": target}
 
     def loss(model: HandoffModel, b: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.nn.functional.mse_loss(model(b["robot"], b["objects"]), b["target"])

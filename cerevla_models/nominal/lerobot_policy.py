@@ -32,7 +32,7 @@ import numpy as np
 
 from cerevla_data.errors import InputError
 from cerevla_data.execution.observation import RobotObs
-from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
+from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY, ChunkPolicy
 
 # lerobot logs a multi-line traceback when torchcodec's FFmpeg libs are absent; we never decode video here.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
@@ -54,7 +54,7 @@ class LeRobotChunkPolicy(ChunkPolicy):
 
     name = "lerobot"
 
-    def __init__(self, policy, preprocessor, postprocessor, replan_every: int = 5, task: str = "",
+    def __init__(self, policy, preprocessor, postprocessor, replan_every: int = REPLAN_EVERY, task: str = "",
                  use_amp: bool = False, action_dim: int = 6):
         import torch
 
@@ -73,7 +73,7 @@ class LeRobotChunkPolicy(ChunkPolicy):
         self.action_dim = action_dim
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, replan_every: int = 5, task: str = "", device: str = "cpu",
+    def from_pretrained(cls, path: str | Path, replan_every: int = REPLAN_EVERY, task: str = "", device: str = "cpu",
                         use_amp: bool = False, action_dim: int = 6) -> "LeRobotChunkPolicy":
         """InputError naming the folder when it is not a loadable LeRobot policy."""
         from lerobot.configs.policies import PreTrainedConfig

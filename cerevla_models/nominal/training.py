@@ -23,6 +23,7 @@ import logging
 import numpy as np
 
 from cerevla_data.errors import InputError
+from cerevla_data.sim.policies.base import CHUNK
 
 # lerobot logs a multi-line traceback when torchcodec's FFmpeg libs are absent; we never decode video.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
@@ -37,8 +38,8 @@ INPUTS = (STATE, ENV_STATE)
 class NominalTrainConfig:
     steps: int = 1500  # on 40 expert episodes: 68 % on the twin (500 steps: 16 %)
     batch_size: int = 32
-    chunk_size: int = 50
-    n_action_steps: int = 50
+    chunk_size: int = CHUNK
+    n_action_steps: int = CHUNK
     lr: float = 1e-4
     weight_decay: float = 1e-4
     seed: int = 0

@@ -7,6 +7,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_models.perception import DERIVED_DIM, PERCEPTION_COLUMN, PERCEPTION_DIM
 
 
@@ -17,7 +18,7 @@ class RSSMConfig:
     robot_dim: int = 9  # robot state: joint positions (6) + grasp point (3, m)
     relation_dim: int = 7  # dr_t predicted (eq:h1_score), metres; r_t itself is never an input
     plan_window: int = 5  # nominal-plan window (nominal_chunk[:5], else a_N repeated)
-    replan_every: int = 5  # R: plan phase = plan_age mod R (one-hot), age = plan_age / (R - 1)
+    replan_every: int = REPLAN_EVERY  # R: plan phase = plan_age mod R (one-hot), age = plan_age / (R - 1)
     n_tasks: int = 1
     visual_dim: int = 0  # visual context width: 9 for the `perception` column, 0 without it
     visual_column: str | None = None  # frames column / tick field read as visual context

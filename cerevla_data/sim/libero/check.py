@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from cerevla_data.labels.anchors import HORIZON
 from cerevla_data.sim.libero.env import LiberoEnv
 from cerevla_data.sim.rollout import Runner
 
@@ -25,7 +26,7 @@ def _apply(env: LiberoEnv, state: np.ndarray, actions: np.ndarray, robosuite: bo
     return env.physics.get_state()
 
 
-def libero_check(task: str, seed: int = 0, anchors: int = 4, k: int = 5, mode: str = "frr",
+def libero_check(task: str, seed: int = 0, anchors: int = 4, k: int = HORIZON, mode: str = "frr",
                  max_ticks: int = 60, seconds: float = 2.0) -> dict:
     env = LiberoEnv(task)
     runner = Runner(env, "noisy_expert" if mode in ("frr", "frr_mod") else None)

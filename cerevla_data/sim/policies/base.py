@@ -9,6 +9,7 @@ import numpy as np
 from cerevla_data.execution.observation import RobotObs
 
 CHUNK = 50  # actions per chunk, as the paper's VLAs
+REPLAN_EVERY = 5  # R: ticks between nominal queries (the paper's replan interval)
 
 
 class ChunkPolicy(abc.ABC):

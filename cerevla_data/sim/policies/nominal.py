@@ -18,14 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from cerevla_data.execution.observation import RobotObs
-from cerevla_data.sim.policies.base import ChunkPolicy
+from cerevla_data.sim.policies.base import REPLAN_EVERY, ChunkPolicy
 from cerevla_data.sim.policies.planner import Planner, PlannerConfig
 from cerevla_data.sim.twin import Twin
 
 
 @dataclass(frozen=True)
 class NominalConfig:
-    replan_every: int = 5
+    replan_every: int = REPLAN_EVERY
     imperfection: float = 1.0
     bias_std: float = 0.010  # m, per episode, x and y
     noise_std: float = 0.004  # m, per replan, x and y

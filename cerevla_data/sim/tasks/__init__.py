@@ -5,7 +5,8 @@ from __future__ import annotations
 from cerevla_data.sim.tasks.base import Task
 from cerevla_data.sim.tasks.orange_basket import OrangeBasket
 
-TASKS: dict[str, type[Task]] = {"so101_orange_basket": OrangeBasket}
+TASKS: dict[str, type[Task]] = {OrangeBasket.name: OrangeBasket}
+DEFAULT_TASK = OrangeBasket.name
 
 
 def make_task(name: str, **kwargs) -> Task:
