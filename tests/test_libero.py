@@ -43,6 +43,7 @@ else:  # names for parametrize only
 
 BOWL = "libero_goal/put_the_bowl_on_the_plate"
 DRAWER = "libero_goal/open_the_middle_drawer_of_the_cabinet"
+PUSH = "libero_goal/push_the_plate_to_the_front_of_the_stove"
 
 
 @lru_cache(maxsize=None)
@@ -145,6 +146,30 @@ def test_pick_and_place_relation_follows_the_bowl():
     to_goal = np.linalg.norm(env_state[:, :3] - env_state[:, 3:6], axis=1)
     assert to_goal[-1] < 0.5 * to_goal[0]
     assert np.linalg.norm(env_state[0, :3] - eef[0]) > 0.1
+
+
+def test_push_aim_goes_round_what_it_would_shove():
+    from cerevla_data.sim.libero.skills import View, push_aim
+
+    disc = np.array([[x, y, z] for x in (-0.07, 0.07) for y in (-0.07, 0.07) for z in (0.9, 0.92)])
+    start = np.array([0.12, 0.0, 0.9])
+    base = dict(kind="push", eef=np.zeros(3), rot=np.eye(3), grip=1.0, grasped=False, touching=False,
+                obj=start, goal=np.array([0.0, 0.3, 0.9]), corners=disc + start - [0, 0, 0.9],
+                region=np.array([0.04, 0.04]))
+    free = push_aim(View(**base, obstacles=np.zeros((0, 2, 2))))
+    assert np.allclose(free, [0.02, 0.28])  # straight for the nearest point of the region shrunk to half
+    # A box beside the straight way: the plate would shove it; the push turns once, past it.
+    box = np.array([[[-0.04, 0.12], [0.04, 0.16]]])
+    via = push_aim(View(**base, obstacles=box))
+    assert via[0] == start[0] and via[1] > 0.28 - 1e-9
+
+
+def test_plate_is_pushed_from_inside_its_rim():
+    from cerevla_data.sim.tasks.base import PLACE
+
+    res = _run(PUSH, 0, "expert")
+    assert res.success
+    assert PLACE in res.log.arrays()["stage"]  # the hand on the plate while it moves
 
 
 def test_nominal_is_seeded_and_differs_from_expert():

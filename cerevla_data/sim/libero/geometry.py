@@ -49,6 +49,25 @@ def surface_below(model: mujoco.MjModel, data: mujoco.MjData, point: np.ndarray,
     return float(point[2])
 
 
+def own_surface(model: mujoco.MjModel, data: mujoco.MjData, point: np.ndarray, body: int,
+                start: float = RAY_CLEARANCE) -> float:
+    """Height of `body`'s own top surface under `point` (a ray cast down; other bodies passed
+    through): a plate's floor inside its rim. `point`'s height when the ray misses the body."""
+    origin = np.array([point[0], point[1], point[2] + start])
+    down = np.array([0.0, 0.0, -1.0])
+    groups = np.zeros(6, dtype=np.uint8)
+    groups[0] = 1
+    hit = np.zeros(1, dtype=np.int32)
+    for _ in range(8):  # each pass steps just past one geom of another body
+        dist = mujoco.mj_ray(model, data, origin, down, groups, 1, -1, hit)
+        if dist < 0:
+            break
+        if model.geom_bodyid[hit[0]] == body:
+            return float(origin[2] - dist)
+        origin = origin + down * (dist + 1e-4)
+    return float(point[2])
+
+
 def clearance_above(model: mujoco.MjModel, data: mujoco.MjData, points: np.ndarray, exclude_body: int,
                     skip_bodies: np.ndarray, reach: float = RAY_CLEARANCE) -> float:
     """Free height above `points` (rays cast up; the object itself and the robot pass through)."""

@@ -162,6 +162,26 @@ class GoalMap:
             return 0.012
         return float(np.clip(min(np.abs(site.size[:2])) / 3.0, 0.008, 0.03))
 
+    def region_half_size(self, sg: Subgoal) -> np.ndarray | None:
+        """(x, y) half-size of the target region (LIBERO's `under` test: a box about the site), or
+        None when the target is an object."""
+        site = self.env.object_sites_dict.get(sg.target)
+        if site is None or site.size is None:
+            return None
+        mat = self.data.site_xmat[self.model.site(sg.target).id].reshape(3, 3)
+        return (np.abs(mat) @ np.abs(np.asarray(site.size, dtype=float)))[:2]
+
+    def obstacles(self, sg: Subgoal) -> np.ndarray:
+        """(k, 2, 2) xy boxes (lo, hi) of the other movable objects: what a push would shove along."""
+        m, d = self.model, self.data
+        boxes = []
+        for name in self.env.objects_dict:
+            geoms = collision_geoms(m, self.env.obj_body_id[name])
+            if name != sg.obj and len(geoms):
+                lo, hi = world_box(m, d, geoms)
+                boxes.append((lo[:2], hi[:2]))
+        return np.array(boxes).reshape(-1, 2, 2)
+
     def headroom(self, sg: Subgoal) -> float:
         """Free height above the moved object's top (something may hang over it: an open drawer)."""
         m, d = self.model, self.data

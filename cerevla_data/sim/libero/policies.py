@@ -17,7 +17,7 @@ import numpy as np
 
 from cerevla_data.execution.observation import RobotObs
 from cerevla_data.sim.libero.env import LiberoEnv
-from cerevla_data.sim.libero.geometry import collision_geoms
+from cerevla_data.sim.libero.geometry import collision_geoms, own_surface
 from cerevla_data.sim.libero.goals import PLACE_KINDS
 from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
 from cerevla_data.sim.libero.skills import Pose, View, plan, rotvec
@@ -71,7 +71,9 @@ def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
     m, d = p.model, p.data
     shift = np.zeros(3) if obj_shift is None else obj_shift
     if sg.kind in PLACE_KINDS:
-        corners = _corners(m, d, collision_geoms(m, p.env.obj_body_id[sg.obj]))
+        body = p.env.obj_body_id[sg.obj]
+        corners = _corners(m, d, collision_geoms(m, body))
+        floor = own_surface(m, d, np.array([*d.xpos[body][:2], corners[:, 2].max()]), body)
         axis = anchor = None
         slide = True
     else:  # the moving part's collision geom centres (a knob's tabs)
@@ -79,14 +81,17 @@ def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
         slide = m.jnt_type[sg.joint] == 2  # mjJNT_SLIDE
         axis = gm.opening(sg) if slide else d.xaxis[sg.joint].copy()  # a slide's axis points the opening way
         anchor = d.xanchor[sg.joint].copy()
+        floor = float(corners[:, 2].max())
     eef = task.eef_position(p)
     return View(
         kind=sg.kind, eef=eef, rot=d.site_xmat[p.robot.eef_site_id].reshape(3, 3).copy(),
         grip=float(np.broadcast_to(p.robot.gripper.current_action, 2)[1]), grasped=gm.held(sg),
         touching=gm.touching(sg), obj=gm.object_point(sg) + shift, goal=gm.goal_point(sg),
-        corners=corners + shift, axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
+        corners=corners + shift, floor=floor + shift[2], axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
         satisfied=gm.satisfied(sg), headroom=gm.headroom(sg) if sg.kind == "pick" else 1.0,
         place_tol=gm.place_tolerance(sg) if sg.kind == "pick" else 0.012,
+        region=gm.region_half_size(sg) if sg.kind == "push" else None,
+        obstacles=gm.obstacles(sg) if sg.kind == "push" else None,
     )
 
 

@@ -4,8 +4,9 @@ A skill is memoryless, like the twin's planner: each call reads where things are
 returns the remaining plan as EEF poses (position, orientation, gripper command). The expert
 gives it the true state; the nominal stand-in a stale, biased, noisy estimate of the object.
 Families: `pick` (top-down; by the rim for objects wider than the hand), `push` (flat objects
-pushed along the line to the goal), `articulate` (grasp a drawer handle from the front and pull
-or push it along the slide; push a knob's tab around its axis).
+pushed into the goal region the way that shoves the other objects least; a dish from inside its
+rim), `articulate` (grasp a drawer handle from the front and pull or push it along the slide;
+push a knob's tab around its axis).
 """
 
 from __future__ import annotations
@@ -24,6 +25,12 @@ RELEASE_HEIGHT = 0.05  # m above its goal point an object already in its goal re
 LIFT_HEADROOM = 0.12  # m of free space above a held object before it is lifted straight up
 GRASP_ROT_TOL = 0.05  # rad: close only once the hand is turned to the grasp (a tilted rim grasp slips)
 PUSH_GAP = 0.02  # m between a pushed object's edge and the fingers before the push
+RECESS = 0.008  # m: an object whose top is this much above its floor (a plate) is pushed from inside its rim
+PUSH_STEP = 0.04  # m: a push aims this far ahead at most (slow enough for the hand to stay low)
+VIA_TOL = 0.01  # m: a push this close to its turn goes straight for the aim
+AIM_GRID = 5  # candidate aims per axis over the (shrunk) goal region
+SWEEP_LENGTH_COST = 0.05  # per metre of push, against the overlap depth (m) it shoves through, summed per cm
+RIM_CATCH = 0.008  # m: the EEF below the rim top plus this, the fingertips are below the rim
 OVERSHOOT = 0.025  # m a handle is moved past its goal before it is let go
 HANDLE_PITCH = np.radians(20)  # the hand meets a drawer handle from the front and this much above:
 # the Panda hand is ~0.2 m wide along its fingers, so level and upright it hits what stands below
@@ -77,6 +84,7 @@ class View:
     obj: np.ndarray  # object origin, or the handle of the articulated part
     goal: np.ndarray  # where `obj` should end
     corners: np.ndarray  # (n, 3) corners of the object's collision boxes (place subgoals)
+    floor: float = 0.0  # height of the object's own top surface at its origin (a plate's floor inside the rim)
     axis: np.ndarray | None = None  # articulated joint axis (world; a slide's points the opening way)
     anchor: np.ndarray | None = None  # a point on that axis
     slide: bool = True
@@ -84,6 +92,8 @@ class View:
     satisfied: bool = False  # LIBERO's predicate of this subgoal holds
     headroom: float = 1.0  # m of free space above the moved object
     place_tol: float = 0.012  # m (xy) from the goal point within which the object may be let go
+    region: np.ndarray | None = None  # (x, y) half-size of the goal region about `goal` (push subgoals)
+    obstacles: np.ndarray | None = None  # (k, 2, 2) xy boxes (lo, hi) of the other movable objects (push)
 
     @property
     def travel_z(self) -> float:
@@ -175,10 +185,15 @@ def pick(v: View) -> list[Pose]:
 
 # -- push --------------------------------------------------------------------------------
 def push(v: View) -> list[Pose]:
-    """Closed hand behind the object on the line to the goal, then along that line."""
-    to_goal = v.goal[:2] - v.obj[:2]
+    """Closed hand behind the object on the line to its aim (`push_aim`), then along that line; a
+    dish (its top well above its floor) from inside, against the rim on the aim's side."""
+    to_goal = push_aim(v) - v.obj[:2]
     dist = np.linalg.norm(to_goal)
-    u = np.append(to_goal / max(dist, 1e-9), 0.0)
+    if dist < 1e-6:  # there: hold (no direction to push along)
+        return [Pose(v.eef, v.rot, CLOSE)]
+    u = np.append(to_goal / dist, 0.0)
+    if v.corners[:, 2].max() - v.floor > RECESS:
+        return push_inside(v, u, dist)
     reach = np.max(v.corners[:, :2] @ u[:2]) - v.obj[:2] @ u[:2]  # object edge beyond its origin, along u
     z = v.corners[:, 2].max() + 0.005
     behind = np.array([*(v.obj[:2] - u[:2] * (reach + PUSH_GAP)), z])
@@ -188,6 +203,56 @@ def push(v: View) -> list[Pose]:
     if across < 0.015 and -0.03 < along < PUSH_GAP + 0.01 and abs(rel[2]) < 0.02:
         return [Pose(behind + u * (PUSH_GAP + min(dist, 0.04)), rot, CLOSE, tol=0.004)]
     return _descend(v, behind, rot, CLOSE)
+
+
+def push_aim(v: View) -> np.ndarray:
+    """(x, y) a push heads for next: on the way into the goal region (shrunk to half) that shoves
+    the other objects least, straight or with one axis-aligned turn; the shorter on a tie."""
+    if v.region is None:
+        return v.goal[:2]
+    half = v.region / 2.0
+    start = v.obj[:2]
+    radius = 0.5 * np.ptp(v.corners[:, :2], axis=0).max()
+    best, best_cost = v.goal[:2], np.inf
+    for fx in np.linspace(-1.0, 1.0, AIM_GRID):
+        for fy in np.linspace(-1.0, 1.0, AIM_GRID):
+            aim = v.goal[:2] + half * [fx, fy]
+            for via in (aim, np.array([start[0], aim[1]]), np.array([aim[0], start[1]])):
+                if np.linalg.norm(via - start) < VIA_TOL:  # at the turn already: straight on
+                    via = aim
+                path = np.concatenate([_segment(start, via), _segment(via, aim)])
+                cost = _sweep(path, radius, v.obstacles) + SWEEP_LENGTH_COST * (
+                    np.linalg.norm(via - start) + np.linalg.norm(aim - via))
+                if cost < best_cost - 1e-9:
+                    best, best_cost = via, cost
+    return best
+
+
+def _segment(a: np.ndarray, b: np.ndarray, step: float = 0.01) -> np.ndarray:
+    n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+    return a + np.linspace(0.0, 1.0, n + 1)[1:, None] * (b - a)
+
+
+def _sweep(points: np.ndarray, radius: float, boxes: np.ndarray | None) -> float:
+    """How deep a disc of `radius` moved through `points` cuts into the boxes, summed (m * points)."""
+    if boxes is None or not len(boxes):
+        return 0.0
+    near = np.clip(points[:, None, :], boxes[None, :, 0], boxes[None, :, 1])  # closest box point
+    return float(np.maximum(radius - np.linalg.norm(points[:, None, :] - near, axis=2), 0.0).sum())
+
+
+def push_inside(v: View, u: np.ndarray, dist: float) -> list[Pose]:
+    """Closed fingers down on the dish's floor at its centre, then along the line to the goal: they
+    meet the rim on the goal side and carry it along, kept on the line through the dish's centre
+    (so it heads for the goal). Nothing has to fit behind the dish."""
+    rot = frame(DOWN, closest_fingers(v.rot, u))  # the hand's long side along the way: it sweeps less
+    z = v.floor  # the EEF to the floor: the fingertips reach 0.013 below it and press on it
+    rel = v.eef - v.obj
+    inner = 0.5 * np.ptp(v.corners[:, :2], axis=0).min() - PUSH_GAP  # within the rim, short of it
+    if np.linalg.norm(rel[:2]) < inner and v.eef[2] < v.corners[:, 2].max() + RIM_CATCH:
+        side = rel[:2] - (rel[:2] @ u[:2]) * u[:2]  # off the line through the centre: slide back onto it
+        return [Pose(np.array([*(v.eef[:2] + u[:2] * min(dist, PUSH_STEP) - side), z]), rot, CLOSE, tol=0.004)]
+    return _descend(v, np.array([v.obj[0], v.obj[1], z]), rot, CLOSE)
 
 
 # -- articulated -------------------------------------------------------------------------

@@ -21,6 +21,7 @@ COVERED = tuple(f"libero_goal/{t}" for t in (
     "put_the_bowl_on_the_plate", "open_the_middle_drawer_of_the_cabinet", "turn_on_the_stove",
     "put_the_bowl_on_the_stove", "put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl",
     "put_the_wine_bottle_on_top_of_the_cabinet", "open_the_top_drawer_and_put_the_bowl_inside",
+    "push_the_plate_to_the_front_of_the_stove",
 ))
 INSTALL_HINT = "the LIBERO backend needs the `libero` extra: `make libero` (creates .venv-libero)"
 
