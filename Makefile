@@ -29,7 +29,7 @@ demo: $(VENV)/.installed
 
 # The test suite (CI runs exactly this).
 test: $(VENV)/.installed
-	HF_HUB_OFFLINE=1 $(VENV)/bin/python -m pytest -q
+	HF_HUB_OFFLINE=1 $(VENV)/bin/python -m pytest -q -rs
 
 # The paper's paired table from nothing (scripts/paper_table.sh): QUICK=1 for the small size.
 OUT ?= out/paper_table

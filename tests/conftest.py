@@ -2,9 +2,11 @@
 
 - Headless OpenGL for the rendering tests, before anything imports mujoco.
 - A skipped test fails the run (a skip is not a pass). Every extra the suite needs is declared
-  in pyproject.toml and imported plainly, so a broken install is an error, not a quiet skip. The
-  one tolerated skip is a rendering test on a machine with no offscreen GL at all (the `gl`
-  fixture says why), and not even that in CI (`CEREVLA_CI=1`, set by .ci/run, which installs GL).
+  in pyproject.toml and imported plainly, so a broken install is an error, not a quiet skip. Two
+  skips are tolerated, each with its reason printed: a rendering test on a machine with no
+  offscreen GL at all (the `gl` fixture; not in CI, `CEREVLA_CI=1`, where .ci/run installs GL),
+  and the LIBERO tests outside the LIBERO venv (they run in `make test-libero` / CI's LIBERO step,
+  where `CEREVLA_REQUIRE_LIBERO=1` makes a missing extra an error and a skip fails the step).
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ from cerevla_data.gl import gl_problem, use_headless_gl
 
 use_headless_gl()
 NO_GL = "offscreen rendering is unavailable"
+# The LIBERO tests run in their own venv (`make test-libero`; CI's LIBERO step sets
+# CEREVLA_REQUIRE_LIBERO=1, where a missing extra is an error); elsewhere they skip, saying why.
+NO_LIBERO = "LIBERO backend unavailable"
 
 # sklearn's estimator checks skip their array-API input check unless this is set before scipy loads.
 os.environ.setdefault("SCIPY_ARRAY_API", "1")
@@ -41,6 +46,8 @@ def gl() -> None:
 
 
 def _tolerated(reason: str) -> bool:
+    if NO_LIBERO in reason:
+        return os.environ.get("CEREVLA_REQUIRE_LIBERO") != "1"
     return NO_GL in reason and os.environ.get("CEREVLA_CI") != "1"
 
 

@@ -28,7 +28,7 @@ def frames_from_runs(twin: Twin, seeds, mode: str = "frr", max_ticks: int | None
         cols = {
             "episode_index": np.full(n, e, np.int64),
             "frame_index": np.arange(n, dtype=np.int64),
-            "timestamp": np.arange(n) / 30.0,
+            "timestamp": np.arange(n) / twin.task.scene.control_hz,
             "task_index": np.zeros(n, np.int64),
             "task": [twin.task.instruction] * n,
             "alpha": log["alpha"][:n].astype(np.float32),
