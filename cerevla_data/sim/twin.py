@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cerevla_data.sim.physics import Physics, Snapshot
+from cerevla_data.sim.physics import Physics
 from cerevla_data.sim.scene import build_model
+from cerevla_data.sim.task_env import TaskEnv
 from cerevla_data.sim.tasks import DEFAULT_TASK, Task, make_task
 from cerevla_data.sim.units import ACTION_NAMES, JointUnits, clip_units
 
@@ -33,7 +34,7 @@ class Observation:
         return out
 
 
-class Twin:
+class Twin(TaskEnv):
     def __init__(self, task: Task | str = DEFAULT_TASK):
         self.task = make_task(task) if isinstance(task, str) else task
         self.model = build_model(self.task.scene)
@@ -65,18 +66,3 @@ class Twin:
             grasped=self.task.is_grasped(p),
         )
 
-    def relation(self) -> np.ndarray:
-        return self.task.relation(self.physics)
-
-    def is_success(self) -> bool:
-        return self.task.is_success(self.physics)
-
-    def time_up(self) -> bool:
-        return self.tick >= self.task.time_limit_ticks
-
-    def snapshot(self) -> Snapshot:
-        return Snapshot(self.physics.get_state(), self.tick)
-
-    def restore(self, snap: Snapshot) -> None:
-        self.physics.set_state(snap.physics)
-        self.tick = snap.tick

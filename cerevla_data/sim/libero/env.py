@@ -16,7 +16,7 @@ import numpy as np
 
 from cerevla_data.sim.libero.physics import ACTION_DIM, LiberoPhysics
 from cerevla_data.sim.libero.task import LiberoTask
-from cerevla_data.sim.physics import Snapshot
+from cerevla_data.sim.task_env import TaskEnv
 from cerevla_data.sim.twin import Observation
 
 ACTION_NAMES = ("x", "y", "z", "ax", "ay", "az", "gripper")  # OSC_POSE deltas + gripper
@@ -35,7 +35,7 @@ def quat_to_axisangle(q_xyzw: np.ndarray) -> np.ndarray:
     return q_xyzw[:3] * 2.0 * np.arccos(w) / den
 
 
-class LiberoEnv:
+class LiberoEnv(TaskEnv):
     action_dim = ACTION_DIM
     action_names = ACTION_NAMES
     state_names = STATE_NAMES
@@ -111,18 +111,3 @@ class LiberoEnv:
         low = np.full(ACTION_DIM, self.action_low)
         return EnvParts(LiberoExpert(self), LiberoNominal(self), LiberoView(self),
                         SafetyLayer.for_deltas(low, -low))
-
-    def relation(self) -> np.ndarray:
-        return self.task.relation(self.physics)
-
-    def is_success(self) -> bool:
-        return self.task.is_success(self.physics)
-
-    def time_up(self) -> bool:
-        return self.tick >= self.task.time_limit_ticks
-
-    def snapshot(self) -> Snapshot:
-        return Snapshot(self.physics.get_state(), self.tick)
-
-    def restore(self, snap: Snapshot) -> None:
-        self.physics.set_state(snap.physics)
