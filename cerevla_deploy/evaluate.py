@@ -38,7 +38,7 @@ from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.backends import check_task, make_env, parts
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.tasks import DEFAULT_TASK
-from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source, perception_kind
+from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.planning_flags import add_planning_flags, planning_config
@@ -194,16 +194,14 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
     return local_decision_metrics(labels.label, veto)
 
 
-def _h5_sources(h5: str) -> str:
-    """What the H5's training labels were collected with, stand-ins named."""
-    contract = H5Scorer.load(h5).meta.get("contract") or {}
+def _h5_sources(contract: dict) -> str:
+    """What the H5's training labels were collected with (its feature contract), stand-ins named."""
     residual, perception = contract.get("residual"), contract.get("perception")
     parts = []
     if residual:
         parts.append(f"residual `{residual['source']}`" + (" (STAND-IN)" if residual.get("stand_in") else ""))
-    if perception:
-        parts.append(f"perception `{perception}`" + (" (STAND-IN)" if perception_kind(perception) != perception
-                                                      or perception == "truth" else ""))
+    if perception:  # truth and the error model stand in; the estimator is what the arm has
+        parts.append(f"perception `{perception}`" + (" (STAND-IN)" if perception != "estimator" else ""))
     return f"; fitted on labels collected with {', '.join(parts)}" if parts else ""
 
 
@@ -267,9 +265,10 @@ def handle(args: argparse.Namespace) -> dict:
     perception = "truth" if is_libero_name(args.task) else check_source(args.perception)
     cfg = EvalConfig(args.task, args.residual, str(h5) if governed else None, args.h1, config, perception,
                      None if args.policy_path is None else str(args.policy_path), args.policy_device, planning)
+    contract = None
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
-        cfg = replace(cfg, h1=GovernedEvaluator.load(cfg.h5, cfg.h1, config, perception=cfg.perception,
-                                                     task=cfg.task).h1_spec)
+        ev = GovernedEvaluator.load(cfg.h5, cfg.h1, config, perception=cfg.perception, task=cfg.task)
+        cfg, contract = replace(cfg, h1=ev.h1_spec), ev.h5.meta.get("contract") or {}
     local_by_mode = {m: anchor_metrics(args.labels, cfg.h5, config, thresholds, MODES[m].gates)
                      for m in governed} if args.labels is not None else {}
     local = local_by_mode.get(GOVERNED)
@@ -291,7 +290,7 @@ def handle(args: argparse.Namespace) -> dict:
         setup.append(f"residual `{residual['source']}`" + (" (a privileged STAND-IN for FRR: the expert's correction plus "
                                                             "noise)" if residual["stand_in"] else ""))
     if cfg.h5:
-        setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}" + _h5_sources(cfg.h5))
+        setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}" + _h5_sources(contract))
         setup += [f"{m}: the same evaluator and thresholds with the eq:veto terms {' * '.join(('d',) + MODES[m].gates)}"
                   for m in governed if m != GOVERNED]
     setup += [f"{m}: {', '.join(f'{k} {v}' for k, v in d.items() if v is not None)}" for m, d in strategies.items()]

@@ -20,6 +20,20 @@ CAMERAS = ((0, 3), (4, 7))  # (first position index, confidence index) per camer
 DERIVED_DIM = 10  # orange - grasp point per camera (2 x 3), fused (3), its distance (1)
 
 
+class VisualContext:
+    """For a model config with `visual_column` and `visual_dim` (FRR's z_vis, the RSSM's visual input)."""
+
+    @property
+    def perception(self) -> bool:
+        """The visual context is the perception vector: the model adds the inputs derived from it."""
+        return self.visual_column == PERCEPTION_COLUMN and self.visual_dim == PERCEPTION_DIM
+
+    @property
+    def visual_features(self) -> int:
+        """Width of the visual block the model reads (the context plus what it derives from it)."""
+        return self.visual_dim + (DERIVED_DIM if self.perception else 0)
+
+
 def derived_features(perception: torch.Tensor, eef: torch.Tensor) -> torch.Tensor:
     """(..., DERIVED_DIM) from perception (..., 9) and the grasp point (..., 3), m.
 

@@ -15,15 +15,14 @@ import torch
 from cerevla_data.cli import main as data_main
 from cerevla_data.errors import InputError
 from cerevla_data.labels.h1 import column_matrix, relations, score_h1
-from cerevla_data.sim.policies import ScriptedNominal
 from cerevla_data.sim.twin import Twin
-from cerevla_data.sim.view import TwinView
 from cerevla_data.tables_io import read_table
 from cerevla_models.cli import main
 from cerevla_models.frr import FRRModel, FRRResidual, config_for_frames, decide, draw_noise, frames_to_data
 from cerevla_models.frr.dataset import compute_stats
 from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMTrainConfig
 from cerevla_models.rssm.training import prepare, train, visual_config
+from episode_ticks import base_ticks
 from synthetic_perception import synthetic_perception
 
 SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "so101_orange_basket_frr_sample"
@@ -86,18 +85,10 @@ def test_frr_graph_matches_eager_on_the_recorded_ticks(frames, frr_dir):
 def _episode_ticks(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, int, np.ndarray]]:
     """(joints, cached chunk, plan age, perception) of a base twin episode; perception is a
     SYNTHETIC stand-in (truth + noise) as in tests/synthetic_perception.py."""
-    twin, view = Twin(), TwinView()
-    nominal = ScriptedNominal(twin)
-    obs, rng = view(twin.reset(seed)), np.random.default_rng(seed)
-    nominal.reset(seed)
-    out, chunk = [], None
-    for t in range(n):
-        age = t % nominal.replan_every
-        if age == 0:
-            chunk = nominal.chunk(obs)
+    rng, out = np.random.default_rng(seed), []
+    for obs, chunk, age in base_ticks(Twin(), n, seed):
         orange = obs.env_state[:3] + rng.normal(0, 0.005, 3)
         out.append((obs.state, chunk, age, np.r_[orange, 0.9, np.zeros(4), 0.0]))
-        obs = view(twin.step(chunk[age]))
     return out
 
 

@@ -15,14 +15,13 @@ import torch
 
 from cerevla_data.cli import main as data_main
 from cerevla_data.sim.frames import frames_from_runs
-from cerevla_data.sim.policies import ScriptedNominal
 from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
-from cerevla_data.sim.view import TwinView
 from cerevla_models.cli import main
 from cerevla_models.frr import (FRRConfig, FRRModel, FRRResidual, FRRTrainConfig, config_for_frames, decide,
                                 draw_noise, frames_to_data, propose, train)
 from cerevla_models.frr.dataset import compute_stats
+from episode_ticks import base_ticks as _ticks
 from synthetic_perception import synthetic_perception
 
 TRAIN_SEEDS, HELD_OUT_SEEDS = (0, 2, 3, 5), (4,)
@@ -63,21 +62,6 @@ def trained(split):
     cfg = config_for_frames(train_frames, **TINY)
     return train(frames_to_data(train_frames, cfg), cfg, FRRTrainConfig(steps=600, batch_size=128, lr=2e-3, seed=0),
                  progress=False)
-
-
-def _ticks(twin: Twin, n: int, seed: int = 0) -> list[tuple]:
-    """(obs, chunk, plan_age) of the first n ticks of a base episode: propose() inputs."""
-    nominal, view = ScriptedNominal(twin), TwinView()
-    obs = view(twin.reset(seed))
-    nominal.reset(seed)
-    out, chunk = [], None
-    for t in range(n):
-        age = t % nominal.replan_every
-        if age == 0:
-            chunk = nominal.chunk(obs)
-        out.append((obs, chunk, age))
-        obs = view(twin.step(chunk[age]))
-    return out
 
 
 def _run(source: FRRResidual, ticks: list[tuple], seed: int) -> np.ndarray:

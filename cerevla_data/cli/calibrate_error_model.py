@@ -8,6 +8,7 @@ from typing import Any
 
 from cerevla_data.cli.collect import _names, _size
 from cerevla_data.cli.runner import add_common
+from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="error model JSON to write")
     p.add_argument("--modes", type=_names, default=("expert", "base", "frr"), metavar="MODES",
                    help="execution modes to run (default expert,base,frr)")
-    p.add_argument("--image_size", type=_size, default=(320, 240), metavar="WxH",
+    p.add_argument("--image_size", type=_size, default=DEFAULT_IMAGE_SIZE, metavar="WxH",
                    help="camera image size the estimator sees (default 320x240, as TwinView renders)")
     p.add_argument("--records", type=Path, metavar="FILE",
                    help="also write the per-tick measurements (rendered beside emulated, Parquet)")

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from cerevla_data.cli.runner import add_common
+from cerevla_data.collect.writer import RECORD_IMAGE_SIZE
 from cerevla_data.execution.modes import SOURCE_MODES
 from cerevla_data.sim.backends import describe_tasks
 from cerevla_data.sim.tasks import DEFAULT_TASK
@@ -41,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cameras", type=_names, default=(), metavar="NAMES",
                    help="record these cameras as videos: the twin's front,wrist (rendered at --image_size); "
                         "LIBERO's agentview,eye_in_hand (default: none, state-only)")
-    p.add_argument("--image_size", type=_size, default=(640, 480), metavar="WxH",
+    p.add_argument("--image_size", type=_size, default=RECORD_IMAGE_SIZE, metavar="WxH",
                    help="the twin's camera image size (default 640x480)")
     add_common(p)
     p.set_defaults(func=handle)

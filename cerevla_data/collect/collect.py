@@ -26,7 +26,8 @@ from tqdm import tqdm
 
 import cerevla_data
 from cerevla_data.atomic import write_json
-from cerevla_data.collect.writer import EpisodeWriter, features, layout_of, lerobot_version, twin_cameras
+from cerevla_data.collect.writer import (RECORD_IMAGE_SIZE, EpisodeWriter, features, layout_of, lerobot_version,
+                                         twin_cameras)
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
 from cerevla_data.execution.modes import MODES, SOURCE_MODES
@@ -149,7 +150,7 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
             commit_every: int = 50, residual: str | None = None, cameras: Sequence[str] = (),
-            image_size: tuple[int, int] = (640, 480), perception: str = PERCEPTION_DEFAULT) -> dict[str, Any]:
+            image_size: tuple[int, int] = RECORD_IMAGE_SIZE, perception: str = PERCEPTION_DEFAULT) -> dict[str, Any]:
     """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
     residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes. `cameras` (e.g.
     ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h).

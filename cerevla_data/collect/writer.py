@@ -23,6 +23,7 @@ from cerevla_data.sim.scene import SceneConfig
 from cerevla_data.sim.units import ACTION_NAMES
 from cerevla_data.tables import image_key
 
+RECORD_IMAGE_SIZE = (640, 480)  # (width, height) of recorded camera videos, as lerobot-record's default
 FPS = round(SceneConfig.control_hz)  # the twin records one frame per control tick
 ROBOT_TYPE = "so101_follower"
 XYZ = ["x", "y", "z"]
@@ -40,7 +41,7 @@ class Layout:
     closure: bool = False  # record the relation's articulated-joint error (`observation.closure_error`)
     perception: bool = True  # record the estimator's features (`observation.perception`): the twin's
     cameras: tuple[str, ...] = ()  # `observation.images.<camera>` video features, as lerobot-record writes them
-    image_size: tuple[int, int] = (640, 480)  # width, height
+    image_size: tuple[int, int] = RECORD_IMAGE_SIZE  # width, height
 
     @property
     def action_dim(self) -> int:

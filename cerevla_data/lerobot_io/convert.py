@@ -257,7 +257,9 @@ def _collected(meta: DatasetMeta) -> dict[str, str]:
         return {}
     if not isinstance(sidecar, dict):
         return {}
-    out = {"cerevla.perception": str(sidecar.get("perception", "truth")), "cerevla.mode": str(sidecar.get("mode"))}
+    out = {"cerevla.perception": str(sidecar.get("perception", "truth"))}
+    if sidecar.get("mode"):
+        out["cerevla.mode"] = str(sidecar["mode"])
     residual = sidecar.get("residual")
     if isinstance(residual, dict):
         out["cerevla.residual"] = json.dumps({"source": residual.get("source"), "stand_in": bool(residual.get("stand_in"))})

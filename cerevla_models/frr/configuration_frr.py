@@ -9,7 +9,7 @@ from pathlib import Path
 
 from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY
 from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW
-from cerevla_models.perception import DERIVED_DIM, PERCEPTION_COLUMN, PERCEPTION_DIM
+from cerevla_models.perception import VisualContext
 
 # SO-101 follower action bounds (follower units).
 SO101_ACTION_LOW = tuple(UNIT_LOW.tolist())
@@ -17,7 +17,7 @@ SO101_ACTION_HIGH = tuple(UNIT_HIGH.tolist())
 
 
 @dataclass
-class FRRConfig:
+class FRRConfig(VisualContext):
     # -- shapes (set from the frames table at training time) -------------------------------
     chunk_len: int = CHUNK
     action_dim: int = 6
@@ -48,15 +48,6 @@ class FRRConfig:
     n_candidates: int = 4
     heun_steps: int = 4
 
-    @property
-    def perception(self) -> bool:
-        """z_vis is the perception vector: the model adds the inputs derived from it."""
-        return self.visual_column == PERCEPTION_COLUMN and self.visual_dim == PERCEPTION_DIM
-
-    @property
-    def visual_features(self) -> int:
-        """Width of the visual block the encoder reads (z_vis plus what it derives from it)."""
-        return self.visual_dim + (DERIVED_DIM if self.perception else 0)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -8,11 +8,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cerevla_data.sim.policies.base import REPLAN_EVERY
-from cerevla_models.perception import DERIVED_DIM, PERCEPTION_COLUMN, PERCEPTION_DIM
+from cerevla_models.perception import VisualContext
 
 
 @dataclass
-class RSSMConfig:
+class RSSMConfig(VisualContext):
     # -- shapes (set from the frames table at training time) -------------------------------
     action_dim: int = 6  # SO-101: 5 arm joints + gripper, follower units
     robot_dim: int = 9  # robot state: joint positions (6) + grasp point (3, m)
@@ -43,15 +43,6 @@ class RSSMConfig:
     @property
     def phase_dim(self) -> int:
         return self.replan_every
-
-    @property
-    def perception(self) -> bool:
-        """The visual context is the perception vector: x_t adds the inputs derived from it."""
-        return self.visual_column == PERCEPTION_COLUMN and self.visual_dim == PERCEPTION_DIM
-
-    @property
-    def visual_features(self) -> int:
-        return self.visual_dim + (DERIVED_DIM if self.perception else 0)
 
     @property
     def raw_continuous_dim(self) -> int:
