@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import polars as pl
+import pyarrow.parquet as pq
 
 from cerevla_data.errors import InputError
 
@@ -24,3 +25,13 @@ def read_table(path: str | Path) -> pl.DataFrame:
         raise InputError(path, f"cannot read as Parquet ({type(err).__name__})") from None
     arrays = {c: t for c, t in df.schema.items() if isinstance(t, pl.Array)}
     return df.with_columns(pl.col(c).cast(pl.List(t.inner)) for c, t in arrays.items()) if arrays else df
+
+
+def table_metadata(path: str | Path) -> dict[str, str]:
+    """A table's `cerevla.*` Parquet metadata without the prefix (`robot_type`, `perception`, ...)."""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (OSError, ValueError) as err:
+        raise InputError(path, f"cannot read the Parquet schema ({type(err).__name__})") from None
+    prefix = b"cerevla."
+    return {k[len(prefix):].decode(): v.decode() for k, v in meta.items() if k.startswith(prefix)}

@@ -31,6 +31,7 @@ from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.residual import NoisyExpertConfig
 from cerevla_data.sim.scene import SceneConfig
 from cerevla_data.sim.tasks import DEFAULT_TASK
+from cerevla_data.sim.units import ROBOT_TYPE
 from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, PERCEPTION_DEFAULT, check_source
 from cerevla_models.governor import GovernorConfig
 
@@ -307,7 +308,7 @@ class DeployConfig:
         m, r = self.execution_mode, self.policy.replan_every
         if m.delay is not None and not 0 <= m.delay <= r:
             raise InputError(None, f"--mode={self.mode}: the delay must lie in 0..R = {r} ticks, got {m.delay}")
-        check_models(m, self.planning)
+        check_models(m, self.planning, robot_type=ROBOT_TYPE)  # the twin and the arm are SO-101s
 
     def _validate_safety(self) -> None:
         s = self.safety

@@ -35,7 +35,7 @@ from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_data.execution.sources import STAND_IN, describe, make_residual
 from cerevla_data.labels.features import CF_LOG_EPS
 from cerevla_data.sim.rollout import Runner
-from cerevla_data.sim.backends import check_task, make_env, parts
+from cerevla_data.sim.backends import check_task, make_env, parts, robot_type_of
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
@@ -223,7 +223,7 @@ def _modes(text: str) -> list[str]:
     return modes
 
 
-def _planning(modes: list[str], planning: PlanningConfig) -> dict[str, dict]:
+def _planning(modes: list[str], planning: PlanningConfig, task: str) -> dict[str, dict]:
     """Check the comparison modes' delays and models (one line here, not in a worker) and say
     what each strategy runs with (the report records it)."""
     r = NominalConfig.replan_every
@@ -232,7 +232,7 @@ def _planning(modes: list[str], planning: PlanningConfig) -> dict[str, dict]:
         m = get_mode(name).configured(planning)
         if m.delay is not None and not 0 <= m.delay <= r:
             raise InputError(None, f"--modes {name}: the delay must lie in 0..R = {r} ticks, got {m.delay}")
-        check_models(m, planning)
+        check_models(m, planning, robot_type=robot_type_of(task))
         if m.planning != "schedule" or m.delay:
             out[name] = make_planner(m, None, m.replan_every or r).describe()
     return out
@@ -255,7 +255,7 @@ def handle(args: argparse.Namespace) -> dict:
     if args.labels is not None and not governed:
         raise InputError(args.labels, "--labels scores the governed modes' veto rules; add cerevla to --modes")
     planning = planning_config(args)
-    strategies = _planning(modes, planning)
+    strategies = _planning(modes, planning, args.task)
     thresholds = read_thresholds(args.thresholds) if args.thresholds else None
     config = _governor_config(args, thresholds)
     if any(math.isnan(v) for v in asdict(config).values()):

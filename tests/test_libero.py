@@ -229,6 +229,75 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
     assert 0.0 <= summary["success"]["base"] <= 1.0
 
 
+# -- the comparison modes (VLA-Corrector, FutureRTC, RTC) ----------------------------------------
+@pytest.fixture(scope="module")
+def drawer_peer_models(tmp_path_factory):
+    """Both peers' models trained with the real commands on 2 nominal (base) drawer episodes."""
+    from cerevla_data.collect import collect
+    from cerevla_data.lerobot_io.convert import convert
+    from cerevla_models.cli import main as models_main
+
+    root = tmp_path_factory.mktemp("libero_peers")
+    collect(DRAWER, "base", 2, 100, root / "base")
+    convert(root / "base", root / "frames.parquet")
+    for command in ("dynamics", "handoff"):
+        assert models_main([f"train-{command}", str(root / "frames.parquet"), "--out", str(root / command),
+                            "--steps", "300", "--json"]) == 0
+    return root
+
+
+def test_peer_models_know_the_osc_action_space(drawer_peer_models):
+    """Trained on Panda frames: 8-d state, 7-d OSC deltas, robot `panda`; the handoff's proxy of
+    the committed deltas alone already lands nearer the true EEF position than the stale one."""
+    import polars as pl
+
+    from cerevla_data.execution.future_rtc import proxy_state, right_aligned
+    from cerevla_data.labels.h1 import column_matrix
+
+    handoff = json.loads((drawer_peer_models / "handoff/config.json").read_text())
+    dynamics = json.loads((drawer_peer_models / "dynamics/config.json").read_text())
+    assert (handoff["state_dim"], handoff["action_dim"], handoff["delta_actions"]) == (8, 7, True)
+    assert handoff["robot_type"] == dynamics["robot_type"] == "panda" and dynamics["action_dim"] == 7
+    frames = pl.read_parquet(drawer_peer_models / "frames.parquet").filter(pl.col("episode_index") == 0)
+    state, action = column_matrix(frames, "state"), column_matrix(frames, "action")
+    d, s = 4, np.arange(0, len(state) - 4, 3)
+    committed = np.stack([right_aligned(action[i:i + d], 5, 7) for i in s])
+    proxy = proxy_state(state[s], committed, np.full(len(s), d), delta_actions=True)
+    err = lambda a: np.linalg.norm(a[:, :3] - state[s + d, :3], axis=1).mean()  # noqa: E731
+    assert err(proxy) < 0.8 * err(state[s])
+
+
+def test_peer_modes_run_on_libero(drawer_peer_models):
+    """FutureRTC at d = 0 is base bit for bit; each peer mode is deterministic per seed and
+    differs from base (VLA-Corrector with a hair-trigger detector, so that 80 ticks see its
+    consequence errors fire a replan)."""
+    from cerevla_data.execution.future_rtc import FutureRTCConfig
+    from cerevla_data.execution.modes import get_mode
+    from cerevla_data.execution.planners import PlanningConfig
+    from cerevla_data.execution.vla_corrector import DetectorConfig, VLACorrectorConfig
+    from cerevla_data.sim.rollout import Runner
+
+    hair = DetectorConfig(base_noise_floor=0.0, bootstrap_queue_size=1, trigger_margin=-1.0, trigger_consecutive_steps=1)
+    planning = PlanningConfig(
+        vla_corrector=VLACorrectorConfig(dynamics=str(drawer_peer_models / "dynamics"), detector=hair),
+        future_rtc=FutureRTCConfig(handoff=str(drawer_peer_models / "handoff")))
+    runner = Runner(env_of(DRAWER), "noisy_expert")
+
+    def run(mode, seed=2):
+        res = runner.run(seed, get_mode(mode).configured(planning), record=True, record_expert=False, max_ticks=80)
+        return res, res.log.arrays()["action"]
+
+    _, base = run("base")
+    np.testing.assert_array_equal(run("future_rtc@0")[1], base)
+    for mode in ("future_rtc@2", "vla_corrector", "rtc@2"):
+        first, a1 = run(mode)
+        run(mode, seed=3)  # another episode in between
+        again, a2 = run(mode)
+        np.testing.assert_array_equal(a2, a1)
+        assert first.counts == again.counts and not np.array_equal(a1, base), mode
+    assert first.counts["triggers"] == 0 and run("vla_corrector")[0].counts["triggers"] > 0
+
+
 # -- LeRobot policies -----------------------------------------------------------------------------
 def _tiny_libero_policy(root, size: int = 64):
     """A randomly initialised LeRobot ACT with a LIBERO policy's inputs and output (two cameras, the

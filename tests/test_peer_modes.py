@@ -151,6 +151,20 @@ def test_eval_refuses_a_peer_mode_without_its_model(tmp_path, capsys):
     assert len(err) == 1 and "--future_rtc.handoff" in err[0]
 
 
+def test_a_model_of_another_robot_is_one_line(planning):
+    """The twin's models record the SO-101 they were trained on; LIBERO's Panda refuses them."""
+    from cerevla_data.errors import InputError
+    from cerevla_data.execution.planners import check_models
+    from cerevla_data.sim.backends import robot_type_of
+
+    for mode, flag in (("future_rtc@2", "--future_rtc.handoff"), ("vla_corrector", "--vla_corrector.dynamics")):
+        m = get_mode(mode).configured(planning)
+        check_models(m, planning, robot_type=robot_type_of("so101_orange_basket"))
+        with pytest.raises(InputError) as err:
+            check_models(m, planning, robot_type=robot_type_of("libero_goal/open_the_middle_drawer_of_the_cabinet"))
+        assert flag in str(err.value) and "so101_follower" in str(err.value) and "panda" in str(err.value)
+
+
 def test_the_handoff_prediction_stays_inside_what_the_rollouts_showed(peer_models):
     """A wrist roll far from the nominal rollouts' (near-constant there) must not send the grasp
     point metres away: inputs are clipped in standard deviations, outputs to the training range."""

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.future_rtc import handoff_inputs, right_aligned
+from cerevla_data.execution.future_rtc import (apply_residual, handoff_inputs, nearest_branch, proxy_state, right_aligned,
+                                              state_residual)
 from cerevla_data.execution.modes import MODES, get_mode
 from cerevla_data.execution.observation import RobotObs
 from cerevla_data.execution.planning import FIRST, SCHEDULE, TRIGGER, SchedulePlanner, advance
@@ -266,6 +267,41 @@ def test_handoff_inputs_proxy_and_mask():
     assert objects.shape == (1, robot.shape[1] + 4) and objects[0, -1] == 1.0
     _, _, at_zero = handoff_inputs(state, np.zeros((1, 5, 6)), np.array([0]), 5)
     np.testing.assert_array_equal(at_zero, state)
+
+
+def test_osc_proxy_integrates_the_committed_deltas():
+    """LIBERO's OSC deltas: the EEF position moves POS_RATE per unit per tick, the rotation is
+    composed in the world frame (R(delta) @ R, as the controller sets its goal), zero rows of the
+    buffer (not committed) move nothing, the fingers are held; d = 0 is the stale state."""
+    from scipy.spatial.transform import Rotation
+
+    from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
+
+    state = np.array([[0.1, -0.2, 0.9, np.pi - 0.05, 0.1, 0.0, 0.03, -0.03]])
+    moves = np.array([[1.0, 0, -0.5, 0, 0, 0.4, 1], [0.5, 0.2, 0, 0.2, 0, 0, -1]])
+    committed = right_aligned(moves, 5, 7)[None]
+    proxy = proxy_state(state, committed, np.array([2]), delta_actions=True)
+    np.testing.assert_allclose(proxy[0, :3], state[0, :3] + POS_RATE * moves[:, :3].sum(0))
+    expected = (Rotation.from_rotvec(ROT_RATE * moves[1, 3:6]) * Rotation.from_rotvec(ROT_RATE * moves[0, 3:6])
+                * Rotation.from_rotvec(state[0, 3:6]))
+    assert (Rotation.from_rotvec(proxy[0, 3:6]) * expected.inv()).magnitude() < 1e-12
+    assert np.linalg.norm(proxy[0, 3:6] - state[0, 3:6]) < 0.2  # on the stale branch, not flipped to -pi
+    np.testing.assert_array_equal(proxy[0, 6:], state[0, 6:])
+    np.testing.assert_array_equal(proxy_state(state, np.zeros((1, 5, 7)), np.array([0]), True), state)
+
+
+def test_axis_angle_branch_and_residual_round_trip():
+    near_pi = np.array([[np.pi - 0.01, 0.0, 0.0]])
+    flipped = -near_pi * (np.pi + 0.01) / (np.pi - 0.01)  # the same rotation, the other side of pi
+    np.testing.assert_allclose(nearest_branch(near_pi, flipped), flipped)
+    np.testing.assert_allclose(nearest_branch(near_pi, near_pi), near_pi)
+    rng = np.random.default_rng(0)
+    proxy = np.concatenate([rng.normal(size=(20, 3)), rng.normal(size=(20, 3)), rng.uniform(0, 0.04, (20, 2))], axis=1)
+    truth = proxy + np.concatenate([rng.normal(0, 0.01, (20, 3)), rng.normal(0, 0.05, (20, 3)),
+                                    rng.normal(0, 0.001, (20, 2))], axis=1)
+    for delta in (True, False):
+        back = apply_residual(proxy, state_residual(truth, proxy, delta), delta)
+        np.testing.assert_allclose(back, truth, atol=1e-9)
 
 
 # ------------------------------------------------------------------------------------ modes

@@ -20,12 +20,11 @@ from cerevla_data.errors import InputError
 from cerevla_data.perception.orange import PERCEPTION_NAMES
 from cerevla_data.sim.rollout import EpisodeResult
 from cerevla_data.sim.scene import SceneConfig
-from cerevla_data.sim.units import ACTION_NAMES
+from cerevla_data.sim.units import ACTION_NAMES, ROBOT_TYPE
 from cerevla_data.tables import image_key
 
 RECORD_IMAGE_SIZE = (640, 480)  # (width, height) of recorded camera videos, as lerobot-record's default
 FPS = round(SceneConfig.control_hz)  # the twin records one frame per control tick
-ROBOT_TYPE = "so101_follower"
 XYZ = ["x", "y", "z"]
 
 

@@ -9,10 +9,11 @@ so the strategy is the plain policy, bit for bit.
 
 The estimate, as in the original's corrector + predictor, comes from a learned handoff model
 (`cerevla-models train-handoff`, spec `handoff:DIR`):
-- robot state: an analytic proxy of the committed actions (position servos settle on their goal,
-  so the proxy is the last committed goal position) plus an MLP residual; the grasp point moves
-  by a learned change (no forward kinematics needed, so any backend with joints and a grasp point
-  works);
+- robot state: an analytic proxy of the committed actions plus an MLP residual. Goal-position
+  actions (the SO-101: servos settle on their goal) give the last committed goal; OSC deltas
+  (LIBERO's Panda) move the EEF pose by the OSC's steady-state rate per tick, rotations composed
+  in SO(3) as the controller composes them, the fingers held (`proxy_state`). The grasp point
+  moves by a learned change (no forward kinematics needed);
 - object: the stale perceived position plus a learned change (it moves when carried or pushed).
 `handoff_inputs` builds the model inputs from arrays; training and inference share it.
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from cerevla_data.execution.observation import RobotObs
 from cerevla_data.execution.planning import SchedulePlanner
@@ -37,24 +39,74 @@ class FutureRTCConfig:
     handoff: str | None = None  # folder of `cerevla-models train-handoff`
 
 
+def _rotations(rotvec: np.ndarray) -> Rotation:
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64))
+
+
+def nearest_branch(rotvec: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The axis-angle of each rotation on the branch (angle + 2 pi k) nearest `reference`, so a
+    pose near the angle pi (the Panda's EEF points down) does not flip between +pi and -pi."""
+    rotvec, reference = np.atleast_2d(rotvec), np.atleast_2d(reference)
+    theta = np.linalg.norm(rotvec, axis=1, keepdims=True)
+    axis = np.divide(rotvec, theta, out=np.zeros_like(rotvec), where=theta > 1e-12)
+    candidates = rotvec[:, None] + 2.0 * np.pi * np.arange(-2, 3)[None, :, None] * axis[:, None]
+    best = np.linalg.norm(candidates - reference[:, None], axis=2).argmin(1)
+    return candidates[np.arange(len(rotvec)), best]
+
+
+def proxy_state(state: np.ndarray, committed: np.ndarray, delay: np.ndarray, delta_actions: bool) -> np.ndarray:
+    """Where the committed actions take the state (N, S): goal positions settle on the last goal
+    (the stale state at d = 0); OSC deltas integrate from the stale EEF pose at the OSC's
+    steady-state rate (zero rows, the uncommitted part of the buffer, do not move it)."""
+    if not delta_actions:
+        return np.where((delay > 0)[:, None], committed[:, -1, :], state)
+    from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
+
+    arm = np.clip(committed[..., :6], -1.0, 1.0)
+    out = state.copy()
+    out[:, :3] += POS_RATE * arm[..., :3].sum(1)
+    rot = _rotations(state[:, 3:6])
+    for j in range(arm.shape[1]):  # the controller's goal: R(delta) @ current, tick after tick
+        rot = _rotations(ROT_RATE * arm[:, j, 3:6]) * rot
+    out[:, 3:6] = nearest_branch(rot.as_rotvec(), state[:, 3:6])
+    return np.where((delay > 0)[:, None], out, state)  # d = 0: the stale state exactly
+
+
+def state_residual(truth: np.ndarray, proxy: np.ndarray, delta_actions: bool) -> np.ndarray:
+    """What the MLP learns, truth (-) proxy; for an EEF pose the rotation is R_truth R_proxy^T."""
+    res = truth - proxy
+    if delta_actions:
+        res[:, 3:6] = (_rotations(truth[:, 3:6]) * _rotations(proxy[:, 3:6]).inv()).as_rotvec()
+    return res
+
+
+def apply_residual(proxy: np.ndarray, residual: np.ndarray, delta_actions: bool) -> np.ndarray:
+    """proxy (+) residual, the inverse of `state_residual` (rotations on the proxy's branch)."""
+    out = proxy + residual
+    if delta_actions:
+        rot = _rotations(residual[:, 3:6]) * _rotations(proxy[:, 3:6])
+        out[:, 3:6] = nearest_branch(rot.as_rotvec(), proxy[:, 3:6])
+    return out
+
+
 def handoff_inputs(state: np.ndarray, committed: np.ndarray, delay: np.ndarray, max_delay: int,
                    eef: np.ndarray | None = None, obj: np.ndarray | None = None,
-                   place: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+                   place: np.ndarray | None = None, delta_actions: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """(robot features, object features or None, proxy state) for a batch.
 
-    state (N, J) stale joints; committed (N, max_delay, J) the committed goal positions
-    right-aligned (rows before the last `delay` are ignored); delay (N,) in 0..max_delay;
-    eef, obj (N, 3) stale grasp point and perceived object, place (N,) the stale stage is place.
-    Joint quantities enter relative to the stale joints; the proxy is the last committed goal
-    (the stale joints at d = 0).
+    state (N, S) the stale state; committed (N, max_delay, A) the committed actions right-aligned
+    (rows before the last `delay` are ignored); delay (N,) in 0..max_delay; eef, obj (N, 3) stale
+    grasp point and perceived object, place (N,) the stale stage is place. Goal positions enter
+    relative to the stale state, deltas as they are (`proxy_state` for the proxy).
     """
     state = np.asarray(state, dtype=np.float64)
-    committed = np.asarray(committed, dtype=np.float64)
     delay = np.asarray(delay, dtype=np.int64)
-    n, j = state.shape
+    n = len(state)
     mask = (np.arange(max_delay)[None, :] >= (max_delay - delay)[:, None]).astype(np.float64)  # (N, max_delay)
-    rel = np.where(mask[..., None] > 0, committed - state[:, None, :], 0.0)
-    proxy = np.where((delay > 0)[:, None], committed[:, -1, :], state)
+    committed = np.where(mask[..., None] > 0, np.asarray(committed, dtype=np.float64), 0.0)
+    rel = committed if delta_actions else np.where(mask[..., None] > 0, committed - state[:, None, :], 0.0)
+    proxy = proxy_state(state, committed, delay, delta_actions)
     robot = np.concatenate([state, rel.reshape(n, -1), mask, proxy - state, (delay / max_delay)[:, None]], axis=1)
     objects = None
     if eef is not None and obj is not None and place is not None:
@@ -62,9 +114,9 @@ def handoff_inputs(state: np.ndarray, committed: np.ndarray, delay: np.ndarray, 
     return robot, objects, proxy
 
 
-def right_aligned(actions: np.ndarray, max_delay: int, joints: int) -> np.ndarray:
-    """(max_delay, J) buffer with `actions` (d, J) in its last d rows, zeros before."""
-    out = np.zeros((max_delay, joints))
+def right_aligned(actions: np.ndarray, max_delay: int, dim: int) -> np.ndarray:
+    """(max_delay, A) buffer with `actions` (d, A) in its last d rows, zeros before."""
+    out = np.zeros((max_delay, dim))
     if len(actions):
         out[-len(actions):] = actions
     return out

@@ -32,13 +32,17 @@ def required_models(mode: ExecutionMode, cfg: PlanningConfig) -> list[tuple[str,
     return []
 
 
-def check_models(mode: ExecutionMode, cfg: PlanningConfig, flag_prefix: str = "--") -> None:
-    """InputError (one line) when a mode's model folder is missing; loads each model once."""
+def check_models(mode: ExecutionMode, cfg: PlanningConfig, flag_prefix: str = "--",
+                 robot_type: str | None = None) -> None:
+    """InputError (one line) when a mode's model folder is missing, or was trained on another
+    robot's frames than `robot_type` (when given); loads each model once."""
     for flag, path in required_models(mode, cfg):
         if not path:
             raise InputError(None, f"mode {mode.name} needs {flag_prefix}{flag}=DIR "
                                    f"(cerevla-models train-{flag.split('.')[1]})")
-        load_model(f"{flag.split('.')[1]}:{path}")
+        trained = load_model(f"{flag.split('.')[1]}:{path}").robot_type
+        if robot_type is not None and trained != robot_type:
+            raise InputError(path, f"{flag_prefix}{flag}: trained on {trained} frames, but the robot here is {robot_type}")
 
 
 def make_planner(mode: ExecutionMode, nominal, replan_every: int) -> SchedulePlanner:

@@ -63,6 +63,21 @@ def delta_actions(task: str) -> bool:
     return is_libero_name(task)
 
 
+def delta_actions_of_robot(robot_type: str | None) -> bool:
+    """The same from the robot that recorded a dataset (a frames table's `cerevla.robot_type`)."""
+    from cerevla_data.sim.libero.env import ROBOT_TYPE as LIBERO_ROBOT
+
+    return robot_type == LIBERO_ROBOT
+
+
+def robot_type_of(task: str) -> str:
+    """The LeRobot robot type that a task's episodes record."""
+    from cerevla_data.sim.libero.env import ROBOT_TYPE as LIBERO_ROBOT
+    from cerevla_data.sim.units import ROBOT_TYPE
+
+    return LIBERO_ROBOT if is_libero_name(task) else ROBOT_TYPE
+
+
 def make_env(task: str, **options):
     """The environment of a task: the twin, or a LIBERO env (`options`: cameras=, image_size=)."""
     if is_libero_name(task):

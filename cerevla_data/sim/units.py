@@ -15,7 +15,8 @@ import numpy as np
 
 from cerevla_data.sim.scene import ARM_JOINTS
 
-# LeRobot feature names of the SO-101 follower (`<motor>.pos`).
+# LeRobot's robot type of the SO-101 follower and its feature names (`<motor>.pos`).
+ROBOT_TYPE = "so101_follower"
 ACTION_NAMES = tuple(f"{j}.pos" for j in ARM_JOINTS)
 # Normalized range per joint: arm [-100, 100], gripper [0, 100].
 ARM_RANGE = (-100.0, 100.0)

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from cerevla_data.atomic import write_json
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
-from cerevla_data.tables_io import read_table
+from cerevla_data.tables_io import read_table, table_metadata
 from cerevla_models.dynamics import DynamicsConfig, DynamicsPredictor
 from cerevla_models.dynamics.training import prepare, train
 from cerevla_models.small_models import FitConfig
@@ -59,6 +60,8 @@ def handle(args: argparse.Namespace) -> dict:
     fit_cfg = fit_config(args)
     cfg = DynamicsConfig(k=args.k, width=args.width, blocks=args.blocks, loss=args.loss)
     data = prepare(read_table(args.frames), cfg, args.frames)
+    cfg = replace(cfg, action_dim=data["a"].shape[1],
+                  robot_type=table_metadata(args.frames).get("robot_type") or cfg.robot_type)
     model, stats, result = train(data, cfg, fit_cfg, progress=not args.json)
     return finish(args, DynamicsPredictor(model, stats), len(data["z"]), fit_cfg, result, t0, f"k = {cfg.k}")
 

@@ -1,8 +1,8 @@
 """`cerevla-models train-handoff frames.parquet --out DIR`: FutureRTC's handoff predictor.
 
-From the observation of tick t - d and the d committed goal positions it predicts the joints
-(proxy: the last committed goal, plus an MLP residual), the grasp point and the perceived object
-at tick t, for d in 1..--max_delay, trained on nominal rollouts (`cerevla-data collect --mode base
+From the observation of tick t - d and the d committed actions it predicts the state (proxy:
+the last committed goal position, or LIBERO's OSC deltas integrated, plus an MLP residual), the
+grasp point and the perceived object at tick t, for d in 1..--max_delay, trained on nominal rollouts (`cerevla-data collect --mode base
 ...` then `cerevla-data convert`). Writes DIR/model.safetensors, config.json, normalization.json,
 training.json; then `cerevla-eval --modes future_rtc@2 --future_rtc.handoff DIR`. Same input and
 seed -> identical weights.
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
-from cerevla_data.tables_io import read_table
+from cerevla_data.tables_io import read_table, table_metadata
 from cerevla_models.cli.train_dynamics import add_fit_flags, finish, fit_config
 from cerevla_models.handoff import HandoffConfig, HandoffPredictor
 from cerevla_models.handoff.training import prepare, train
@@ -28,10 +28,10 @@ def handle(args: argparse.Namespace) -> dict:
         raise InputError(None, f"--max_delay must be >= 1, got {args.max_delay}")
     fit_cfg = fit_config(args)
     cfg = HandoffConfig(max_delay=args.max_delay, hidden=args.hidden)
-    data = prepare(read_table(args.frames), cfg, args.frames)
+    cfg, data = prepare(read_table(args.frames), cfg, args.frames, table_metadata(args.frames).get("robot_type"))
     model, stats, result = train(data, cfg, fit_cfg, progress=not args.json)
     return finish(args, HandoffPredictor(model, stats), len(data["target"]), fit_cfg, result, t0,
-                  f"delays 1..{cfg.max_delay}")
+                  f"delays 1..{cfg.max_delay}, {'OSC deltas' if cfg.delta_actions else 'goal positions'}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -20,7 +20,7 @@ class DynamicsPredictor:
 
     def __init__(self, model: DynamicsModel, stats: dict[str, np.ndarray], path: str | None = None):
         self.model, self.stats, self.path = model.eval(), stats, path
-        self.k = model.cfg.k
+        self.k, self.robot_type = model.cfg.k, model.cfg.robot_type
         self.scale = stats["dz_scale"]
         self._t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.items()}
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cerevla_data.execution.vla_corrector import Z_DIM
+from cerevla_data.sim.units import ROBOT_TYPE
 
 
 @dataclass(frozen=True)
 class DynamicsConfig:
     z_dim: int = Z_DIM  # grasp point (3), gripper (1), perceived object (3)
-    action_dim: int = 6
+    action_dim: int = 6  # the SO-101's goal positions; LIBERO: OSC deltas + gripper (7)
+    robot_type: str = ROBOT_TYPE  # of the frames it was trained on (checked against the task)
     k: int = 10  # the prediction is due k ticks later (the original's --safety_k=10)
     width: int = 128  # residual MLP width (the original: 1024..4096 on SigLIP tokens)
     blocks: int = 2

@@ -39,15 +39,13 @@ def matrices(frames: pl.DataFrame, columns: tuple[str, ...], path) -> dict[str, 
             out[c] = column_matrix(frames, c)
         except (pl.exceptions.PolarsError, TypeError, ValueError) as err:
             raise InputError(path, f"column {c!r} is not a numeric vector column ({type(err).__name__})") from None
-    if out["state"].shape[1] != out["action"].shape[1]:
-        raise InputError(path, f"state has {out['state'].shape[1]} components, action {out['action'].shape[1]}")
     if out["eef_pos"].shape[1] != 3 or out["env_state"].shape[1] < 3:
         raise InputError(path, "eef_pos needs 3 components and env_state at least 3 (the object first)")
     return out
 
 
 def prepare(frames: pl.DataFrame, cfg: DynamicsConfig, path=None) -> dict[str, np.ndarray]:
-    """Raw training arrays: z (N, 7), a (N, 6), dz (N, 7)."""
+    """Raw training arrays: z (N, 7), a (N, A), dz (N, 7)."""
     frames = frames.sort("episode_index", "frame_index")
     m = matrices(frames, ("state", "eef_pos", "env_state", "action"), path)
     z = consequence_states(m["eef_pos"], m["state"], m["env_state"])

@@ -1,10 +1,11 @@
-"""FutureRTC's handoff predictor for a joint-space arm: two small MLPs (2 x 128, SiLU, as the
-original's `FullStateResidualMLP`) on standardized `handoff_inputs`.
+"""FutureRTC's handoff predictor: two small MLPs (2 x 128, SiLU, as the original's
+`FullStateResidualMLP`) on standardized `handoff_inputs`.
 
-- robot head: the residual of the joints at the handoff from the proxy (the last committed goal),
-  and the change of the grasp point since the stale observation;
+- robot head: the residual of the state at the handoff from the proxy (`proxy_state`: the last
+  committed goal, or the integrated OSC deltas), and the change of the grasp point since the
+  stale observation;
 - object head: the change of the perceived object since the stale observation.
-Targets are divided by one spread per group (arm joints, gripper, grasp point, object), as the
+Targets are divided by one spread per group (`state_groups`, grasp point, object), as the
 original divides by one std per position / rotation / gripper group.
 """
 
@@ -29,9 +30,9 @@ class HandoffModel(nn.Module):
     def __init__(self, cfg: HandoffConfig):
         super().__init__()
         self.cfg = cfg
-        self.robot = mlp(cfg.robot_features, cfg.hidden, cfg.layers, cfg.joints + 3)
+        self.robot = mlp(cfg.robot_features, cfg.hidden, cfg.layers, cfg.state_dim + 3)
         self.object = mlp(cfg.object_features, cfg.hidden, cfg.layers, 3)
 
     def forward(self, robot: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
-        """Standardized features -> scaled (joint residual, grasp-point change, object change)."""
+        """Standardized features -> scaled (state residual, grasp-point change, object change)."""
         return torch.cat([self.robot(robot), self.object(objects)], dim=-1)

@@ -32,7 +32,9 @@ import numpy as np
 
 from cerevla_data.errors import InputError
 from cerevla_data.execution.observation import RobotObs
+from cerevla_data.sim.libero.env import ROBOT_TYPE as LIBERO_ROBOT_TYPE
 from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY, ChunkPolicy
+from cerevla_data.sim.units import ROBOT_TYPE
 
 # lerobot logs a multi-line traceback when torchcodec's FFmpeg libs are absent; we never decode video here.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
@@ -41,8 +43,6 @@ OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 OBS_EEF = "observation.eef_pos"
 OBS_IMAGE_PREFIX = "observation.images."
-ROBOT_TYPE = "so101_follower"
-LIBERO_ROBOT_TYPE = "panda"
 
 
 def _batched(tree):
