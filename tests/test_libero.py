@@ -246,6 +246,42 @@ def drawer_peer_models(tmp_path_factory):
     return root
 
 
+def test_nominal_plans_from_the_observation_it_is_given():
+    """A stale observation gives the chunk of its own tick (the scene as of then, not the
+    simulator's present); a predicted EEF pose (FutureRTC's handoff) moves the plan's start."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from cerevla_data.sim.libero.policies import LiberoNominal, posed, view
+    from cerevla_data.sim.libero.view import LiberoView
+
+    env, see = env_of(DRAWER), LiberoView(env_of(DRAWER))
+    env.reset(4)
+    for _ in range(15):
+        env.step(np.array([0.6, -0.3, -0.5, 0.0, 0.0, 0.2, -1.0]))
+    stale = see(env.observe())
+    nominal = LiberoNominal(env)
+    nominal.reset(4)
+    then = nominal.chunk(stale)
+    for _ in range(5):
+        env.step(np.array([-0.5, 0.4, 0.3, 0.1, 0.0, 0.0, -1.0]))
+    nominal.reset(4)
+    np.testing.assert_array_equal(nominal.chunk(stale), then)
+    nominal.reset(4)
+    assert not np.array_equal(nominal.chunk(see(env.observe())), then)
+
+    scene = view(env)
+    now = see(env.observe())
+    assert posed(scene, now) is scene
+    turn = Rotation.from_rotvec([0.0, 0.0, 0.1])
+    state = now.state.copy()
+    state[3:6] = (turn * Rotation.from_rotvec(now.state[3:6])).as_rotvec()
+    moved = posed(scene, replace(now, state=state, eef_pos=now.eef_pos + [0.01, 0.0, 0.0]))
+    np.testing.assert_allclose(moved.eef, now.eef_pos + [0.01, 0.0, 0.0])
+    np.testing.assert_allclose(moved.rot, turn.as_matrix() @ scene.rot, atol=1e-9)
+
+
 def test_peer_models_know_the_osc_action_space(drawer_peer_models):
     """Trained on Panda frames: 8-d state, 7-d OSC deltas, robot `panda`; the handoff's proxy of
     the committed deltas alone already lands nearer the true EEF position than the stale one."""

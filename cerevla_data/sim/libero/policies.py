@@ -12,11 +12,12 @@ The expert reads the true state and replans every tick. The nominal is built lik
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
 from cerevla_data.execution.observation import RobotObs
-from cerevla_data.sim.libero.env import LiberoEnv
+from cerevla_data.sim.libero.env import LiberoEnv, quat_to_axisangle
 from cerevla_data.sim.libero.geometry import collision_geoms, own_surface
 from cerevla_data.sim.libero.goals import PLACE_KINDS
 from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
@@ -64,12 +65,12 @@ def _reached(pose: Pose, p: np.ndarray, r: np.ndarray, g: float) -> bool:
             and abs(g - pose.grip) < 1e-6)
 
 
-def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
-    """The active subgoal as the skills read it; `obj_shift` moves the object (an estimate's error)."""
+def view(env: LiberoEnv) -> View:
+    """The active subgoal as the skills read it, from the simulator's present state."""
     p, task = env.physics, env.task
     gm, sg = task.active(p)
     m, d = p.model, p.data
-    shift = np.zeros(3) if obj_shift is None else obj_shift
+    shift = np.zeros(3)
     if sg.kind in PLACE_KINDS:
         body = p.env.obj_body_id[sg.obj]
         corners = _corners(m, d, collision_geoms(m, body))
@@ -93,6 +94,23 @@ def view(env: LiberoEnv, obj_shift: np.ndarray | None = None) -> View:
         region=gm.region_half_size(sg) if sg.kind == "push" else None,
         obstacles=gm.obstacles(sg) if sg.kind == "push" else None,
     )
+
+
+def object_at(v: View, point: np.ndarray) -> View:
+    """`v` with the object (its point and its collision boxes) moved to `point`: an estimate."""
+    shift = np.asarray(point, dtype=np.float64) - v.obj
+    return replace(v, obj=v.obj + shift, corners=v.corners + shift, floor=v.floor + shift[2])
+
+
+def posed(v: View, obs: RobotObs) -> View:
+    """`v` with the EEF pose `obs` reports. It is the pose of `v`'s own tick unless `obs` carries a
+    prediction (FutureRTC's handoff): then the EEF sits at the predicted point, turned by the
+    predicted change of the state's axis-angle (the site keeps its fixed offset to the hand)."""
+    frame = quat_to_axisangle(obs.raw["robot_state"]["eef"]["quat"])
+    if np.array_equal(obs.state[3:6], frame) and np.array_equal(obs.eef_pos, v.eef):
+        return v
+    turn = exp_rot(np.asarray(obs.state[3:6], dtype=np.float64)) @ exp_rot(frame).T
+    return replace(v, eef=np.asarray(obs.eef_pos, dtype=np.float64).copy(), rot=turn @ v.rot)
 
 
 def _corners(m, d, geoms: np.ndarray) -> np.ndarray:
@@ -133,7 +151,8 @@ class LiberoNominal(ChunkPolicy):
 
     Its object position comes from what the robot perceives (`RobotObs.env_state`, truth as a named
     perception stand-in), degraded as the twin's nominal degrades it; the rest of the scene it reads
-    as a policy that learned the scene would know it (shapes, the joint's axis), from the simulator.
+    as a policy that learned the scene would know it (shapes, the joint's axis), from the simulator
+    as of the observation's tick (`raw["scene"]`), and the EEF pose from the observation.
     """
 
     name = "scripted"
@@ -155,5 +174,7 @@ class LiberoNominal(ChunkPolicy):
         self.history.append(seen.copy() if np.all(np.isfinite(seen)) or not self.history else self.history[-1].copy())
         noise = np.zeros(3)
         noise[:2] = self.rng.normal(0.0, self.cfg.noise_std * self.cfg.imperfection, 2)
-        v = view(self.env, obj_shift=self.history[0] + self.bias + noise - seen)
+        # The scene as of the observation's own tick (stale under a simulated delay), the EEF
+        # where the observation puts it, the object at the degraded estimate.
+        v = object_at(posed(obs.raw["scene"], obs), self.history[0] + self.bias + noise)
         return actions_for(plan(v), v.eef, v.rot, v.grip)

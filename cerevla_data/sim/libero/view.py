@@ -5,7 +5,10 @@ axis-angle, finger joints: 8 values); `env_state` the active subgoal's object an
 (the simulator's: the `truth` perception stand-in, named wherever it is used). `raw` holds the
 observation in the layout of LeRobot's `LiberoEnv` (`pixels` of the env's cameras as robosuite
 renders them, `robot_state` with the EEF pose and the gripper), which LeRobot's own
-`preprocess_observation` and `LiberoProcessorStep` turn into a LIBERO policy's inputs.
+`preprocess_observation` and `LiberoProcessorStep` turn into a LIBERO policy's inputs, plus
+`scene`: what the scripted nominal reads of the scene at this tick (`policies.view`; LeRobot's
+processing ignores the key), so that a nominal planning from a stale observation plans from the
+stale scene too.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from cerevla_data.execution.observation import RobotObs
+from cerevla_data.sim.libero.policies import view
 from cerevla_data.sim.twin import Observation
 
 # LeRobot's names of LIBERO's two cameras (lerobot.envs.libero: camera_name_mapping).
@@ -36,7 +40,7 @@ class LiberoView:
                     "mat": d.site_xmat[robot.eef_site_id].reshape(3, 3).copy()},
             "gripper": {"qpos": d.qpos[fingers].copy(), "qvel": d.qvel[robot._ref_gripper_joint_vel_indexes].copy()},
             "joints": {"pos": d.qpos[robot._ref_joint_pos_indexes].copy(), "vel": d.qvel[robot._ref_joint_vel_indexes].copy()},
-        }}
+        }, "scene": view(self.env)}
         if p.cameras:  # robosuite's offscreen frames are bottom-up; LeRobot's LIBERO processor flips them
             out["pixels"] = {LEROBOT_CAMERAS[c]: p.render(c)[::-1].copy() for c in p.cameras}
         return out
