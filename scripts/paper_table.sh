@@ -5,7 +5,7 @@
 #   2. collect nominal (base) episodes with the expert's chunks -> train FRR (visual context) -> export
 #   3. collect source trajectories under native FRR execution -> label (state-restore replays) -> fit H5
 #   4. label held-out FRR episodes -> choose thresholds; label other ones -> local BR / HR / precision
-#   5. paired evaluation on disjoint seeds: base, frequent, frr, frr_mod, the peers (VLA-Corrector,
+#   5. paired evaluation on disjoint seeds: base, frequent, frr, frr_mod, the peers (VLA-Corrector and its OGG,
 #      FutureRTC at d = 2 and 4, RTC; their models trained on the nominal episodes of stage 2), the
 #      Table II ablations and cerevla (Tables I / II / III)
 #   6. the same seeds with the privileged stand-in residual: a labelled ablation (report_standin/)
@@ -89,7 +89,7 @@ label local
 EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" --h5 "$OUT/h5/h5.json"
       --thresholds "$OUT/thresholds.json" --workers "$WORKERS")
 q cerevla-eval --modes base,frr,cerevla --residual noisy_expert "${EVAL[@]}" --out "$OUT/report_standin"
-MODES=base,frequent,frr,frr_mod,vla_corrector,future_rtc@2,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla
+MODES=base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,future_rtc@2,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla
 cerevla-eval --modes "$MODES" --residual "$FRR" --labels "$OUT/local_labels.parquet" \
   --vla_corrector.dynamics "$OUT/dynamics" --future_rtc.handoff "$OUT/handoff" \
   "${EVAL[@]}" --out "$OUT/report" --json > "$OUT/summary.json"
