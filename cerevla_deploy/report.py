@@ -18,6 +18,7 @@ import polars as pl
 from cerevla_data.atomic import atomic_path
 from cerevla_data.errors import InputError
 from cerevla_data.execution.modes import MODES, get_mode
+from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_models.metrics import LocalMetrics, paired_recovery_harm, success_rate
 
 REFERENCE, NATIVE, GOVERNED = "base", "frr", "cerevla"
@@ -133,13 +134,23 @@ def motion_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
     return table.sort(pl.col("mode").replace_strict(order, return_dtype=pl.Int64))
 
 
-def table3_markdown(table: pl.DataFrame) -> str:
+def motion_units(libero: bool = False) -> tuple[str, str]:
+    """(acceleration unit, caption) of Table III: the SO-101's arm joints, or LIBERO's EEF and OSC deltas."""
+    if libero:
+        return "m/s²", ("RMS third difference of the six OSC arm commands (position and rotation deltas, per "
+                        "tick); acceleration RMS: time-weighted RMS of the measured EEF acceleration from positions "
+                        "and timestamps.")
+    return "rad/s²", ("RMS third difference of the five arm-joint commands (follower units per tick); acceleration "
+                      "RMS: time-weighted RMS of the measured arm-joint acceleration from positions and timestamps.")
+
+
+def table3_markdown(table: pl.DataFrame, unit: str) -> str:
     rows = []
     for r in table.iter_rows(named=True):
         cells = [f"{_fmt(r[f'{c}_mean'], 3 if c != 'ticks' else 2)} ± {_fmt(r[f'{c}_std'], 3 if c != 'ticks' else 2)}"
                  for c in MOTION]
         rows.append([_title(r["mode"]), f"{_fmt(100 * r['success'], 1)}%", *cells, str(r["n"])])
-    header = ["Method", "Success", "Steps", "Span (s)", "Command Jerk Proxy", "Acceleration RMS (rad/s²)", "n"]
+    header = ["Method", "Success", "Steps", "Span (s)", "Command Jerk Proxy", f"Acceleration RMS ({unit})", "n"]
     return _markdown(header, rows)
 
 
@@ -236,10 +247,9 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
                          "labelled anchors (neutral excluded); in-sample if H5 or the thresholds were fitted on them.")
         if NATIVE not in modes:
             lines.append("No `frr` mode ran, so the relative columns are empty.")
-    lines += ["", "## Table III: steps and motion over successful episodes", "", table3_markdown(motion), "",
-              "Mean ± sample standard deviation over each mode's successful episodes. Command jerk proxy: RMS "
-              "third difference of the five arm-joint commands (follower units per tick); acceleration RMS: "
-              "time-weighted RMS of the measured arm-joint acceleration from positions and timestamps."]
+    unit, caption = motion_units(is_libero_name(task))
+    lines += ["", "## Table III: steps and motion over successful episodes", "", table3_markdown(motion, unit), "",
+              f"Mean ± sample standard deviation over each mode's successful episodes. Command jerk proxy: {caption}"]
     lines += ["", "Plots: " + (", ".join(p.name for p in plots) if plots else "skipped (matplotlib is not installed)"), ""]
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text("\n".join(lines))

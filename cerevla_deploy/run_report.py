@@ -21,7 +21,7 @@ import polars as pl
 
 from cerevla_data.atomic import atomic_path, write_parquet
 from cerevla_data.errors import InputError
-from cerevla_deploy.report import motion_table, table3_markdown
+from cerevla_deploy.report import motion_table, motion_units, table3_markdown
 from cerevla_models.metrics import acceleration_rms, command_jerk_proxy, execution_span
 
 TRIAL_SCHEMA = {"run": pl.String, "mode": pl.String, "success": pl.Boolean, "ticks": pl.Int64, "span_s": pl.Float64,
@@ -87,7 +87,7 @@ def handle(args: argparse.Namespace) -> dict:
     out = args.out or args.run_dir
     write_parquet(trials.to_arrow(), out / "trials.parquet")
     lines = ["# cerevla-eval report: real-robot metrics", "", f"- {len(logs)} run logs in `{args.run_dir}`", "",
-             table3_markdown(table), "",
+             table3_markdown(table, motion_units()[0]), "",
              "Mean ± sample standard deviation over successful trials; trials are not paired by initial state.", ""]
     with atomic_path(out / "robot_report.md") as tmp:
         tmp.write_text("\n".join(lines))

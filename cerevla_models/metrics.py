@@ -159,8 +159,9 @@ ARM = slice(0, 5)  # the five arm joints (the gripper is left out of the motion 
 
 
 def command_jerk_proxy(commands: np.ndarray) -> float:
-    """RMS third finite difference of the five arm-joint commands (T, 6), per tick, no time scaling."""
-    return _d3_rms(np.asarray(commands)[:, ARM], axis_norm=False)
+    """RMS third finite difference of the arm's commands (T, A): every component but the last, the
+    gripper's (the SO-101's five joints; LIBERO's six OSC deltas), per tick, no time scaling."""
+    return _d3_rms(np.asarray(commands)[:, :-1], axis_norm=False)
 
 
 def acceleration_rms(positions_rad: np.ndarray, timestamps: np.ndarray) -> float:

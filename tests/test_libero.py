@@ -227,6 +227,8 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary["success"]) == {"expert", "base"} and summary["success"]["expert"] == 1.0
     assert 0.0 <= summary["success"]["base"] <= 1.0
+    report = (tmp_path / "report.md").read_text()  # Table III in LIBERO's units: the EEF, the OSC deltas
+    assert "Acceleration RMS (m/s²)" in report and "six OSC arm commands" in report and "rad/s" not in report
 
 
 # -- the comparison modes (VLA-Corrector, FutureRTC, RTC) ----------------------------------------
