@@ -8,21 +8,28 @@ evaluator with a subset of the terms of eq:veto), and the comparison rows `vla_c
 `future_rtc`, `rtc` (`NAME@D` for a delay of D ticks) take their parameters from the planning
 flags (`--delay`, `--vla_corrector.*`, `--future_rtc.*`, `--rtc.*`). Episodes are independent and
 seeded, so the table is the same for any `--workers` (only the measured overhead columns vary). Outputs in --out: episodes.parquet, report.md, success.png,
-recovery_harm.png.
+recovery_harm.png. A long run keeps its finished episodes in --out/episodes.partial.parquet;
+`--resume` continues it (with the same flags; more --episodes extend it).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import math
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from cerevla_data.atomic import write_parquet
@@ -134,8 +141,6 @@ def policy_env_options(policy: str | None, task: str) -> dict:
 
     if not policy or not is_libero_name(task):
         return {}
-    import json
-
     try:
         feats = json.loads((Path(policy) / "config.json").read_text())["input_features"]
     except (OSError, ValueError, KeyError) as err:
@@ -164,17 +169,65 @@ def _run_job(job: tuple[str, int]) -> dict:
     return _worker.run(*job)
 
 
-def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1) -> pl.DataFrame:
-    """Per-episode outcomes of every (mode, seed), sorted by mode and seed."""
-    jobs = [(m, s) for s in seeds for m in modes]  # seed-major, so progress covers the modes evenly
+PARTIAL = "episodes.partial.parquet"  # the finished episodes of a run in progress
+FLUSH_S = 30.0  # how often the partial table is rewritten (and at an interruption)
+
+
+def run_key(cfg: EvalConfig, modes: list[str]) -> str:
+    """What finished episodes depend on besides their seed: the config and the modes (artifacts by
+    path). A resumed run must match it."""
+    text = json.dumps({"config": asdict(cfg), "modes": modes}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def finished_episodes(path: Path, key: str) -> pl.DataFrame:
+    """The episodes a partial table holds, refused when another configuration wrote it."""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+        table = pl.read_parquet(path)
+    except (OSError, pl.exceptions.PolarsError, pa.ArrowException) as err:
+        raise InputError(path, f"unreadable partial episodes table ({type(err).__name__}); delete it to start over") from None
+    if meta.get(b"cerevla.eval_key", b"").decode() != key or table.schema != pl.Schema(EPISODE_SCHEMA):
+        raise InputError(path, "was written by a run with other flags (modes, models, perception, thresholds); "
+                               "rerun those flags, or delete it to start over")
+    return table
+
+
+def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1,
+             partial: Path | None = None, done: pl.DataFrame | None = None) -> pl.DataFrame:
+    """Per-episode outcomes of every (mode, seed), sorted by mode and seed. Episodes in `done` are
+    kept, not rerun; with `partial`, what has finished is written there as the run goes."""
+    done = pl.DataFrame(schema=EPISODE_SCHEMA) if done is None else done.filter(
+        pl.col("mode").is_in(modes) & pl.col("seed").is_in(list(seeds)))
+    have = set(zip(done["mode"], done["seed"]))
+    jobs = [(m, s) for s in seeds for m in modes if (m, s) not in have]  # seed-major: progress covers the modes evenly
     bar = dict(total=len(jobs), desc="cerevla-eval", unit="ep", disable=None)
-    if workers == 1:
-        local = _Worker(cfg)
-        rows = [local.run(*job) for job in tqdm(jobs, **bar)]
-    else:
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg,)) as pool:
-            rows = list(tqdm(pool.map(_run_job, jobs), **bar))
-    return pl.DataFrame(rows, schema=EPISODE_SCHEMA).sort("mode", "seed")
+    rows: list[dict] = []
+    key = run_key(cfg, modes)
+
+    def table() -> pl.DataFrame:
+        return pl.concat([done, pl.DataFrame(rows, schema=EPISODE_SCHEMA)])
+
+    def flush() -> None:
+        if partial is not None and rows:
+            write_parquet(table().to_arrow(), partial, {"cerevla.eval_key": key})
+
+    with ExitStack() as stack:
+        if workers == 1:
+            local = _Worker(cfg)
+            results = (local.run(*job) for job in jobs)
+        else:
+            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg,))
+            stack.callback(pool.shutdown, cancel_futures=True)  # an interruption does not run the queued jobs
+            results = pool.map(_run_job, jobs)
+        stack.callback(flush)  # what finished is kept, however the loop ends
+        last = time.monotonic()
+        for row in tqdm(results, **bar):
+            rows.append(row)
+            if time.monotonic() - last > FLUSH_S:
+                flush()
+                last = time.monotonic()
+    return table().sort("mode", "seed")
 
 
 def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, thresholds: ThresholdsFile | None,
@@ -274,9 +327,12 @@ def handle(args: argparse.Namespace) -> dict:
     local = local_by_mode.get(GOVERNED)
 
     seeds = range(args.seed, args.seed + args.episodes)
-    episodes = evaluate(cfg, modes, seeds, args.workers)
+    partial = args.out / PARTIAL
+    done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
     args.out.mkdir(parents=True, exist_ok=True)
+    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done)
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
+    partial.unlink(missing_ok=True)
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
         f"nominal: LeRobot policy `{cfg.policy}`" if cfg.policy else
@@ -335,6 +391,8 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--governor.d_min", dest="d_min", type=float, help=f"min ||a_S - a_N|| that counts as a difference (default {d.d_min})")
     p.add_argument("--labels", type=Path, help="labels.parquet (held out from H5 fitting) for BR / HR / veto precision")
     p.add_argument("--workers", type=int, default=1, help="processes (spawn; one twin each)")
+    p.add_argument("--resume", action="store_true",
+                   help=f"keep the finished episodes of an interrupted run with the same flags (--out/{PARTIAL})")
     add_planning_flags(p)
     add_common(p)
     p.set_defaults(func=handle)

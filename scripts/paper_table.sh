@@ -87,7 +87,7 @@ label local
 
 # 5. the paired evaluation, 6. the stand-in ablation on the same seeds
 EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" --h5 "$OUT/h5/h5.json"
-      --thresholds "$OUT/thresholds.json" --workers "$WORKERS")
+      --thresholds "$OUT/thresholds.json" --workers "$WORKERS" --resume)  # a rerun continues an interrupted evaluation
 q cerevla-eval --modes base,frr,cerevla --residual noisy_expert "${EVAL[@]}" --out "$OUT/report_standin"
 MODES=base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,future_rtc@2,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla
 cerevla-eval --modes "$MODES" --residual "$FRR" --labels "$OUT/local_labels.parquet" \

@@ -102,6 +102,42 @@ def test_two_workers_give_the_one_worker_episodes_table(artifacts, run, tmp_path
     assert "BR / HR / veto precision omitted" in (out / "report.md").read_text()
 
 
+def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
+    """Ctrl-C after 3 of 6 episodes keeps those 3; `--resume` runs only the other 3, and the table
+    is the uninterrupted run's. Other flags refuse the partial table in one line."""
+    from cerevla_deploy import evaluate as ev
+
+    def argv(out, modes="base,frr"):
+        return ["--modes", modes, "--residual", "noisy_expert", "--perception", "truth", "--episodes", "3",
+                "--seed", "0", "--out", str(out), "--json"]
+
+    assert main(argv(tmp_path / "whole")) == 0
+    original, calls = ev._Worker.run, []
+
+    def interrupted(self, mode, seed):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append((mode, seed))
+        return original(self, mode, seed)
+
+    monkeypatch.setattr(ev._Worker, "run", interrupted)
+    out = tmp_path / "resumed"
+    assert main(argv(out)) == 130
+    assert "interrupted" in capsys.readouterr().err
+    partial = out / ev.PARTIAL
+    assert pl.read_parquet(partial).height == 3 and not (out / "episodes.parquet").exists()
+    assert main([*argv(out, "base,frequent"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ev.PARTIAL in err[0] and "other flags" in err[0]
+    calls.clear()
+    monkeypatch.setattr(ev._Worker, "run", lambda self, m, s: calls.append((m, s)) or original(self, m, s))
+    assert main([*argv(out), "--resume"]) == 0
+    assert sorted(calls) == [("base", 2), ("frr", 1), ("frr", 2)] and not partial.exists()
+    timing = ["overhead_ms", "overhead_p50_ms"]
+    resumed = pl.read_parquet(out / "episodes.parquet").drop(timing)
+    assert resumed.equals(pl.read_parquet(tmp_path / "whole" / "episodes.parquet").drop(timing))
+
+
 @pytest.mark.parametrize("argv, problem", [
     (["--modes", "base,cerevla", "--residual", "noisy_expert"], "needs --h5"),
     (["--modes", "base,frr"], "need --residual"),
