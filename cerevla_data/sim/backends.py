@@ -60,7 +60,7 @@ def time_limit_of(task: str) -> int:
 
 def delta_actions(task: str) -> bool:
     """Whether a task's actions are increments (LIBERO's OSC deltas) rather than goal positions."""
-    return is_libero_name(task)
+    return delta_actions_of_robot(robot_type_of(task))
 
 
 def delta_actions_of_robot(robot_type: str | None) -> bool:
