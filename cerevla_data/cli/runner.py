@@ -7,7 +7,7 @@ into exit code 130: never a traceback for bad input.
 Flags follow LeRobot's spelling (draccus, as `cerevla-deploy run` parses them): underscores
 inside a name, dots between a section and its field (`--min_br`, `--governor.tau_k`,
 `--policy.path`); `--flag value` and `--flag=value` both work. The hyphenated spellings of
-release 0.x (`--min_br`) still work for one release, with a deprecation line on stderr.
+release 0.x (`--min-br`) still work for one release, with a deprecation line on stderr.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def _option_strings(parser: argparse.ArgumentParser) -> set[str]:
 
 
 def modern_spellings(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
-    """`argv` with each deprecated hyphenated flag (`--min_br`) spelled as today (`--min_br`)."""
+    """`argv` with each deprecated hyphenated flag (`--min-br`) spelled as today (`--min_br`)."""
     known = _option_strings(parser)
     out = []
     for token in argv:

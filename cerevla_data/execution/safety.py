@@ -25,9 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cerevla_data.sim.units import ARM_RANGE, GRIPPER_RANGE
-
 from cerevla_data.errors import InputError
+from cerevla_data.sim.units import ARM_RANGE, GRIPPER_RANGE
 
 ARM_RANGE_DEGREES = (-180.0, 180.0)
 

@@ -65,4 +65,3 @@ class Twin(TaskEnv):
             stage=self.task.stage(p),
             grasped=self.task.is_grasped(p),
         )
-

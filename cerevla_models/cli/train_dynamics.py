@@ -34,7 +34,7 @@ def add_fit_flags(p: argparse.ArgumentParser, steps: int) -> None:
 def fit_config(args: argparse.Namespace) -> FitConfig:
     for name in ("steps", "batch_size"):
         if getattr(args, name) < 1:
-            raise InputError(None, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+            raise InputError(None, f"--{name} must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(None, f"--lr must be positive, got {args.lr}")
     return FitConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)

@@ -3,9 +3,9 @@
 From the observation of tick t - d and the d committed actions it predicts the state (proxy:
 the last committed goal position, or LIBERO's OSC deltas integrated, plus an MLP residual), the
 grasp point and the perceived object at tick t, for d in 1..--max_delay, trained on nominal
-rollouts (`cerevla-data collect --mode base ...` then `cerevla-data convert`). Writes DIR/model.safetensors, config.json, normalization.json,
-training.json; then `cerevla-eval --modes future_rtc@2 --future_rtc.handoff DIR`. Same input and
-seed -> identical weights.
+rollouts (`cerevla-data collect --mode base ...` then `cerevla-data convert`). Writes
+DIR/model.safetensors, config.json, normalization.json, training.json; then `cerevla-eval
+--modes future_rtc@2 --future_rtc.handoff DIR`. Same input and seed -> identical weights.
 """
 
 from __future__ import annotations

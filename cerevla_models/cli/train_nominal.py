@@ -35,7 +35,7 @@ def _parse_episodes(text: str | None) -> list[int] | None:
 def handle(args: argparse.Namespace) -> dict:
     for name in ("steps", "batch", "chunk", "dim_model"):
         if getattr(args, name) < 1:
-            raise InputError(None, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+            raise InputError(None, f"--{name} must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(None, f"--lr must be > 0, got {args.lr}")
     tcfg = NominalTrainConfig(

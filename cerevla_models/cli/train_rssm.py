@@ -24,7 +24,7 @@ from cerevla_models.rssm.training import count_params, prepare, train, visual_co
 def handle(args: argparse.Namespace) -> dict:
     for name in ("steps", "batch_size", "window"):
         if getattr(args, name) < 1:
-            raise InputError(None, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+            raise InputError(None, f"--{name} must be >= 1, got {getattr(args, name)}")
     t0 = time.perf_counter()
     frames = read_table(args.frames)
     n_tasks = int(frames.get_column("task_index").max()) + 1 if "task_index" in frames.columns and frames.height else 1

@@ -70,7 +70,6 @@ def view(env: LiberoEnv) -> View:
     p, task = env.physics, env.task
     gm, sg = task.active(p)
     m, d = p.model, p.data
-    shift = np.zeros(3)
     if sg.kind in PLACE_KINDS:
         body = p.env.obj_body_id[sg.obj]
         corners = _corners(m, d, collision_geoms(m, body))
@@ -87,8 +86,8 @@ def view(env: LiberoEnv) -> View:
     return View(
         kind=sg.kind, eef=eef, rot=d.site_xmat[p.robot.eef_site_id].reshape(3, 3).copy(),
         grip=float(np.broadcast_to(p.robot.gripper.current_action, 2)[1]), grasped=gm.held(sg),
-        touching=gm.touching(sg), obj=gm.object_point(sg) + shift, goal=gm.goal_point(sg),
-        corners=corners + shift, floor=floor + shift[2], axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
+        touching=gm.touching(sg), obj=gm.object_point(sg), goal=gm.goal_point(sg),
+        corners=corners, floor=floor, axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
         satisfied=gm.satisfied(sg), headroom=gm.headroom(sg) if sg.kind == "pick" else 1.0,
         place_tol=gm.place_tolerance(sg) if sg.kind == "pick" else 0.012,
         region=gm.region_half_size(sg) if sg.kind == "push" else None,
@@ -141,7 +140,7 @@ class LiberoExpert(ChunkPolicy):
         if obs.sim is None:
             raise RuntimeError("the expert reads the simulator's true state; this observation has none")
         if self._last is None or self._last[0] is not obs.sim:
-            v = view(self.env)
+            v = obs.raw["scene"]  # the view read it from the simulator this tick (`LiberoView.raw`)
             self._last = (obs.sim, actions_for(plan(v), v.eef, v.rot, v.grip))
         return self._last[1]
 
