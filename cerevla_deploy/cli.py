@@ -65,15 +65,16 @@ def _explicit(argv: list[str]) -> set[str]:
     return {a[2:].split("=", 1)[0] for a in argv if a.startswith("--")}
 
 
-def governor_config(section, explicit: set[str]):
-    """GovernorConfig from the flags; `--governor.thresholds=FILE` fills what no flag gave."""
+def governor_config(section, explicit: set[str], mode: str = "cerevla"):
+    """GovernorConfig from the flags; `--governor.thresholds=FILE` (the mode's own row where the
+    file has one) fills what no flag gave."""
     from cerevla_models.governor import GovernorConfig
     from cerevla_models.thresholds import read_thresholds
 
     values = {field: getattr(section, flag) for flag, field in _GOVERNOR_FIELDS.items()}
     flag_of = {field: flag for flag, field in _GOVERNOR_FIELDS.items()}
     if section.thresholds:
-        for k, v in read_thresholds(section.thresholds).governor.items():
+        for k, v in read_thresholds(section.thresholds).for_mode(mode).items():
             if f"governor.{flag_of.get(k, k)}" not in explicit:
                 values[k] = v
     return GovernorConfig(**values)
@@ -101,7 +102,8 @@ def build_step(cfg, robot, explicit: set[str] = frozenset()):
         from cerevla_deploy.governed import GovernedEvaluator
 
         perception = cfg.robot.perception if cfg.is_sim else ("estimator" if cfg.robot.perception else "none")
-        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=governor_config(cfg.governor, explicit),
+        config = governor_config(cfg.governor, explicit, cfg.execution_mode.name)
+        evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=config,
                                            perception=perception, gates=cfg.execution_mode.gates)
     nominal = make_nominal(cfg, robot)
     residual = make_residual(cfg, robot, nominal)
@@ -118,7 +120,7 @@ def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
     from cerevla_deploy.robots import make_robot
     from cerevla_deploy.runlog import RunLog
 
-    gov = governor_config(cfg.governor, explicit)
+    gov = governor_config(cfg.governor, explicit, cfg.execution_mode.name)
     robot = make_robot(cfg.robot)
     step = build_step(cfg, robot, explicit)
     log = summary_path = None

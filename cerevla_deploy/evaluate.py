@@ -36,6 +36,7 @@ from cerevla_data.atomic import write_parquet
 from cerevla_data.cli.runner import add_common, build_parser, run
 from cerevla_data.errors import InputError
 from cerevla_data.execution.modes import GATES, MODES, get_mode
+from cerevla_data.seeds import ranges, refuse_overlap
 from cerevla_data.execution.planners import PlanningConfig, check_models, make_planner
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.policies.base import REPLAN_EVERY
@@ -54,7 +55,7 @@ from cerevla_models.governor import GovernorConfig, veto_mask
 from cerevla_models.h5_artifact import H5Scorer
 from cerevla_models.metrics import (LocalMetrics, acceleration_rms, action_d3_rms, command_jerk_proxy, eef_jerk_rms,
                                     execution_span, local_decision_metrics)
-from cerevla_models.contract import disjoint
+from cerevla_models.contract import contract_from_labels, disjoint
 from cerevla_models.thresholds import ThresholdsFile, read_thresholds
 
 EPISODE_SCHEMA = {
@@ -72,11 +73,15 @@ class EvalConfig:
     residual: str
     h5: str | None
     h1: str | None
-    governor: GovernorConfig
+    governor: GovernorConfig  # the full governor's thresholds (cerevla)
     perception: str = PERCEPTION_DEFAULT  # the twin's view of the orange (LIBERO's view is the truth)
     policy: str | None = None  # a LeRobot policy folder as the nominal (else the scripted stand-in)
     device: str = "cpu"
     planning: PlanningConfig = PlanningConfig()
+    rows: dict[str, GovernorConfig] | None = None  # a governed mode's own thresholds (Table II rows)
+
+    def governor_for(self, mode: str) -> GovernorConfig:
+        return (self.rows or {}).get(mode, self.governor)
 
 
 class _Worker:
@@ -85,7 +90,7 @@ class _Worker:
     def __init__(self, cfg: EvalConfig):
         self.cfg = cfg
         self.twin = make_env(cfg.task, **policy_env_options(cfg.policy, cfg.task))
-        self.evaluators: dict[tuple[str, ...], GovernedEvaluator] = {}
+        self.evaluators: dict[tuple, GovernedEvaluator] = {}
         nominal = None
         if cfg.policy:
             from cerevla_models.nominal import LeRobotChunkPolicy
@@ -93,26 +98,28 @@ class _Worker:
             nominal = LeRobotChunkPolicy.from_pretrained(cfg.policy, REPLAN_EVERY, self.twin.task.instruction, cfg.device,
                                                          action_dim=getattr(self.twin, "action_dim", 6))
         view = None if is_libero_name(cfg.task) else TwinView(self.twin, cfg.perception)
-        self.runner = Runner(self.twin, cfg.residual, nominal=nominal, evaluator=self.evaluator(GATES), view=view)
+        self.runner = Runner(self.twin, cfg.residual, nominal=nominal, evaluator=self.evaluator(GATES, cfg.governor),
+                             view=view)
 
-    def evaluator(self, gates: tuple[str, ...]) -> GovernedEvaluator | None:
-        """The consequence layer applying `gates` of eq:veto (one per gate set, built once)."""
+    def evaluator(self, gates: tuple[str, ...], config: GovernorConfig) -> GovernedEvaluator | None:
+        """The consequence layer applying `gates` of eq:veto with `config` (built once per pair)."""
         if not self.cfg.h5:
             return None
-        if gates not in self.evaluators:
-            ev = GovernedEvaluator.load(self.cfg.h5, self.cfg.h1, self.cfg.governor, perception=self.cfg.perception,
+        key = (gates, config)
+        if key not in self.evaluators:
+            ev = GovernedEvaluator.load(self.cfg.h5, self.cfg.h1, config, perception=self.cfg.perception,
                                         task=self.cfg.task, gates=gates)
             ev.warm_up()  # keep one-time setup out of the first episode's overhead
-            self.evaluators[gates] = ev
-        return self.evaluators[gates]
+            self.evaluators[key] = ev
+        return self.evaluators[key]
 
     def episode(self, mode: str, seed: int, max_ticks: int | None = None):
         """One recorded episode of a mode (its planning parameters and gates from the config)."""
-        m = get_mode(mode).configured(self.cfg.planning)
+        m = get_mode(mode.partition("#")[0]).configured(self.cfg.planning)  # `cerevla#2`: a tune candidate
         check_models(m, self.cfg.planning)  # loads a strategy's models (once) before the episode
         if "torch" in sys.modules:  # small per-tick models: one thread each (measured: 0.4 ms vs 12 ms
             sys.modules["torch"].set_num_threads(1)  # a call with two threads on a loaded 2-core box)
-        self.runner.evaluator = self.evaluator(m.gates)
+        self.runner.evaluator = self.evaluator(m.gates, self.cfg.governor_for(mode))
         return self.runner.run(seed, m, record=True, record_expert=False, max_ticks=max_ticks)
 
     def run(self, mode: str, seed: int) -> dict:
@@ -233,8 +240,8 @@ def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1,
 def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, thresholds: ThresholdsFile | None,
                    gates: tuple[str, ...] = GATES) -> LocalMetrics:
     """BR / HR / veto precision of eq:veto (its terms `gates`) on labelled anchors (d = 1 there:
-    native != nominal), refused when the anchors come from the frames that fitted H5 or chose
-    the thresholds."""
+    native != nominal), with episode-clustered intervals, refused when the anchors come from the
+    frames that fitted H5 or chose the thresholds."""
     from cerevla_models.cli.fit_h5 import read_labels  # validates the table; pulls in sklearn only here
 
     labels = read_labels(labels_path)
@@ -244,13 +251,39 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
     x = labels.features
     q1, lc = x[:, FEATURE_NAMES.index("h1_score")], x[:, FEATURE_NAMES.index("log_cf_relation_norm")]
     veto = veto_mask(config, q1, scorer.score(x), np.exp(lc) - CF_LOG_EPS, gates=gates)
-    return local_decision_metrics(labels.label, veto)
+    return local_decision_metrics(labels.label, veto, labels.table.get_column("episode_index").to_numpy())
+
+
+def _refuse_trained_on(seeds: range, cfg: EvalConfig, contract: dict | None, thresholds: ThresholdsFile | None,
+                       labels: Path | None) -> None:
+    """One line, before any episode runs, when an artifact came from episodes of the evaluation's
+    seeds: the H5's labels, the thresholds' anchors, the held-out labels, FRR's or the RSSM's
+    training frames (each records its seeds)."""
+    own = ranges(seeds)
+    checks = [(cfg.h5, "the H5's training labels", (contract or {}).get("seeds"))]
+    if thresholds is not None:
+        checks.append((None, "the anchors that chose the thresholds", (thresholds.anchors or {}).get("seeds")))
+        checks.append((None, "the closed-loop run that chose the thresholds", thresholds.tuned_on))
+    if labels is not None:
+        checks.append((labels, "these held-out labels", contract_from_labels(labels).get("seeds")))
+    for spec in (cfg.residual, cfg.h1):
+        kind, _, folder = (spec or "").partition(":")
+        if kind in ("frr", "rssm") and (Path(folder) / "training.json").is_file():
+            try:
+                trained = json.loads((Path(folder) / "training.json").read_text()).get("seeds")
+            except ValueError:
+                trained = None
+            checks.append((Path(folder) / "training.json", f"the {kind.upper()}'s training frames", trained))
+    for path, what, other in checks:
+        refuse_overlap(path, what, other, f"this evaluation (seeds {seeds.start}..{seeds.stop - 1})", own)
 
 
 def _h5_sources(contract: dict) -> str:
     """What the H5's training labels were collected with (its feature contract), stand-ins named."""
-    residual, perception = contract.get("residual"), contract.get("perception")
+    residual, perception, collected = contract.get("residual"), contract.get("perception"), contract.get("collection")
     parts = []
+    if collected:  # which policy the labels came from: the governed one, or another
+        parts.append(f"mode `{collected['mode']}` (alpha {collected['alpha']}, round {collected['round']})")
     if residual:
         parts.append(f"residual `{residual['source']}`" + (" (STAND-IN)" if residual.get("stand_in") else ""))
     if perception:  # truth and the error model stand in; the estimator is what the arm has
@@ -258,9 +291,9 @@ def _h5_sources(contract: dict) -> str:
     return f"; fitted on labels collected with {', '.join(parts)}" if parts else ""
 
 
-def _governor_config(args: argparse.Namespace, thresholds: ThresholdsFile | None) -> GovernorConfig:
-    """Defaults, then the thresholds file, then explicit flags."""
-    values = thresholds.governor if thresholds else {}
+def _governor_config(args: argparse.Namespace, thresholds: ThresholdsFile | None, mode: str = GOVERNED) -> GovernorConfig:
+    """Defaults, then the thresholds file (the mode's own row where it has one), then explicit flags."""
+    values = thresholds.for_mode(mode) if thresholds else {}
     flags = {"tau1": args.tau1, "tauK": args.tau_k, "delta": args.delta, "d_min": args.d_min}
     return replace(GovernorConfig(**values), **{k: v for k, v in flags.items() if v is not None})
 
@@ -291,42 +324,67 @@ def _planning(modes: list[str], planning: PlanningConfig, task: str) -> dict[str
     return out
 
 
-def handle(args: argparse.Namespace) -> dict:
-    modes = _modes(args.modes)
+@dataclass(frozen=True)
+class Prepared:
+    """A run's checked configuration: what `handle` and `tune` share."""
+
+    cfg: EvalConfig
+    modes: list[str]
+    governed: list[str]
+    residual: dict | None  # `sources.describe` of the residual
+    contract: dict | None  # the H5's feature contract
+    thresholds: ThresholdsFile | None
+    strategies: dict[str, dict]
+
+
+def prepare(args: argparse.Namespace, modes: list[str]) -> Prepared:
+    """Every check that can fail on the flags and artifacts, in one line each, before a worker starts."""
     check_task(args.task)
     if args.episodes < 1 or args.workers < 1:
         raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
     residual = None
     if any(get_mode(m).residual for m in modes):
         if not args.residual:
-            raise InputError(None, f"--modes {args.modes} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
+            raise InputError(None, f"--modes {','.join(modes)} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
         residual = describe(make_residual(args.residual, parts(make_env(args.task)).expert))  # one line here, not in a worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     governed = [m for m in modes if MODES[m.partition("@")[0]].governed]
     if governed and h5 is None:
         raise InputError(None, f"mode {governed[0]} needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
-    if args.labels is not None and not governed:
-        raise InputError(args.labels, "--labels scores the governed modes' veto rules; add cerevla to --modes")
     planning = planning_config(args)
     strategies = _planning(modes, planning, args.task)
     thresholds = read_thresholds(args.thresholds) if args.thresholds else None
     config = _governor_config(args, thresholds)
-    if any(math.isnan(v) for v in asdict(config).values()):
+    rows = {m: _governor_config(args, thresholds, m) for m in governed}
+    if any(math.isnan(v) for c in (config, *rows.values()) for v in asdict(c).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
     if args.policy_path is not None and not (args.policy_path / "config.json").is_file():
         raise InputError(args.policy_path, "--policy.path: not a LeRobot policy folder (no config.json)")
     perception = "truth" if is_libero_name(args.task) else check_source(args.perception)
     cfg = EvalConfig(args.task, args.residual, str(h5) if governed else None, args.h1, config, perception,
-                     None if args.policy_path is None else str(args.policy_path), args.policy_device, planning)
+                     None if args.policy_path is None else str(args.policy_path), args.policy_device, planning,
+                     {m: c for m, c in rows.items() if c != config} or None)
     contract = None
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
         ev = GovernedEvaluator.load(cfg.h5, cfg.h1, config, perception=cfg.perception, task=cfg.task)
         cfg, contract = replace(cfg, h1=ev.h1_spec), ev.h5.meta.get("contract") or {}
-    local_by_mode = {m: anchor_metrics(args.labels, cfg.h5, config, thresholds, MODES[m].gates)
+    return Prepared(cfg, modes, governed, residual, contract, thresholds, strategies)
+
+
+def handle(args: argparse.Namespace) -> dict:
+    modes = _modes(args.modes)
+    if args.labels is not None and not any(MODES[m.partition("@")[0]].governed for m in modes):
+        raise InputError(args.labels, "--labels scores the governed modes' veto rules; add cerevla to --modes")
+    prep = prepare(args, modes)
+    cfg, governed, residual, contract, thresholds, strategies = (prep.cfg, prep.governed, prep.residual, prep.contract,
+                                                                 prep.thresholds, prep.strategies)
+    config = cfg.governor
+    local_by_mode = {m: anchor_metrics(args.labels, cfg.h5, cfg.governor_for(m), thresholds, MODES[m].gates)
                      for m in governed} if args.labels is not None else {}
     local = local_by_mode.get(GOVERNED)
 
     seeds = range(args.seed, args.seed + args.episodes)
+    _refuse_trained_on(seeds, cfg, contract, thresholds, args.labels)
     partial = args.out / PARTIAL
     done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
     args.out.mkdir(parents=True, exist_ok=True)
@@ -347,7 +405,8 @@ def handle(args: argparse.Namespace) -> dict:
                                                             "noise)" if residual["stand_in"] else ""))
     if cfg.h5:
         setup.append(f"cerevla: H5 `{cfg.h5}`, H1 `{cfg.h1}`, governor {asdict(config)}" + _h5_sources(contract))
-        setup += [f"{m}: the same evaluator and thresholds with the eq:veto terms {' * '.join(('d',) + MODES[m].gates)}"
+        setup += [f"{m}: the same evaluator with the eq:veto terms {' * '.join(('d',) + MODES[m].gates)}, thresholds "
+                  + ("its own " + str(asdict(cfg.governor_for(m))) if cfg.governor_for(m) != config else "cerevla's")
                   for m in governed if m != GOVERNED]
     setup += [f"{m}: {', '.join(f'{k} {v}' for k, v in d.items() if v is not None)}" for m, d in strategies.items()]
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5",
@@ -355,10 +414,12 @@ def handle(args: argparse.Namespace) -> dict:
     rates = episodes.group_by("mode").agg(pl.col("success").mean()).sort("mode")
     summary.update(success=dict(rates.iter_rows()))  # per mode, 0-1 (the Table I columns are percent)
     summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
-                   governor=asdict(config) if cfg.h5 else None, local=None if local is None else local.as_dict(),
+                   governor=asdict(config) if cfg.h5 else None,
+                   governors={m: asdict(cfg.governor_for(m)) for m in governed} if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
                    else residual["stand_in"], perception=cfg.perception, planning=strategies,
-                   local_by_mode={m: v.as_dict() for m, v in local_by_mode.items()})
+                   local_by_mode={m: v.as_dict() for m, v in local_by_mode.items()}, h1=cfg.h1 if cfg.h5 else None,
+                   labels_collection=(contract or {}).get("collection"), labels_seeds=(contract or {}).get("seeds"))
     if not args.json:
         print((args.out / "report.md").read_text())
     return summary
@@ -412,6 +473,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["report"]:  # `cerevla-eval report RUN_DIR`: Table III from run logs
         return run(build_report(), argv[1:])
+    if argv[:1] == ["tune"]:  # `cerevla-eval tune ...`: each governed row's thresholds chosen in closed loop
+        from cerevla_deploy import tune
+
+        return run(tune.build(), argv[1:])
     return run(build(), argv)
 
 

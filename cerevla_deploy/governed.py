@@ -42,6 +42,7 @@ from cerevla_deploy.online_features import OnlineFeatures
 from cerevla_models.contract import check
 from cerevla_models.governor import Governor, GovernorConfig
 from cerevla_models.h5_artifact import H5Scorer
+from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM
 
 _NO_CF = np.array([math.nan])  # dr_CF without evidence: the Governor reads its norm as +inf
 
@@ -113,10 +114,12 @@ class GovernedEvaluator:
     def warm_up(self, tick: TickInput | None = None) -> None:
         """Step one tick, then reset. The first step builds lazy state (the geometric H1's
         kinematics model: ~100 ms) that would otherwise land on the first real control tick.
-        Pass a representative tick for a provider that reads `extra` columns."""
+        Pass a representative tick for a provider that reads other `extra` columns; the default
+        carries a zero perception vector (an RSSM with visual context reads it)."""
         z = np.zeros(6)
         self.step(tick or TickInput(frame_index=0, state=z, action_nominal=z, action_native=z + 1.0, alpha=1.0,
-                                    plan_age=0, eef_pos=z[:3], env_state=z, stage=0))
+                                    plan_age=0, eef_pos=z[:3], env_state=z, stage=0,
+                                    extra={PERCEPTION_COLUMN: np.zeros(PERCEPTION_DIM, dtype=np.float32)}))
         self.reset()
 
     def step(self, tick: TickInput) -> GovernedDecision:
@@ -153,3 +156,22 @@ class GovernedEvaluator:
     def record_executed(self, a_exec: np.ndarray) -> None:
         """The action actually sent this tick: a recurrent H1 belief advances on it."""
         self.h1.record_executed(_recorded(a_exec))
+
+
+def for_collection(h5: str, thresholds: str | None, mode: str, perception: str, task: str):
+    """(evaluator, description) for `cerevla-data collect --mode cerevla --h5 ...` (the entry point
+    `cerevla.evaluators`): a governed collection is the next round of the label loop, so its
+    description records the H5 and thresholds that governed it and the round (the H5's + 1)."""
+    from dataclasses import asdict
+
+    from cerevla_data.execution.modes import MODES
+    from cerevla_models.thresholds import read_thresholds
+
+    h5_path = Path(h5) / "h5.json" if Path(h5).is_dir() else Path(h5)
+    values = read_thresholds(thresholds).for_mode(mode) if thresholds else {}
+    config = GovernorConfig(**values)
+    evaluator = GovernedEvaluator.load(h5_path, None, config, perception=perception, task=task,
+                                       gates=MODES[mode].gates)
+    collected = (evaluator.h5.meta.get("contract") or {}).get("collection") or {}
+    return evaluator, {"h5": str(h5_path), "thresholds": None if thresholds is None else str(thresholds),
+                       "h1": evaluator.h1_spec, "governor": asdict(config), "round": int(collected.get("round", 0)) + 1}

@@ -1,9 +1,14 @@
 """Tables and plots of `cerevla-eval`, in the layout of the paper's Tables I and II.
 
-Table I: success with a Wilson 95 % interval and paired R/H/Net against Base (same seeds).
+Table I: success with a Wilson 95 % interval and paired R/H/Net against Base (same seeds), with
+the exact McNemar p-value of each pairing.
+The governor's own table: each governed mode against `frr_mod` (the same learned alpha without a
+veto, so the difference is the governor's alone): R/H/Net, McNemar p and a paired bootstrap 95 %
+interval of the Net.
 Table II (the governed modes: the ablations h1_only, h5_only, h1_h5 and the full cerevla): local
-BR/HR/veto precision on labelled anchors when given, and steps, action D3, EEF jerk relative to
-native FRR, plus the evaluator's overhead per tick.
+BR/HR/veto precision on labelled anchors when given (BR / HR with episode-clustered intervals), and
+steps, action D3, EEF jerk relative to frr_mod (native FRR when frr_mod did not run), plus the
+evaluator's overhead per tick.
 Row names are the mode registry's titles (`NAME@D` rows: the title with the delay).
 """
 
@@ -19,9 +24,15 @@ from cerevla_data.atomic import atomic_path
 from cerevla_data.errors import InputError
 from cerevla_data.execution.modes import MODES, get_mode
 from cerevla_data.sim.libero.suites import is_libero_name
-from cerevla_models.metrics import LocalMetrics, paired_recovery_harm, success_rate
+from cerevla_models.metrics import LocalMetrics, mcnemar_exact, paired_recovery_harm, paired_test, success_rate
 
 REFERENCE, NATIVE, GOVERNED = "base", "frr", "cerevla"
+GOVERNOR_REFERENCE = "frr_mod"  # the governed modes' own reference: the same residual and alpha, no veto
+
+
+def native_reference(modes) -> str:
+    """What the governed rows are measured against: frr_mod when it ran, else native FRR."""
+    return GOVERNOR_REFERENCE if GOVERNOR_REFERENCE in modes else NATIVE
 
 
 def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
@@ -33,12 +44,23 @@ def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
         s = success_rate(ep.get_column("success").to_numpy())
         row = {"mode": mode, "n": s.n, "successes": s.successes,
                "success": 100 * s.rate, "low": 100 * s.low, "high": 100 * s.high,
-               "n01": None, "n10": None, "recovery": None, "harm": None, "net": None}
+               "n01": None, "n10": None, "recovery": None, "harm": None, "net": None, "mcnemar_p": None}
         if ref is not None and mode != REFERENCE:
             p = paired_recovery_harm(ref, ep)
-            row.update(n01=p.n01, n10=p.n10, recovery=p.recovery, harm=p.harm, net=p.net)
+            row.update(n01=p.n01, n10=p.n10, recovery=p.recovery, harm=p.harm, net=p.net,
+                       mcnemar_p=mcnemar_exact(p.n01, p.n10))
         rows.append(row)
-    return pl.DataFrame(rows, schema_overrides={k: pl.Int64 for k in ("n01", "n10")} | {k: pl.Float64 for k in ("recovery", "harm", "net")})
+    return pl.DataFrame(rows, schema_overrides={k: pl.Int64 for k in ("n01", "n10")}
+                        | {k: pl.Float64 for k in ("recovery", "harm", "net", "mcnemar_p")})
+
+
+def governor_tests(episodes: pl.DataFrame, modes: list[str]) -> dict[str, dict]:
+    """Each governed mode against frr_mod on the same seeds ({} without frr_mod)."""
+    if GOVERNOR_REFERENCE not in modes:
+        return {}
+    ref = episodes.filter(pl.col("mode") == GOVERNOR_REFERENCE)
+    return {m: paired_test(ref, episodes.filter(pl.col("mode") == m), GOVERNOR_REFERENCE).as_dict()
+            for m in modes if m in MODES and MODES[m].governed}
 
 
 def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
@@ -48,14 +70,15 @@ def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
     return sorted(counts.filter(pl.col("len") == len(modes)).get_column("seed").to_list())
 
 
-def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None, mode: str = GOVERNED) -> dict | None:
-    """Table II for a governed mode: percentages; steps and motion deltas relative to frr over the
-    common-success subset of frr and that mode (null without frr or without a common success)."""
+def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None, mode: str = GOVERNED,
+                 reference: str = GOVERNOR_REFERENCE) -> dict | None:
+    """Table II for a governed mode: percentages; steps and motion deltas relative to `reference`
+    over the common-success subset of it and that mode (null without it or a common success)."""
     gov = episodes.filter(pl.col("mode") == mode)
     if gov.height == 0:
         return None
-    native = episodes.filter(pl.col("mode") == NATIVE)
-    common = common_success(episodes, (NATIVE, mode)) if native.height else []
+    native = episodes.filter(pl.col("mode") == reference)
+    common = common_success(episodes, (reference, mode)) if native.height else []
 
     def delta(column: str) -> float | None:
         if not common:
@@ -64,10 +87,16 @@ def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None, mode: str =
         return 100 * (g / n - 1)
 
     ticks = gov.get_column("ticks").sum()
+
+    def pct(name: str) -> float | None:
+        v = None if local is None else getattr(local, name)
+        return None if v is None or not math.isfinite(v) else 100 * v
+
     return {
+        "reference": reference,
         "common_success": len(common),
-        "br": None if local is None else 100 * local.br,
-        "hr": None if local is None else 100 * local.hr,
+        "br": pct("br"), "br_low": pct("br_low"), "br_high": pct("br_high"),
+        "hr": pct("hr"), "hr_low": pct("hr_low"), "hr_high": pct("hr_high"),
         "veto_precision": None if local is None else 100 * local.veto_precision,
         "steps_delta": delta("ticks"),
         "action_d3_delta": delta("action_d3"),
@@ -101,15 +130,28 @@ def table1_markdown(table: pl.DataFrame, task: str) -> str:
     for r in table.iter_rows(named=True):
         rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
         success = f"{_fmt(r['success'])} [{_fmt(r['low'], 1)}, {_fmt(r['high'], 1)}]"
-        rows.append([_title(r["mode"]), success, rhn, str(r["n"])])
-    return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "n"], rows)
+        rows.append([_title(r["mode"]), success, rhn, _p(r["mcnemar_p"]), str(r["n"])])
+    return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "McNemar p", "n"], rows)
+
+
+def _p(value: float | None) -> str:
+    return "--" if value is None else f"{value:.3f}" if value >= 0.001 else f"{value:.1e}"
+
+
+def governor_markdown(tests: dict[str, dict]) -> str:
+    rows = [[_title(m), f"{_fmt(t['recovery'])}/{_fmt(t['harm'])}/{_fmt(t['net'], sign=True)}",
+             f"[{_fmt(t['net_low'], 1, sign=True)}, {_fmt(t['net_high'], 1, sign=True)}]", _p(t["mcnemar_p"]),
+             f"{t['n01']}/{t['n10']}", str(t["n"])] for m, t in tests.items()]
+    return _markdown(["Governed mode", "R/H/Net vs FRR (mod)", "Net 95 % CI (paired bootstrap)", "McNemar p",
+                      "recovered/harmed", "n"], rows)
 
 
 def table2_markdown(row: dict, evaluator: str, more: list[tuple[str, dict]] = ()) -> str:
     """Table II: `row` of the evaluator named `evaluator`, after the (name, row) pairs of `more`
     (the ablation rows, in the paper's order before the full governor)."""
     def cells(r: dict) -> list[str]:
-        out = [_fmt(r[k]) for k in ("br", "hr", "veto_precision")]
+        out = [f"{_fmt(r[k])} [{_fmt(r[k + '_low'], 1)}, {_fmt(r[k + '_high'], 1)}]" if r[k + "_low"] is not None
+               else _fmt(r[k]) for k in ("br", "hr")] + [_fmt(r["veto_precision"])]
         return out + [_fmt(r[k], sign=True) for k in ("steps_delta", "action_d3_delta", "eef_jerk_delta")] + [
             _fmt(r["overhead_ms"], 3)]
 
@@ -208,24 +250,41 @@ def _rates(row: dict) -> dict:
     return {**row, **{k: row[k] / 100 for k in ("success", "low", "high")}}
 
 
+def _headline(tests: dict[str, dict]) -> dict:
+    """cerevla against frr_mod in the summary's top level: the one comparison the governor is for."""
+    t = tests.get(GOVERNED)
+    if t is None:
+        return {}
+    return {"net_diff": t["net"], "mcnemar_p": t["mcnemar_p"], "net_diff_ci": [t["net_low"], t["net_high"]]}
+
+
 def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str], setup: list[str],
                  local: LocalMetrics | None, evaluator: str,
                  local_by_mode: dict[str, LocalMetrics] | None = None) -> dict:
     """report.md (+ plots) in `out`; returns the JSON-able summary. `local_by_mode` holds the
     local metrics of the ablation modes (Table II rows before the full governor)."""
     table = paired_table(episodes, modes)
-    gov = governed_row(episodes, local)
+    reference = native_reference(modes)
+    gov = governed_row(episodes, local, reference=reference)
+    tests = governor_tests(episodes, modes)
     local_by_mode = local_by_mode or {}
-    ablations = {m: governed_row(episodes, local_by_mode.get(m), m) for m in modes
+    ablations = {m: governed_row(episodes, local_by_mode.get(m), m, reference) for m in modes
                  if m != GOVERNED and m in MODES and MODES[m].governed}
     ablations = {m: r for m, r in ablations.items() if r is not None}
     motion = motion_table(episodes, modes)
     plots = write_plots(table, out)
     lines = ["# cerevla-eval report", "", *[f"- {s}" for s in setup], "",
              "## Table I: success and paired recovery-harm", "", table1_markdown(table, task), "",
-             "Success in %, Wilson 95 % interval in brackets; R, H in % of paired episodes, Net in points."]
+             "Success in %, Wilson 95 % interval in brackets; R, H in % of paired episodes, Net in points; McNemar p: "
+             "exact two-sided test of the discordant pairs."]
     if REFERENCE not in modes:
         lines.append("No `base` mode ran, so there is no paired R/H/Net.")
+    if tests:
+        lines += ["", "## The governor against FRR (mod)", "", governor_markdown(tests), "",
+                  "The reference for a governed mode is `frr_mod`: the same residual and learned alpha with no veto, so "
+                  "a difference is the governor's alone. Net 95 % CI: percentile bootstrap over paired seeds (10,000 "
+                  "resamples, seeded); McNemar p: exact two-sided test of the discordant pairs. A p above 0.05 means "
+                  "the difference is not distinguishable from noise at this N."]
     more = [(_title(m), r) for m, r in ablations.items()]
     if gov is not None or more:
         lines += ["", "## Table II: evaluator", "", table2_markdown(gov, f"CereVLA ({evaluator})" if more else evaluator,
@@ -236,7 +295,7 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
                      + " (the full governor: d * h1 * h5 * cf). Vetoed ticks: "
                      + ", ".join(f"{_title(m)} {_fmt(r['veto_rate'])} %" for m, r in ablations.items()) + ".")
     if gov is not None:
-        lines += [f"Steps, action D3 and EEF jerk: change of the episode mean relative to FRR over the "
+        lines += [f"Steps, action D3 and EEF jerk: change of the episode mean relative to {_title(reference)} over the "
                   f"common-success subset ({gov['common_success']} seeds where both succeeded); overhead: ms per "
                   f"tick of the evaluator (H1 + features + H5 + governor; mean, median episode median "
                   f"{_fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {_fmt(gov['veto_rate'])} % of ticks."]
@@ -244,9 +303,9 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
             lines.append("BR / HR / veto precision omitted: they need labelled anchors (`--labels labels.parquet`).")
         else:
             lines.append(f"BR / HR / veto precision on {local.n_beneficial} beneficial and {local.n_harmful} harmful "
-                         "labelled anchors (neutral excluded); in-sample if H5 or the thresholds were fitted on them.")
-        if NATIVE not in modes:
-            lines.append("No `frr` mode ran, so the relative columns are empty.")
+                         "labelled anchors (neutral excluded), BR / HR with episode-clustered bootstrap 95 % intervals.")
+        if reference not in modes:
+            lines.append("Neither `frr_mod` nor `frr` ran, so the relative columns are empty.")
     unit, caption = motion_units(is_libero_name(task))
     lines += ["", "## Table III: steps and motion over successful episodes", "", table3_markdown(motion, unit), "",
               f"Mean ± sample standard deviation over each mode's successful episodes. Command jerk proxy: {caption}"]
@@ -255,4 +314,5 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
         tmp.write_text("\n".join(lines))
     return {"report": str(out / "report.md"), "plots": [str(p) for p in plots],
             "modes": {r.pop("mode"): _rates(r) for r in table.to_dicts()}, GOVERNED: gov, "ablations": ablations,
+            "vs_frr_mod": tests, **_headline(tests),
             "motion": {r.pop("mode"): r for r in motion.to_dicts()}}

@@ -6,6 +6,11 @@ perception source for the object (truth, the estimator, or an error model), and 
 and dead band eps. `fit-h5` reads them from the labels table's provenance (which carries the
 frames table's `cerevla.*` metadata) and writes them into `h5.json` as "contract"; evaluation
 and deployment take their defaults from it and refuse a run that differs.
+
+Beside what is checked, the contract records where the labels came from: the collecting mode
+with its alpha (1 for `frr`, the residual's learned alpha for `frr_mod`) and round (0: collected
+without a governor; r + 1: collected under `cerevla` with a round-r H5), and the episode seeds,
+so that a stage handed artifacts of overlapping seeds refuses them (`disjoint`).
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from cerevla_data.errors import InputError
+from cerevla_data.execution.modes import MODES
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
+from cerevla_data.seeds import refuse_overlap
 from cerevla_data.sim.view import perception_kind
 
 CONTRACT_KEYS = ("h1", "k", "eps", "time_limit", "perception", "frames")
@@ -46,7 +53,19 @@ def contract_from_labels(labels_path: Path) -> dict[str, Any]:
         "perception": source.get("cerevla.perception"),
         "frames": prov.get("frames"),  # fingerprint of the frames table the anchors come from
         "residual": _json(source.get("cerevla.residual")),  # {source, stand_in} of the collection; not checked
+        "collection": collection(source),
+        "seeds": prov.get("seeds"),  # episode seed ranges of the frames
     }
+
+
+def collection(source: dict[str, str]) -> dict[str, Any] | None:
+    """{mode, alpha, round} of the episodes a frames table recorded (None for a real recording)."""
+    mode = source.get("cerevla.mode")
+    if not mode:
+        return None
+    m = MODES.get(mode.partition("@")[0])
+    alpha = None if m is None or not m.residual else ("learned" if m.alpha is None else m.alpha)
+    return {"mode": mode, "alpha": alpha, "round": int(source.get("cerevla.round", 0))}
 
 
 def _json(raw: str | None) -> Any:
@@ -83,10 +102,13 @@ def check(contract: dict[str, Any] | None, path: str | Path, **run: Any) -> dict
 
 
 def disjoint(labels_path: Path, *others: tuple[str, dict[str, Any] | None]) -> None:
-    """Refuse labels whose anchors come from the same frames as those that fitted H5 or chose the
-    thresholds (local BR/HR/veto precision there would be in-sample)."""
-    frames = contract_from_labels(labels_path).get("frames")
+    """Refuse labels whose anchors come from the same frames, or from episodes of the same seeds,
+    as those that fitted H5 or chose the thresholds (local BR/HR/veto precision there would be
+    in-sample)."""
+    mine = contract_from_labels(labels_path)
     for what, contract in others:
-        if frames is not None and contract and contract.get("frames") == frames:
+        if mine.get("frames") is not None and contract and contract.get("frames") == mine["frames"]:
             raise InputError(labels_path, f"these anchors come from the frames that {what}; give labels of other "
                                           "episodes (BR / HR / veto precision would be in-sample)")
+        refuse_overlap(labels_path, "these anchors' episodes", mine.get("seeds"), f"the episodes that {what}",
+                       (contract or {}).get("seeds"))

@@ -1,7 +1,9 @@
 """Evaluation metrics of the paper's Experiments section.
 
-Success with a Wilson interval; paired Recovery / Harm / Net against a reference mode;
-local BR / HR / veto precision on labelled anchors; motion smoothness from third differences.
+Success with a Wilson interval; paired Recovery / Harm / Net against a reference mode, with an
+exact McNemar test and a paired bootstrap interval of the Net; local BR / HR / veto precision on
+labelled anchors, with an episode-clustered bootstrap interval; motion smoothness from third
+differences.
 Undefined ratios (an empty denominator) are NaN; `as_dict` turns them into None for JSON.
 """
 
@@ -105,6 +107,59 @@ def paired_recovery_harm(
     return PairedOutcome(n=n, **counts, recovery=recovery, harm=harm, net=recovery - harm)
 
 
+def mcnemar_exact(n01: int, n10: int) -> float:
+    """Two-sided exact McNemar p-value of the discordant pairs (n01 recoveries, n10 harms): the
+    binomial test of n01 out of n01 + n10 at 1/2; 1.0 with no discordant pair."""
+    from scipy.stats import binomtest
+
+    n = int(n01) + int(n10)
+    return 1.0 if n == 0 else float(binomtest(int(n01), n, 0.5).pvalue)
+
+
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+def paired_net_interval(reference: np.ndarray, method: np.ndarray, level: float = 0.95,
+                        resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of Net = 100 (n01 - n10) / n over pairs resampled together
+    (seeded: the same outcomes give the same interval)."""
+    ref, new = (np.asarray(v, dtype=np.float64) for v in (reference, method))
+    if ref.shape != new.shape or ref.size == 0:
+        raise ValueError("paired outcomes need two equal, non-empty arrays")
+    idx = np.random.default_rng(seed).integers(0, ref.size, size=(resamples, ref.size))
+    net = 100.0 * (new[idx] - ref[idx]).mean(axis=1)  # n01 - n10 = sum(new - ref) for 0/1 outcomes
+    tail = 100.0 * (1.0 - level) / 2.0
+    return float(np.percentile(net, tail)), float(np.percentile(net, 100.0 - tail))
+
+
+@dataclass(frozen=True, slots=True)
+class PairedTest:
+    """A method against a reference on the same seeds: R/H/Net, McNemar's p and Net's interval."""
+
+    reference: str
+    n: int
+    n01: int
+    n10: int
+    recovery: float
+    harm: float
+    net: float
+    mcnemar_p: float
+    net_low: float
+    net_high: float
+
+    as_dict = _json_ready
+
+
+def paired_test(reference: pl.DataFrame, method: pl.DataFrame, name: str, on: str = "seed",
+                success: str = "success") -> PairedTest:
+    """`paired_recovery_harm` plus the exact McNemar p-value and the bootstrap interval of Net."""
+    p = paired_recovery_harm(reference, method, on, success)
+    pairs = reference.select(on, pl.col(success).alias("ref")).join(
+        method.select(on, pl.col(success).alias("new")), on=on).sort(on)
+    low, high = paired_net_interval(pairs["ref"].to_numpy(), pairs["new"].to_numpy())
+    return PairedTest(name, p.n, p.n01, p.n10, p.recovery, p.harm, p.net, mcnemar_exact(p.n01, p.n10), low, high)
+
+
 @dataclass(frozen=True, slots=True)
 class LocalMetrics:
     """Local decision quality on labelled anchors (neutral anchors excluded)."""
@@ -115,11 +170,17 @@ class LocalMetrics:
     br: float  # beneficial retention: beneficial anchors not vetoed / beneficial anchors
     hr: float  # harmful rejection: harmful anchors vetoed / harmful anchors
     veto_precision: float  # harmful / vetoed, over non-neutral anchors
+    # episode-clustered 95 % bootstrap intervals (NaN when the anchors' episodes are not given)
+    br_low: float = math.nan
+    br_high: float = math.nan
+    hr_low: float = math.nan
+    hr_high: float = math.nan
 
     as_dict = _json_ready
 
 
-def local_decision_metrics(label: np.ndarray, veto: np.ndarray) -> LocalMetrics:
+def local_decision_metrics(label: np.ndarray, veto: np.ndarray, episode: np.ndarray | None = None) -> LocalMetrics:
+    """BR / HR / veto precision; with `episode` (each anchor's episode) also their clustered intervals."""
     label, veto = np.asarray(label), np.asarray(veto, dtype=bool)
     beneficial, harmful = label == 1, label == -1
     kept_beneficial = int((beneficial & ~veto).sum())
@@ -127,7 +188,32 @@ def local_decision_metrics(label: np.ndarray, veto: np.ndarray) -> LocalMetrics:
     vetoed = int((veto & (beneficial | harmful)).sum())
     n_b, n_h = int(beneficial.sum()), int(harmful.sum())
     br, hr = _ratio(kept_beneficial, n_b), _ratio(vetoed_harmful, n_h)
-    return LocalMetrics(n_b, n_h, vetoed, br, hr, _ratio(vetoed_harmful, vetoed))
+    ci = {} if episode is None else clustered_local_interval(label, veto, episode)
+    bounds = {f"{k}_{side}": v[i] for k, v in ci.items() for i, side in enumerate(("low", "high"))}
+    return LocalMetrics(n_b, n_h, vetoed, br, hr, _ratio(vetoed_harmful, vetoed), **bounds)
+
+
+def clustered_local_interval(label: np.ndarray, veto: np.ndarray, episode: np.ndarray, level: float = 0.95,
+                             resamples: int = 2_000, seed: int = 0) -> dict[str, tuple[float, float]]:
+    """Percentile bootstrap intervals of BR and HR (fractions) with whole episodes resampled: the
+    anchors of one episode are correlated, so resampling them one by one would be too narrow."""
+    label, veto = np.asarray(label), np.asarray(veto, dtype=bool)
+    _, ep = np.unique(np.asarray(episode), return_inverse=True)
+    n_ep = int(ep.max()) + 1 if ep.size else 0
+    if n_ep == 0:
+        return {"br": (math.nan, math.nan), "hr": (math.nan, math.nan)}
+    per = np.stack([np.bincount(ep, (label == 1) & ~veto, n_ep), np.bincount(ep, label == 1, n_ep),
+                    np.bincount(ep, (label == -1) & veto, n_ep), np.bincount(ep, label == -1, n_ep)], axis=1)
+    idx = np.random.default_rng(seed).integers(0, n_ep, size=(resamples, n_ep))
+    sums = per[idx].sum(axis=1)  # (resamples, 4)
+    tail = 100.0 * (1.0 - level) / 2.0
+    out = {}
+    for name, (num, den) in {"br": (0, 1), "hr": (2, 3)}.items():
+        ratio = sums[:, num] / np.where(sums[:, den] > 0, sums[:, den], np.nan)
+        ratio = ratio[np.isfinite(ratio)]
+        out[name] = (float(np.percentile(ratio, tail)), float(np.percentile(ratio, 100.0 - tail))) if ratio.size else (
+            math.nan, math.nan)
+    return out
 
 
 def _d3_rms(x: np.ndarray, axis_norm: bool) -> float:

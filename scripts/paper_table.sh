@@ -2,20 +2,29 @@
 # The paper's paired table on the twin from nothing, with no stand-in and no privileged evidence:
 #
 #   1. calibrate the estimator's error model on rendered frames (the evaluations' perception)
-#   2. collect nominal (base) episodes with the expert's chunks -> train FRR (visual context) -> export
-#   3. collect source trajectories under native FRR execution -> label (state-restore replays) -> fit H5
-#   4. label held-out FRR episodes -> choose thresholds; label other ones -> local BR / HR / precision
-#   5. paired evaluation on disjoint seeds: base, frequent, frr, frr_mod, the peers (VLA-Corrector and its OGG,
-#      FutureRTC at d = 2 and 4, RTC; their models trained on the nominal episodes of stage 2), the
-#      Table II ablations and cerevla (Tables I / II / III)
-#   6. the same seeds with the privileged stand-in residual: a labelled ablation (report_standin/)
+#   2. collect nominal (base) episodes with the expert's chunks -> train FRR (visual context) -> export;
+#      the peers' learned pieces (VLA-Corrector's f, FutureRTC's handoff) on the same episodes
+#   3. the learned H1: collect under frr_mod -> train the RSSM (train-rssm) -> export
+#   4. the label loop, round 0: source and threshold episodes collected under frr_mod (the learned alpha
+#      the governor governs) -> labels (state-restore replays, H1 = the RSSM) -> fit H5 -> per-row
+#      thresholds on the anchors -> `cerevla-eval tune`: each governed row's candidate chosen in closed loop
+#      against frr_mod on tune seeds
+#   5. rounds 1..ROUNDS: the same, collected under cerevla governed by the round before's H5 and thresholds
+#   6. the H1-geometric row (Table II): the last round's episodes labelled with the geometric H1 -> its own
+#      H5 contract, thresholds and closed-loop choice
+#   7. local BR / HR / precision anchors under cerevla governed by the last round
+#   8. the paired evaluation on disjoint seeds (Tables I / II / III; the governor against frr_mod with
+#      McNemar p and a bootstrap interval), the H1-geometric row beside it (report_h1_geometric/), and
+#      each earlier round's cerevla on the same seeds (report_r0/ ...: what a round changed)
+#   9. STANDIN=1: the same seeds with the privileged stand-in residual, a labelled ablation (report_standin/)
 #
-# Every stage's seeds are disjoint and printed. The last stdout line is the evaluation's JSON
-# summary (the object `cerevla-eval --json` prints).
+# Every stage's seeds are disjoint, printed, and recorded in its artifacts (a stage handed overlapping
+# seeds refuses). The last stdout line is the evaluation's JSON summary (`cerevla-eval --json`), with
+# the H1-geometric row under "h1_geometric".
 #
 #   scripts/paper_table.sh [--quick] [--out DIR]        (make paper-table [QUICK=1] [OUT=DIR])
 #
-# Sizes: full about 1.5-2 h on 2 cores; --quick about 10 min.
+# Sizes: full about 2 h on 2 cores (most of it the 200-seed evaluation); --quick about 15 min.
 set -euo pipefail
 OUT=out/paper_table
 QUICK=0
@@ -28,26 +37,32 @@ while [ $# -gt 0 ]; do
   esac
   shift
 done
-# Sizes (episodes per stage, optimizer steps); each can be overridden from the environment
+# Sizes (episodes per stage, optimizer steps, label rounds); each can be overridden from the environment
 # (N_EVAL=100 scripts/paper_table.sh ...), and the summary records what ran.
 if [ "$QUICK" = 1 ]; then
-  defaults=(N_EM=3 N_TRAIN=10 N_SRC=6 N_THR=3 N_LOCAL=3 N_EVAL=8 FRR_STEPS=300 PEER_STEPS=300 WORKERS=2)
+  defaults=(N_EM=3 N_TRAIN=10 N_RSSM=3 N_SRC=6 N_THR=4 N_TUNE=3 N_LOCAL=3 N_EVAL=8 FRR_STEPS=300 RSSM_STEPS=150
+            PEER_STEPS=300 ROUNDS=0 FOLDS=0 WORKERS=2 STANDIN=0)
 else
-  defaults=(N_EM=8 N_TRAIN=120 N_SRC=50 N_THR=20 N_LOCAL=20 N_EVAL=200 FRR_STEPS=2000 PEER_STEPS=1500 WORKERS=2)
+  defaults=(N_EM=8 N_TRAIN=120 N_RSSM=40 N_SRC=50 N_THR=20 N_TUNE=40 N_LOCAL=20 N_EVAL=200 FRR_STEPS=2000
+            RSSM_STEPS=1500 PEER_STEPS=1500 ROUNDS=1 FOLDS=5 WORKERS=2 STANDIN=0)
 fi
 for kv in "${defaults[@]}"; do
   name=${kv%%=*}
   [ -n "${!name:-}" ] || declare "$kv"
 done
-S_EM=50000 S_TRAIN=10000 S_SRC=20000 S_THR=30000 S_LOCAL=40000 S_EVAL=0
+MODES=${MODES:-base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,future_rtc@2,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla}
+# Round r's source / threshold / tune seeds start 1000 r above round 0's.
+S_EM=50000 S_TRAIN=10000 S_RSSM=60000 S_SRC=20000 S_THR=30000 S_TUNE=70000 S_LOCAL=40000 S_EVAL=0
 export HF_HUB_OFFLINE=1
 mkdir -p "$OUT"
 log() { echo "[paper-table] $*" >&2; }
 range() { echo "$1..$(( $1 + $2 - 1 ))"; }
-log "seeds: error model $(range $S_EM $N_EM), FRR training $(range $S_TRAIN $N_TRAIN), source $(range $S_SRC $N_SRC)," \
-    "thresholds $(range $S_THR $N_THR), local metrics $(range $S_LOCAL $N_LOCAL), evaluation $(range $S_EVAL $N_EVAL)"
-log "sizes: error model $N_EM, FRR training $N_TRAIN, source $N_SRC, thresholds $N_THR, local $N_LOCAL," \
-    "evaluation $N_EVAL episodes; FRR $FRR_STEPS steps, peers $PEER_STEPS steps; $WORKERS workers"
+log "seeds: error model $(range $S_EM $N_EM), FRR training $(range $S_TRAIN $N_TRAIN), RSSM $(range $S_RSSM $N_RSSM)," \
+    "source $(range $S_SRC $N_SRC), thresholds $(range $S_THR $N_THR), tune $(range $S_TUNE $N_TUNE) (round r: +1000 r)," \
+    "local metrics $(range $S_LOCAL $N_LOCAL), evaluation $(range $S_EVAL $N_EVAL)"
+log "sizes: error model $N_EM, FRR training $N_TRAIN, RSSM $N_RSSM, source $N_SRC, thresholds $N_THR, tune $N_TUNE," \
+    "local $N_LOCAL, evaluation $N_EVAL episodes; FRR $FRR_STEPS, RSSM $RSSM_STEPS, peers $PEER_STEPS steps;" \
+    "label rounds 0..$ROUNDS; $WORKERS workers"
 q() { "$@" --json > "$OUT/.last.json" || { log "failed: $*"; exit 1; }; }  # a stage's JSON summary
 
 # 1. the estimator's error model, measured on rendered frames
@@ -62,7 +77,10 @@ collect() {  # NAME MODE SEED N [extra]
   q cerevla-data collect --mode "$mode" --episodes "$n" --seed "$seed" --perception "$PERCEPTION" --out "$OUT/$name" "$@"
   q cerevla-data convert "$OUT/$name" --out "$OUT/$name.parquet"
 }
-label() { [ -f "$OUT/$1_labels.parquet" ] || q cerevla-data label "$OUT/$1.parquet" --out "$OUT/$1_labels.parquet"; }
+label() {  # FRAMES OUT H1
+  [ -f "$OUT/$2.parquet" ] || q cerevla-data label "$OUT/$1.parquet" --out "$OUT/$2.parquet" --h1 "$3"
+}
+fit() { [ -f "$OUT/$2/h5.json" ] || q cerevla-models fit-h5 "$OUT/$1.parquet" --out "$OUT/$2" --folds "$FOLDS"; }  # FOLDS=0: no CV report
 
 # 2. FRR from nominal episodes with the expert's chunks (the supervision), then its ONNX graph
 collect train base "$S_TRAIN" "$N_TRAIN"
@@ -73,25 +91,89 @@ FRR="frr:$OUT/frr"
 [ -f "$OUT/dynamics/model.safetensors" ] || q cerevla-models train-dynamics "$OUT/train.parquet" --out "$OUT/dynamics" --steps "$PEER_STEPS"
 [ -f "$OUT/handoff/model.safetensors" ] || q cerevla-models train-handoff "$OUT/train.parquet" --out "$OUT/handoff" --steps "$PEER_STEPS"
 
-# 3. source trajectories under native FRR execution -> labels -> H5
-collect source frr "$S_SRC" "$N_SRC" --residual "$FRR"
-label source
-q cerevla-models fit-h5 "$OUT/source_labels.parquet" --out "$OUT/h5"
+# 3. the learned H1 on its own seeds: the RSSM learns the consequences of corrected actions
+collect rssm_train frr_mod "$S_RSSM" "$N_RSSM" --residual "$FRR"
+[ -f "$OUT/rssm/model.safetensors" ] || q cerevla-models train-rssm "$OUT/rssm_train.parquet" --out "$OUT/rssm" --steps "$RSSM_STEPS"
+q cerevla-models export "$OUT/rssm"
+RSSM="rssm:$OUT/rssm"
+log "H1: $RSSM (learned); the geometric H1 runs as its own Table II row"
 
-# 4. thresholds on one held-out set, local metrics on another
-collect thresholds frr "$S_THR" "$N_THR" --residual "$FRR"
-label thresholds
-q cerevla-models choose-thresholds "$OUT/thresholds_labels.parquet" --h5 "$OUT/h5/h5.json" --min_br 0.9 --out "$OUT/thresholds.json"
-collect local frr "$S_LOCAL" "$N_LOCAL" --residual "$FRR"
-label local
+# 4-5. the label loop: round 0 under frr_mod, round r under cerevla governed by round r - 1
+tune() {  # THRESHOLDS_IN OUT_DIR SEED H5 H1 ROWS
+  [ -f "$OUT/$2/thresholds.json" ] || q cerevla-eval tune --thresholds "$OUT/$1" --out "$OUT/$2" --seed "$3" \
+      --episodes "$N_TUNE" --h5 "$OUT/$4" --h1 "$5" --modes "$6" --residual "$FRR" --perception "$PERCEPTION" \
+      --workers "$WORKERS" --resume
+}
+ROWS=h1_only,h5_only,h1_h5,cerevla
+GOVERN=()
+for r in $(seq 0 "$ROUNDS"); do
+  off=$(( 1000 * r ))
+  if [ "$r" = 0 ]; then mode=frr_mod; else mode=cerevla; fi
+  collect "source_r$r" "$mode" $(( S_SRC + off )) "$N_SRC" --residual "$FRR" "${GOVERN[@]}"
+  label "source_r$r" "source_r${r}_labels" "$RSSM"
+  fit "source_r${r}_labels" "h5_r$r"
+  collect "thresholds_r$r" "$mode" $(( S_THR + off )) "$N_THR" --residual "$FRR" "${GOVERN[@]}"
+  label "thresholds_r$r" "thresholds_r${r}_labels" "$RSSM"
+  [ -f "$OUT/thresholds_r$r.json" ] || q cerevla-models choose-thresholds "$OUT/thresholds_r${r}_labels.parquet" \
+      --h5 "$OUT/h5_r$r/h5.json" --min_br 0.9 --rows "$ROWS" --out "$OUT/thresholds_r$r.json"
+  tune "thresholds_r$r.json" "tune_r$r" $(( S_TUNE + off )) "h5_r$r/h5.json" "$RSSM" "$ROWS"
+  log "round $r ($mode): H5 $OUT/h5_r$r, thresholds $OUT/tune_r$r/thresholds.json"
+  GOVERN=(--h5 "$OUT/h5_r$r" --thresholds "$OUT/tune_r$r/thresholds.json")
+  last=$r
+done
+H5="$OUT/h5_r$last/h5.json" THR="$OUT/tune_r$last/thresholds.json"
 
-# 5. the paired evaluation, 6. the stand-in ablation on the same seeds
-EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" --h5 "$OUT/h5/h5.json"
-      --thresholds "$OUT/thresholds.json" --workers "$WORKERS" --resume)  # a rerun continues an interrupted evaluation
-q cerevla-eval --modes base,frr,cerevla --residual noisy_expert "${EVAL[@]}" --out "$OUT/report_standin"
-MODES=base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,future_rtc@2,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla
-cerevla-eval --modes "$MODES" --residual "$FRR" --labels "$OUT/local_labels.parquet" \
+# 6. H1 geometric: the last round's episodes labelled with the geometric H1, its own contract and thresholds
+label "source_r$last" "source_geometric_labels" geometric
+fit source_geometric_labels h5_geometric
+label "thresholds_r$last" "thresholds_geometric_labels" geometric
+[ -f "$OUT/thresholds_geometric.json" ] || q cerevla-models choose-thresholds "$OUT/thresholds_geometric_labels.parquet" \
+    --h5 "$OUT/h5_geometric/h5.json" --min_br 0.9 --rows h1_only --out "$OUT/thresholds_geometric.json"
+tune thresholds_geometric.json tune_geometric $(( S_TUNE + 1000 * last )) h5_geometric/h5.json geometric h1_only
+
+# 7. local metrics on other episodes of the policy as it is evaluated: cerevla with the last round's H5
+collect local cerevla "$S_LOCAL" "$N_LOCAL" --residual "$FRR" "${GOVERN[@]}"
+label local local_labels "$RSSM"
+label local local_geometric_labels geometric
+
+# 8. the paired evaluation, the H1-geometric row beside it, 9. the stand-in ablation on the same seeds
+EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" --workers "$WORKERS" --resume)  # a rerun continues
+cerevla-eval --modes frr_mod,h1_only --residual "$FRR" --h5 "$OUT/h5_geometric/h5.json" --h1 geometric \
+  --thresholds "$OUT/tune_geometric/thresholds.json" --labels "$OUT/local_geometric_labels.parquet" \
+  "${EVAL[@]}" --out "$OUT/report_h1_geometric" --json > "$OUT/summary_h1_geometric.json" || { log "failed: H1 geometric"; exit 1; }
+for r in $(seq 0 $(( last - 1 ))); do  # what each round changed, in closed loop: the earlier rounds' governor
+  q cerevla-eval --modes cerevla --residual "$FRR" --h5 "$OUT/h5_r$r/h5.json" --thresholds "$OUT/tune_r$r/thresholds.json" \
+    "${EVAL[@]}" --out "$OUT/report_r$r"
+done
+if [ "$STANDIN" = 1 ]; then
+  q cerevla-eval --modes base,frr,cerevla --residual noisy_expert --h5 "$H5" --thresholds "$THR" "${EVAL[@]}" \
+    --out "$OUT/report_standin"
+fi
+cerevla-eval --modes "$MODES" --residual "$FRR" --h5 "$H5" --thresholds "$THR" --labels "$OUT/local_labels.parquet" \
   --vla_corrector.dynamics "$OUT/dynamics" --future_rtc.handoff "$OUT/handoff" \
-  "${EVAL[@]}" --out "$OUT/report" --json > "$OUT/summary.json"
-log "report: $OUT/report/report.md (stand-in ablation: $OUT/report_standin/report.md)"
+  "${EVAL[@]}" --out "$OUT/report" --json > "$OUT/summary_main.json" || { log "failed: evaluation"; exit 1; }
+log "report: $OUT/report/report.md (H1 geometric: $OUT/report_h1_geometric/report.md)"
+python - "$OUT" "$last" <<'PY' > "$OUT/summary.json"
+# The evaluation's summary, with the H1-geometric row and what each label round changed beside it.
+import json, sys
+import polars as pl
+from cerevla_models.metrics import paired_test
+out, last = sys.argv[1], int(sys.argv[2])
+def summary(name):
+    return json.loads(open(f"{out}/{name}").read().splitlines()[-1])
+main, geo = summary("summary_main.json"), summary("summary_h1_geometric.json")
+main["h1_geometric"] = {k: geo.get(k) for k in ("modes", "vs_frr_mod", "local_by_mode", "governors", "h1", "out")}
+episodes = pl.read_parquet(f"{out}/report/episodes.parquet")
+ref = episodes.filter(pl.col("mode") == "frr_mod")
+rounds = {}
+for r in range(last + 1):
+    h5 = json.loads(open(f"{out}/h5_r{r}/h5.json").read())
+    ep = episodes if r == last else pl.read_parquet(f"{out}/report_r{r}/episodes.parquet")
+    t = paired_test(ref, ep.filter(pl.col("mode") == "cerevla"), "frr_mod").as_dict() if ref.height else None
+    rounds[r] = {"collection": h5["contract"].get("collection"), "training": h5.get("training"), "cv": h5.get("cv"),
+                 "governor": json.loads(open(f"{out}/tune_r{r}/thresholds.json").read())["governor"],
+                 "cerevla_vs_frr_mod": t}
+main["rounds"] = rounds
+print(json.dumps(main, sort_keys=True))
+PY
 tail -n 1 "$OUT/summary.json"

@@ -164,7 +164,8 @@ def test_resume_cleans_up_after_a_kill(collected, tmp_path):
     (["--mode", "frr", "--task", "libero_10"], "unknown --task 'libero_10'"),
     (["--mode", "frr", "--residual", "noisy_expert", "--episodes", "0"], "must be >= 1"),
     (["--mode", "frr"], "needs --residual"),  # the stand-in only ever runs by name
-    (["--mode", "cerevla"], "unknown --mode 'cerevla'"),  # governed runs are evaluations
+    (["--mode", "vla_corrector"], "unknown --mode 'vla_corrector'"),  # the peers' runs are evaluations
+    (["--mode", "cerevla", "--residual", "noisy_expert"], "needs --h5"),  # a governed collection needs its H5
     (["--mode", "frr", "--residual", "frr:/nonexistent"], "no such FRR checkpoint folder"),
 ])
 def test_bad_arguments_are_one_line(argv, problem, tmp_path, capsys):

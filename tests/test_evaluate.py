@@ -190,18 +190,21 @@ def test_bad_h5_exits_2(tmp_path, capsys):
     assert "not a readable H5 artifact" in capsys.readouterr().err
 
 
-def test_motion_deltas_use_the_common_success_subset():
-    from cerevla_deploy.report import common_success, governed_row
+@pytest.mark.parametrize("native", ["frr_mod", "frr"])
+def test_motion_deltas_use_the_common_success_subset(native):
+    """Against frr_mod (the governor's reference) when it ran, else native FRR."""
+    from cerevla_deploy.report import common_success, governed_row, native_reference
 
     rows = []
-    for mode, ticks, success in (("frr", [100, 200, 600], [True, True, False]),
+    for mode, ticks, success in ((native, [100, 200, 600], [True, True, False]),
                                  ("cerevla", [90, 600, 300], [True, False, True])):
         for seed, (t, s) in enumerate(zip(ticks, success)):
             rows.append({"mode": mode, "seed": seed, "success": s, "ticks": t, "vetoes": 0, "action_d3": 1.0,
                          "eef_jerk": 1.0, "overhead_ms": 0.1, "overhead_p50_ms": 0.1})
     episodes = pl.DataFrame(rows)
-    assert common_success(episodes, ("frr", "cerevla")) == [0]
-    row = governed_row(episodes, None)
+    assert common_success(episodes, (native, "cerevla")) == [0]
+    assert native_reference([native, "cerevla"]) == native
+    row = governed_row(episodes, None, reference=native_reference([native, "cerevla"]))
     assert row["common_success"] == 1 and row["steps_delta"] == pytest.approx(-10.0)  # 90 vs 100 on seed 0 only
 
 
@@ -241,3 +244,104 @@ def test_report_command_reads_run_logs(tmp_path, capsys):
     assert main(["report", str(runs), "--outcomes", str(tmp_path / "outcomes.csv"), "--json"]) == 0
     capsys.readouterr()
     assert pl.read_parquet(runs / "trials.parquet")["success"].to_list() == [True, False]
+
+
+def test_seeds_are_recorded_and_overlaps_refused(artifacts, tmp_path, capsys):
+    """Disjointness is a fact about episode seeds, not file names: labels re-collected from seeds that
+    fitted H5 are refused by choose-thresholds, and an evaluation on seeds an artifact came from refuses."""
+    import json
+
+    from cerevla_models.contract import contract_from_labels
+
+    assert json.loads(artifacts["h5"].read_text())["contract"]["seeds"] == [[500, 502]]
+    assert contract_from_labels(artifacts["labels"])["seeds"] == [[510, 511]]
+    again = tmp_path / "again_frames.parquet"  # the same seeds in another file: another fingerprint
+    frames_from_runs(Twin(), range(502, 504), "frr").write_parquet(again)
+    labels = tmp_path / "again_labels.parquet"
+    assert data_main(["label", str(again), "--out", str(labels), "--workers", "1", "--per_episode", "20"]) == 0
+    assert models_main(["choose-thresholds", str(labels), "--h5", str(artifacts["h5"]), "--out", str(tmp_path / "t.json")]) == 2
+    err = capsys.readouterr().err
+    assert "share 1 episode seed(s)" in err and "(502)" in err and len(err.strip().splitlines()) == 1
+    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--episodes", "3", "--h5", str(artifacts["h5"]),
+            "--out", str(tmp_path / "o")]
+    assert main([*argv, "--seed", "501"]) == 2  # 501..503 overlaps the H5's 500..502
+    err = capsys.readouterr().err
+    assert "the H5's training labels share 2 episode seed(s)" in err and "(501-502)" in err
+    assert main([*argv, "--seed", "508", "--labels", str(artifacts["labels"])]) == 2  # 508..510 vs labels 510..511
+    assert "these held-out labels share 1" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_per_row_thresholds_reach_their_modes(artifacts, tmp_path):
+    """choose-thresholds writes one choice per governed row; the evaluation runs each row with its own."""
+    import json
+
+    from cerevla_deploy.evaluate import EvalConfig
+    from cerevla_models.governor import GovernorConfig
+    from cerevla_models.thresholds import read_thresholds
+
+    thr = tmp_path / "thr.json"
+    assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr),
+                        "--min_br", "0.8"]) == 0
+    doc = json.loads(thr.read_text())
+    assert set(doc["rows"]) == {"h1_only", "h5_only", "h1_h5", "cerevla"} and doc["governor"] == doc["rows"]["cerevla"]["governor"]
+    assert doc["rows"]["h5_only"]["governor"]["tau1"] == float("inf") and doc["rows"]["h1_only"]["governor"]["tauK"] == float("inf")
+    for row in doc["rows"].values():
+        assert row["candidates"][0]["governor"] == row["governor"]
+    out = tmp_path / "o"
+    argv = ["--modes", "h5_only,cerevla", "--residual", "noisy_expert", "--perception", "truth", "--episodes", "1",
+            "--seed", "0", "--h5", str(artifacts["h5"]), "--thresholds", str(thr), "--out", str(out), "--json"]
+    summary = handle(build().parse_args(argv))
+    assert summary["governors"]["h5_only"] == doc["rows"]["h5_only"]["governor"]
+    assert summary["governors"]["cerevla"] == doc["rows"]["cerevla"]["governor"]
+    f = read_thresholds(thr)
+    assert GovernorConfig(**f.for_mode("h1_only")) == GovernorConfig(**doc["rows"]["h1_only"]["governor"])
+    cfg = EvalConfig("so101_orange_basket", "noisy_expert", "h5", None, GovernorConfig(**f.governor))
+    assert cfg.governor_for("h5_only") == cfg.governor  # without rows every mode runs the file's governor
+
+
+def test_tune_chooses_each_rows_candidate_in_closed_loop(artifacts, tmp_path, capsys):
+    """`cerevla-eval tune` runs every candidate beside frr_mod on tune seeds, keeps per row the best
+    paired Net, records the figures and seeds; an evaluation on those seeds then refuses the file."""
+    import json
+
+    thr = tmp_path / "thr.json"
+    assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr),
+                        "--rows", "h5_only,cerevla"]) == 0
+    out = tmp_path / "tune"
+    argv = ["tune", "--thresholds", str(thr), "--modes", "h5_only,cerevla", "--residual", "noisy_expert", "--perception",
+            "truth", "--episodes", "2", "--seed", "40", "--h5", str(artifacts["h5"]), "--out", str(out)]
+    assert main(argv) == 0
+    doc = json.loads((out / "thresholds.json").read_text())
+    assert doc["tune"]["seeds"] == [[40, 41]] and doc["tune"]["reference"] == "frr_mod"
+    episodes = pl.read_parquet(out / "episodes.parquet")
+    for row in ("h5_only", "cerevla"):
+        cands = doc["rows"][row]["candidates"]
+        nets = [c["closed_loop"]["net"] for c in cands]
+        best = max(range(len(nets)), key=lambda i: (nets[i], -i))
+        assert doc["rows"][row]["governor"] == cands[best]["governor"] and "closed loop" in doc["rows"][row]["selected_by"]
+        assert set(episodes.filter(pl.col("mode").str.starts_with(f"{row}#"))["mode"]) == {f"{row}#{i}" for i in range(len(cands))}
+    assert doc["governor"] == doc["rows"]["cerevla"]["governor"]
+    capsys.readouterr()
+    assert main(["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--seed", "41", "--h5",
+                 str(artifacts["h5"]), "--thresholds", str(out / "thresholds.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "closed-loop run that chose the thresholds share 1" in capsys.readouterr().err
+
+
+def test_governed_collection_is_the_next_round_of_labels(artifacts, tmp_path):
+    """Collected under cerevla with an H5, the dataset, its frames and its labels name the mode,
+    the learned alpha and round (the H5's + 1); collected under frr, alpha 1 and round 0."""
+    from cerevla_models.contract import collection, contract_from_labels
+
+    ds = tmp_path / "gov"
+    assert data_main(["collect", "--mode", "cerevla", "--residual", "noisy_expert", "--perception", "truth", "--h5",
+                      str(artifacts["h5"]), "--episodes", "1", "--seed", "900", "--out", str(ds)]) == 0
+    labels = tmp_path / "gov_labels.parquet"
+    assert data_main(["label", str(ds), "--out", str(labels), "--workers", "1", "--per_episode", "10"]) == 0
+    contract = contract_from_labels(labels)
+    assert contract["collection"] == {"mode": "cerevla", "alpha": "learned", "round": 1}
+    assert contract["seeds"] == [[900, 900]]
+    assert collection({"cerevla.mode": "frr"}) == {"mode": "frr", "alpha": 1.0, "round": 0}
+    assert collection({"cerevla.mode": "base"})["alpha"] is None and collection({}) is None
+    assert data_main(["collect", "--mode", "cerevla", "--residual", "noisy_expert", "--episodes", "1",
+                      "--out", str(tmp_path / "x")]) == 2  # a governed collection needs its H5

@@ -89,31 +89,43 @@ def _anchors(n: int = 600, seed: int = 1):
 
 
 @pytest.mark.parametrize("min_br", [0.8, 0.95, 1.0])
-def test_choose_thresholds_is_grid_optimal(min_br):
+@pytest.mark.parametrize("row", ["cerevla", "h1_only", "h5_only", "h1_h5"])
+def test_choose_thresholds_is_grid_optimal_per_row_without_open_values(min_br, row):
+    """Each Table II row is searched over the terms it applies, none of them at its open value
+    (tau = inf, delta = 0); the terms it leaves out stay open."""
+    from cerevla_data.execution.modes import CF, H1, H5, MODES
+
+    gates = MODES[row].gates
     label, q1, qK, log_cf = _anchors()
     points = 6
-    choice = choose_thresholds(label, q1, qK, log_cf, min_br=min_br, points=points, d_min=0.01)
-    m = choice.metrics
-    assert m.br >= min_br and choice.config.d_min == 0.01
-    veto = veto_mask(choice.config, q1, qK, np.exp(log_cf))
+    choice = choose_thresholds(label, q1, qK, log_cf, min_br=min_br, points=points, d_min=0.01, gates=gates)
+    m, c = choice.metrics, choice.config
+    assert m.br >= min_br and c.d_min == 0.01
+    assert math.isfinite(c.tau1) == (H1 in gates) and math.isfinite(c.tauK) == (H5 in gates)
+    assert (c.delta > 0) == (CF in gates)
+    veto = veto_mask(c, q1, qK, np.exp(log_cf), gates=gates)
     assert m == local_decision_metrics(label, veto)  # reported = what the governor does
     # brute force over the same candidates with the governor's own rule
     active = label != 0
 
-    def grid(v):
-        return np.unique(np.quantile(v[active], np.linspace(0, 1, points)))
+    def grid(v, applied, open_value):
+        return np.unique(np.quantile(v[active], np.linspace(0, 1, points))) if applied else [open_value]
 
     best = 0.0
-    for t1, tk, ld in itertools.product(
-        [*grid(q1), np.inf], [*grid(qK), np.inf], [-np.inf, *grid(log_cf)]
-    ):
+    for t1, tk, ld in itertools.product(grid(q1, H1 in gates, np.inf), grid(qK, H5 in gates, np.inf),
+                                        grid(log_cf, CF in gates, -np.inf)):
         cfg = GovernorConfig(t1, tk, float(np.exp(ld)))
-        r = local_decision_metrics(label, veto_mask(cfg, q1, qK, np.exp(log_cf)))
+        r = local_decision_metrics(label, veto_mask(cfg, q1, qK, np.exp(log_cf), gates=gates))
         if r.br >= min_br:
             best = max(best, r.hr)
     assert m.hr == pytest.approx(best)
     if min_br == 1.0:
         assert m.br == 1.0
+    # the candidates: the choice first, then the best at stricter BR floors, each meeting its floor
+    alts = choice.alternatives
+    assert alts[0].config == c and all(a.metrics.br >= a.br_floor - 1e-12 for a in alts)
+    assert [a.br_floor for a in alts] == sorted(a.br_floor for a in alts)
+    assert len({a.config for a in alts}) == len(alts)
 
 
 def test_choose_thresholds_needs_both_classes():

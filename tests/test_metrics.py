@@ -109,3 +109,52 @@ def test_command_jerk_proxy_reads_the_five_arm_joints():
     commands[:, 0] = k**3  # third difference 6 everywhere
     commands[:, 5] = 1e6 * k**3  # the gripper does not count
     assert command_jerk_proxy(commands) == pytest.approx(6.0 / np.sqrt(5))  # RMS over 5 joints x ticks
+
+
+def test_mcnemar_exact_by_hand():
+    from cerevla_models.metrics import mcnemar_exact
+
+    assert mcnemar_exact(8, 1) == pytest.approx(2 * (1 + 9) / 2**9)  # 2 P(X <= 1), X ~ Bin(9, 1/2)
+    assert mcnemar_exact(1, 8) == pytest.approx(mcnemar_exact(8, 1))
+    assert mcnemar_exact(5, 5) == 1.0 and mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(10, 0) == pytest.approx(2 / 2**10)
+
+
+def test_paired_net_interval_on_hand_made_pairs():
+    from cerevla_models.metrics import paired_net_interval
+
+    same = np.array([1, 0, 1, 1, 0], dtype=bool)
+    assert paired_net_interval(same, same) == (0.0, 0.0)  # no discordant pair: no spread
+    assert paired_net_interval(np.zeros(6, bool), np.ones(6, bool)) == (100.0, 100.0)
+    ref = np.r_[np.zeros(20, bool), np.ones(20, bool)]
+    new = np.r_[np.ones(10, bool), np.zeros(10, bool), np.ones(20, bool)]  # 10 recovered, none harmed: Net +25
+    low, high = paired_net_interval(ref, new)
+    assert 0.0 < low < 25.0 < high <= 50.0
+    assert (low, high) == paired_net_interval(ref, new)  # seeded
+    with pytest.raises(ValueError):
+        paired_net_interval(ref, new[:-1])
+
+
+def test_paired_test_reports_the_pairing():
+    from cerevla_models.metrics import paired_test
+
+    ref = pl.DataFrame({"seed": [0, 1, 2, 3], "success": [True, False, False, True]})
+    new = pl.DataFrame({"seed": [3, 2, 1, 0], "success": [True, True, True, False]})  # order must not matter
+    t = paired_test(ref, new, "frr_mod")
+    assert (t.n01, t.n10, t.net) == (2, 1, 25.0)
+    assert t.mcnemar_p == pytest.approx(1.0) and t.net_low <= 25.0 <= t.net_high
+
+
+def test_clustered_local_interval_resamples_whole_episodes():
+    from cerevla_models.metrics import clustered_local_interval
+
+    # episode 0: every beneficial anchor kept; episode 1: every one vetoed -> BR anywhere in [0, 1]
+    label = np.array([1, 1, 1, -1, 1, 1, 1, -1])
+    veto = np.array([0, 0, 0, 1, 1, 1, 1, 1], dtype=bool)
+    ci = clustered_local_interval(label, veto, np.repeat([0, 1], 4))
+    assert ci["br"] == (0.0, 1.0) and ci["hr"] == (1.0, 1.0)
+    m = local_decision_metrics(label, veto, np.repeat([0, 1], 4))
+    assert (m.br_low, m.br_high, m.br) == (0.0, 1.0, 0.5)
+    # the same anchors as eight one-anchor episodes: a narrower BR interval
+    narrow = clustered_local_interval(label, veto, np.arange(8))
+    assert narrow["br"][1] - narrow["br"][0] < 1.0

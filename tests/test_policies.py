@@ -50,8 +50,38 @@ def test_nominal_plans_from_perception_not_truth(twin):
     assert not np.allclose(nom.chunk(shifted), seen)  # it follows what it perceives
     unseen = replace(obs, env_state=np.r_[np.full(3, np.nan), obs.env_state[3:]])
     nom.reset(1)
-    nom.chunk(obs)
+    nom.observe(obs)
+    nom.observe(unseen)
     np.testing.assert_array_equal(nom.estimate(unseen), obs.env_state[:3])  # unseen: keeps its last estimate
+
+
+@pytest.mark.parametrize("mode", ["base", "frequent", "base@2"])
+def test_nominal_staleness_is_counted_in_ticks_not_calls(twin, mode):
+    """Whatever the replan schedule (every 5 ticks, every tick, a delayed query), the object the
+    nominal plans from is the one perceived `lag` = 6 ticks before the observation it plans on."""
+    from cerevla_data.execution.modes import get_mode
+    from cerevla_data.execution.tick import TickStep
+
+    obs0 = TwinView()(twin.reset(0))
+    nom = ScriptedNominal(twin, NominalConfig(imperfection=0.0))
+    planned = []
+    real = nom.planner.chunk
+    nom.planner.chunk = lambda state, eef, goal, obj, held: planned.append(obj.copy()) or real(state, eef, goal, obj, held)
+    m = get_mode(mode)
+    step = TickStep(m, nom, replan_every=5)
+    step.reset(0)
+    observations = [replace(obs0, env_state=obs0.env_state + np.r_[0.001 * t, 0, 0, 0, 0, 0]) for t in range(21)]
+    ticks = []
+    for t, obs in enumerate(observations):
+        before = len(planned)
+        step.decide(t, obs, step.propose(obs))
+        if len(planned) > before:
+            ticks.append(t)
+    delay = m.delay or 0
+    # the tick of the observation each chunk was planned from, then lag ticks before it
+    seen_at = [max(t - (delay if i else 0) - 6, 0) for i, t in enumerate(ticks)]
+    np.testing.assert_allclose([p[0] for p in planned], [observations[s].env_state[0] for s in seen_at])
+    assert ticks[-1] >= 15
 
 
 def test_expert_reads_the_truth_and_plans_once_per_tick(twin):

@@ -8,7 +8,7 @@ from typing import Any
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.collect.writer import RECORD_IMAGE_SIZE
-from cerevla_data.execution.modes import SOURCE_MODES
+from cerevla_data.execution.modes import COLLECT_MODES
 from cerevla_data.sim.backends import describe_tasks
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT
@@ -24,10 +24,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
     p.add_argument("--task", default=DEFAULT_TASK, help=f"task: {describe_tasks()}")
-    p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(SOURCE_MODES)})")
+    p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(COLLECT_MODES)}; the governed ones "
+                                                 "need --h5)")
     p.add_argument("--residual", metavar="SPEC",
                    help="residual of the frr modes: frr:DIR (a `cerevla-models train-frr` checkpoint: native FRR "
                         "execution) or noisy_expert (the privileged stand-in, named in the metadata)")
+    p.add_argument("--h5", metavar="FILE", help="a governed collection (--mode cerevla ...): h5.json (or its folder) "
+                                                "of the round before; the dataset records the round")
+    p.add_argument("--thresholds", metavar="FILE", help="the governed mode's thresholds (`choose-thresholds` or "
+                                                        "`cerevla-eval tune`); default GovernorConfig's")
     p.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes the dataset should hold")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0 (default 0)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset root to write")
@@ -64,7 +69,7 @@ def handle(args: argparse.Namespace) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
     s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual,
-                args.cameras, args.image_size, args.perception)
+                args.cameras, args.image_size, args.perception, args.h5, args.thresholds)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

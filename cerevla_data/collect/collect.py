@@ -30,7 +30,7 @@ from cerevla_data.collect.writer import (RECORD_IMAGE_SIZE, EpisodeWriter, featu
                                          twin_cameras)
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
-from cerevla_data.execution.modes import MODES, SOURCE_MODES
+from cerevla_data.execution.modes import COLLECT_MODES, GOVERNED_MODES, MODES
 from cerevla_data.execution.sources import describe
 from cerevla_data.sim.backends import check_task, make_env
 from cerevla_data.sim.libero.suites import is_libero_name
@@ -40,27 +40,48 @@ from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
 # What a resumed dataset must share with the run that continues it.
-SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras")
+SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras", "governor")
+EVALUATOR_GROUP = "cerevla.evaluators"  # who builds the consequence layer of a governed collection
 
 
-def _spec(task: str, mode: str, seed: int, runner: Runner, layout) -> dict[str, Any]:
+def _spec(task: str, mode: str, seed: int, runner: Runner, layout, governor: dict | None) -> dict[str, Any]:
     residual = describe(runner.residual) if MODES[mode].residual else None
     # LIBERO's view reads the simulator's object state: its perception is the truth stand-in.
     spec = {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual,
             "perception": getattr(runner.view, "source", "truth")}
+    if governor is not None:  # a round of the label loop: what governed it, and which round it is
+        spec.update(governor=governor, round=governor["round"])
     if layout.cameras:  # which cameras were recorded, at what size
         spec["cameras"] = {"names": list(layout.cameras), "width": layout.image_size[0], "height": layout.image_size[1]}
     return spec
 
 
-def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int, residual: str | None) -> None:
+def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: int, residual: str | None,
+                h5: str | None) -> None:
     check_task(task)
-    if mode not in SOURCE_MODES:
-        raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(SOURCE_MODES)}")
+    if mode not in COLLECT_MODES:
+        raise InputError(None, f"unknown --mode {mode!r}; known: {', '.join(COLLECT_MODES)}")
+    if MODES[mode].governed != (h5 is not None):
+        raise InputError(None, f"--mode {mode} needs --h5 (a governed collection)" if MODES[mode].governed
+                         else f"--h5 governs a governed mode ({', '.join(GOVERNED_MODES)}), not --mode {mode}")
     if MODES[mode].residual and not residual:
         raise InputError(None, f"--mode {mode} needs --residual: frr:DIR (a trained FRR) or noisy_expert (the stand-in)")
     if episodes < 1 or seed < 0 or commit_every < 1:
         raise InputError(None, "--episodes and --commit_every must be >= 1 and --seed >= 0")
+
+
+def _evaluator(h5: str, thresholds: str | None, mode: str, perception: str, task: str):
+    """The consequence layer of a governed collection, from the package that declares it."""
+    from importlib.metadata import entry_points
+
+    found = list(entry_points(group=EVALUATOR_GROUP, name="h5"))
+    if not found:
+        raise InputError(None, "a governed collection needs the deploy extra (pip install -e .[deploy])")
+    try:
+        factory = found[0].load()
+    except ImportError as err:
+        raise InputError(None, f"a governed collection needs the models and deploy extras: {err}") from None
+    return factory(h5, thresholds, mode, perception, task)
 
 
 def _old(out: Path) -> Path:
@@ -150,13 +171,15 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
             commit_every: int = 50, residual: str | None = None, cameras: Sequence[str] = (),
-            image_size: tuple[int, int] = RECORD_IMAGE_SIZE, perception: str = PERCEPTION_DEFAULT) -> dict[str, Any]:
+            image_size: tuple[int, int] = RECORD_IMAGE_SIZE, perception: str = PERCEPTION_DEFAULT,
+            h5: str | None = None, thresholds: str | None = None) -> dict[str, Any]:
     """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
     residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes. `cameras` (e.g.
     ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h).
-    `perception` is the robot's view of the orange (`cerevla_data.sim.view`)."""
+    `perception` is the robot's view of the orange (`cerevla_data.sim.view`). A governed mode
+    (`cerevla`, ...) runs the consequence layer of `h5` with that mode's `thresholds`."""
     started = time.perf_counter()
-    _check_args(task, mode, episodes, seed, commit_every, residual)
+    _check_args(task, mode, episodes, seed, commit_every, residual, h5)
     check_source(perception)
     libero = is_libero_name(task)
     renderer = None if libero else twin_cameras(cameras, image_size)
@@ -173,8 +196,9 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     elif cameras:  # the twin's are rendered afterwards from the recorded states
         layout = replace(layout, cameras=tuple(cameras), image_size=tuple(image_size))
     view = None if libero else TwinView(env, perception)
-    runner = Runner(env, residual if MODES[mode].residual else None, view=view)
-    spec = _spec(task, mode, seed, runner, layout)
+    evaluator, governor = _evaluator(h5, thresholds, mode, getattr(view, "source", "truth"), task) if h5 else (None, None)
+    runner = Runner(env, residual if MODES[mode].residual else None, view=view, evaluator=evaluator)
+    spec = _spec(task, mode, seed, runner, layout, governor)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:
         raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")

@@ -79,6 +79,9 @@ MODES: dict[str, ExecutionMode] = {m.name: m for m in (
 
 # Modes `collect` records source trajectories under (a governed run or a peer's is an evaluation).
 SOURCE_MODES = tuple(name for name, m in MODES.items() if not m.governed and m.planning == "schedule")
+# Governed modes are collected too (with an H5): the next round of labels comes from the governed policy.
+GOVERNED_MODES = tuple(name for name, m in MODES.items() if m.governed)
+COLLECT_MODES = SOURCE_MODES + GOVERNED_MODES
 
 
 def get_mode(name: str | ExecutionMode) -> ExecutionMode:

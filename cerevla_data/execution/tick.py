@@ -71,6 +71,8 @@ class ChunkSource(Protocol):
 
     def chunk(self, obs: RobotObs) -> np.ndarray: ...
 
+    # optional: `observe(obs)` every tick (a stand-in that counts its staleness in ticks has it)
+
 
 class ResidualSource(Protocol):
     """FRR or a stand-in: the correction delta (6,) of this tick's nominal action, and alpha."""
@@ -156,6 +158,8 @@ class TickStep:
         self.evaluator = evaluator if mode.evaluated else None
         self.replan_every = mode.replan_every or replan_every
         self.planner = make_planner(mode, nominal, self.replan_every)
+        # a nominal that counts its perception's staleness in ticks sees every observation
+        self._observe = getattr(nominal, "observe", None)
         self.counts: dict[str, int] = {}
         self.first_evaluator_error: str | None = None
         self.reset(0)
@@ -199,6 +203,8 @@ class TickStep:
             self.chunk, self.age = p.chunk, 0
             self.counts["replans"] += 1
         plan_reason = None
+        if self._observe is not None:
+            self._observe(obs)
         if p.plan is not None:
             self.planner.commit(p.plan, obs)
             plan_reason = p.plan.reason

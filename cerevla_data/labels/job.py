@@ -30,6 +30,7 @@ from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import AnchorConfig, select_anchors
 from cerevla_data.labels.executors import cached_replayer, run_local, run_ray
 from cerevla_data.labels.replay import LabelConfig, Replayer, anchor_inputs
+from cerevla_data.seeds import frames_seeds
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
 from cerevla_data.tables_io import read_table
 
@@ -228,7 +229,9 @@ def _assemble(labels: pl.DataFrame | None, feats: pl.DataFrame) -> pl.DataFrame:
 def _provenance(frames_path: Path, cfg: JobConfig) -> dict:
     meta = pq.read_schema(frames_path).metadata or {}
     source = {k.decode(): v.decode() for k, v in meta.items() if k.decode().startswith("cerevla")}
-    return {"package": f"cerevla {__version__}", "config": cfg.identity(), "source": source}
+    # the episode seeds the anchors come from: a later stage refuses artifacts on overlapping seeds
+    return {"package": f"cerevla {__version__}", "config": cfg.identity(), "source": source,
+            "seeds": frames_seeds(frames_path)}
 
 
 def _audit(rep: Replayer | EnvReplayer, episodes: dict, anchors: pl.DataFrame, cfg: JobConfig) -> dict:

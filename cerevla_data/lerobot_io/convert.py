@@ -260,6 +260,8 @@ def _collected(meta: DatasetMeta) -> dict[str, str]:
     out = {"cerevla.perception": str(sidecar.get("perception", "truth"))}
     if sidecar.get("mode"):
         out["cerevla.mode"] = str(sidecar["mode"])
+    if isinstance(sidecar.get("round"), int):  # collected under a governor whose H5 was of round - 1
+        out["cerevla.round"] = str(sidecar["round"])
     residual = sidecar.get("residual")
     if isinstance(residual, dict):
         out["cerevla.residual"] = json.dumps({"source": residual.get("source"), "stand_in": bool(residual.get("stand_in"))})

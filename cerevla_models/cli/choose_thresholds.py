@@ -1,7 +1,11 @@
 """`cerevla-models choose-thresholds labels.parquet --h5 DIR/h5.json --min_br 0.9`: pick (tau1, tauK, delta).
 
 Use labelled anchors held out from H5 fitting. q1 is the table's h1_score, ||dr_CF|| comes from
-log_cf_relation_norm, and qK is the H5 artifact's margin on the table's features.
+log_cf_relation_norm, and qK is the H5 artifact's margin on the table's features. Every governed
+row of Table II (`--rows`, default all: h1_only, h5_only, h1_h5, cerevla) gets its own choice
+over the terms it applies, with the candidates at stricter BR floors beside it ("rows" in the
+file); the "governor" section is the full governor's (else the first row's), what
+`cerevla-deploy run` reads.
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from cerevla_data.tables import FEATURE_NAMES
 from cerevla_models.cli.fit_h5 import read_labels, require_both_classes
 from cerevla_models.contract import contract_from_labels, disjoint
 from cerevla_models.h5_artifact import H5Scorer
-from cerevla_models.thresholds import choose_thresholds
+from cerevla_data.execution.modes import MODES
+from cerevla_models.thresholds import GOVERNED_ROWS, choose_thresholds
 
 
 def handle(args: argparse.Namespace) -> dict:
@@ -29,21 +34,28 @@ def handle(args: argparse.Namespace) -> dict:
     require_both_classes(labels)
     scorer = H5Scorer.load(args.h5)
     disjoint(labels.path, ("fitted the H5 artifact", scorer.meta.get("contract")))
+    row_names = [r.strip() for r in args.rows.split(",") if r.strip()]
+    unknown = [r for r in row_names if r not in GOVERNED_ROWS]
+    if unknown or not row_names:
+        raise InputError(None, f"--rows: governed modes from {', '.join(GOVERNED_ROWS)}; got {args.rows!r}")
     column = {name: labels.features[:, i] for i, name in enumerate(FEATURE_NAMES)}
-    choice = choose_thresholds(
-        labels.label,
-        column["h1_score"],
-        scorer.score(labels.features),
-        column["log_cf_relation_norm"],
-        min_br=args.min_br,
-        points=args.grid,
-        d_min=args.d_min,
-    )
+    qK = scorer.score(labels.features)
+    rows = {}
+    for name in row_names:
+        choice = choose_thresholds(labels.label, column["h1_score"], qK, column["log_cf_relation_norm"],
+                                   min_br=args.min_br, points=args.grid, d_min=args.d_min, gates=MODES[name].gates,
+                                   episode=labels.table.get_column("episode_index").to_numpy())
+        rows[name] = {"gates": list(MODES[name].gates), "governor": asdict(choice.config),
+                      "metrics": choice.metrics.as_dict(), "selected_by": "anchors (best HR at BR >= min_br)",
+                      "candidates": [{"governor": asdict(c.config), "metrics": c.metrics.as_dict(),
+                                      "br_floor": c.br_floor} for c in choice.alternatives]}
+    main = rows.get("cerevla", rows[row_names[0]])  # the full governor's, else the one row chosen
     summary = {
-        "governor": asdict(choice.config),
-        "metrics": choice.metrics.as_dict(),
+        "governor": main["governor"],
+        "metrics": main["metrics"],
         "min_br": args.min_br,
         "candidates": choice.candidates,
+        "rows": rows,
         "labels": labels.path.name,
         "h5": Path(args.h5).name,
         "anchors": contract_from_labels(labels.path),  # so an evaluation can refuse these anchors
@@ -65,6 +77,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min_br", type=float, default=0.9, help="keep at least this fraction of beneficial anchors")
     p.add_argument("--grid", type=int, default=21, help="quantile grid points per threshold")
     p.add_argument("--d_min", type=float, default=0.0, help="d_t threshold on ||a_S - a_N||_2, passed through")
+    p.add_argument("--rows", default=",".join(GOVERNED_ROWS),
+                   help="the governed modes to choose thresholds for, each over its own eq:veto terms")
     p.add_argument("--out", type=Path, help="write the choice as JSON (its 'governor' section is a GovernorConfig)")
     add_common(p)
     p.set_defaults(func=handle)

@@ -17,6 +17,7 @@ from pathlib import Path
 from cerevla_data.atomic import write_json
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_data.seeds import frames_seeds
 from cerevla_data.tables_io import read_table, table_metadata
 from cerevla_models.dynamics import DynamicsConfig, DynamicsPredictor
 from cerevla_models.dynamics.training import prepare, train
@@ -44,6 +45,7 @@ def finish(args: argparse.Namespace, predictor, data_rows: int, fit_cfg: FitConf
     predictor.save(args.out)
     params = sum(p.numel() for p in predictor.model.parameters())
     summary = {"out": str(args.out), "samples": data_rows, "steps": fit_cfg.steps, "seed": fit_cfg.seed,
+               "seeds": frames_seeds(args.frames),  # episode seed ranges of the training frames
                "params": params, "initial_loss": round(result.initial_loss, 4),
                "final_loss": round(result.final_loss, 4), "seconds": round(time.perf_counter() - t0, 2)}
     write_json(summary, Path(args.out) / "training.json")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_data.seeds import frames_seeds
 from cerevla_models.frr.configuration_frr import FRRTrainConfig
 
 
@@ -43,6 +44,7 @@ def handle(args: argparse.Namespace) -> dict:
     summary = {
         "out": str(args.out),
         "source": str(args.frames),
+        "seeds": frames_seeds(frames),  # episode seed ranges of the training frames (evaluation refuses them)
         "rows": len(data),
         "visual_column": cfg.visual_column, "visual_dim": cfg.visual_dim,
         "episodes": int(len(set(data.episode.tolist()))),

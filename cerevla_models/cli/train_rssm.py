@@ -16,6 +16,7 @@ from pathlib import Path
 from cerevla_data.atomic import write_json
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_data.seeds import frames_seeds
 from cerevla_data.tables_io import read_table
 from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
 from cerevla_models.rssm.training import count_params, prepare, train, visual_config
@@ -36,6 +37,7 @@ def handle(args: argparse.Namespace) -> dict:
     result.model.save_pretrained(args.out)
     summary = {
         "out": str(args.out), "rows": len(data), "episodes": int(len(data.starts)), "steps": tcfg.steps, "seed": tcfg.seed,
+        "seeds": frames_seeds(frames),  # episode seed ranges of the training frames (evaluation refuses them)
         "visual_column": cfg.visual_column, "visual_dim": cfg.visual_dim,
         "params": count_params(result.model), "initial_loss": round(result.initial_loss, 4),
         "final_loss": round(result.final_loss, 4), "final_parts": {k: round(v, 4) for k, v in result.parts.items()},

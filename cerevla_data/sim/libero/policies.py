@@ -11,7 +11,6 @@ The expert reads the true state and replans every tick. The nominal is built lik
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -23,7 +22,7 @@ from cerevla_data.sim.libero.goals import PLACE_KINDS
 from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
 from cerevla_data.sim.libero.skills import Pose, View, plan, rotvec
 from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
-from cerevla_data.sim.policies.nominal import NominalConfig
+from cerevla_data.sim.policies.nominal import NominalConfig, StaleEstimate
 from cerevla_data.sim.residual import NoisyExpertConfig
 
 GRIP_RATE = 0.25  # gripper command per tick (robosuite: 0.01 per 2 ms substep)
@@ -166,14 +165,15 @@ class LiberoNominal(ChunkPolicy):
         self.rng = np.random.default_rng([seed, 0x4E4F4D])
         self.bias = np.zeros(3)
         self.bias[:2] = self.rng.normal(0.0, self.cfg.bias_std * self.cfg.imperfection, 2)
-        self.history: deque[np.ndarray] = deque(maxlen=self.cfg.lag + 1)
+        self.stale = StaleEstimate(self.cfg.lag)
+
+    def observe(self, obs: RobotObs) -> None:
+        self.stale.observe(obs)
 
     def chunk(self, obs: RobotObs) -> np.ndarray:
-        seen = obs.env_state[:3]
-        self.history.append(seen.copy() if np.all(np.isfinite(seen)) or not self.history else self.history[-1].copy())
         noise = np.zeros(3)
         noise[:2] = self.rng.normal(0.0, self.cfg.noise_std * self.cfg.imperfection, 2)
         # The scene as of the observation's own tick (stale under a simulated delay), the EEF
         # where the observation puts it, the object at the degraded estimate.
-        v = object_at(posed(obs.raw["scene"], obs), self.history[0] + self.bias + noise)
+        v = object_at(posed(obs.raw["scene"], obs), self.stale.at(obs) + self.bias + noise)
         return actions_for(plan(v), v.eef, v.rot, v.grip)

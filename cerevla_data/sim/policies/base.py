@@ -21,6 +21,9 @@ class ChunkPolicy(abc.ABC):
     def reset(self, seed: int) -> None:
         """Start a new episode (re-seed any noise)."""
 
+    def observe(self, obs: RobotObs) -> None:
+        """This tick's observation, every tick (`TickStep.decide`), whether or not a chunk is due."""
+
     @abc.abstractmethod
     def chunk(self, obs: RobotObs) -> np.ndarray:
         """(CHUNK, 6) actions in follower units, the first one for this tick."""
