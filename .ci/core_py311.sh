@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The core (cerevla_data) on Python 3.11 with numpy 1.26 and no torch, as in the LIBERO venv
-# (DESIGN.md): install the core alone and run the tests that need nothing more.
+# (docs/field-notes.md, "Replay backends (from the original plan)"): install the core alone and
+# run the tests that need nothing more.
 # Without a Python 3.11 it installs Debian's (bookworm's own python3.11, as root), else it fails:
 # a check that did not run is not a pass.
 set -euo pipefail

@@ -1,19 +1,22 @@
 """The error model beside the rendered estimator it stands in for, on held-out episodes.
 
-    MUJOCO_GL=egl LP_NUM_THREADS=1 python benchmarks/bench_error_model.py --model em.json \
-        [--episodes 20 --seed 1000 --speed-ticks 150] [--json]
+    LP_NUM_THREADS=1 python benchmarks/bench_error_model.py --model em.json \
+        [--episodes 20 --seed 1000 --speed-ticks 150] [--modes expert,base,frr --residual noisy_expert]
+        [--h5 H5 --thresholds FILE] [--json]
 
 `em.json` comes from `cerevla-data calibrate-error-model`; the seeds here must be disjoint from
 its calibration seeds (checked).
-- Side by side, per tick on the same states: episodes `expert`, `base` and `frr` (the
-  `noisy_expert` stand-in) on seeds S..S+N-1, driven by the rendered estimator (TwinView's
+- Side by side, per tick on the same states: episodes under each of --modes (default `expert`,
+  `base` and `frr` with the `noisy_expert` stand-in; the learned ones with `--residual frr:DIR`,
+  the governed ones with `--h5`) on seeds S..S+N-1, driven by the rendered estimator (TwinView's
   `estimator` source, 320x240); on every tick `TwinView(twin, "error_model:FILE")` perceives
   the same state. For each source against the simulator's truth: median / p95 3-D error of
   the seen ticks, miss (NaN) rate, held and stage agreement; between them: false-seen (the
   model sees the orange where the estimator does not) and false-unseen rates, per camera too,
   held and stage agreement; per situation class.
-- Closed loop: `base` and `frr` success on the same seeds with each source driving (truth,
-  error model, estimator: the estimator's runs are the side-by-side episodes above).
+- Closed loop: each non-expert mode's success on the same seeds with each source driving (truth,
+  error model, estimator: the estimator's runs are the side-by-side episodes above), the
+  per-episode agreement with the estimator's outcome and the discordant pairs (an exact McNemar p).
 - Speed: one `base` episode (capped at --speed-ticks) under each source, ticks/s wall clock
   and per CPU-second of this process (robust to a loaded machine; llvmpipe's threads included).
 Last line: one JSON object.
@@ -26,20 +29,14 @@ import json
 import time
 
 import numpy as np
+from scipy.stats import binomtest
 
-from cerevla_data.gl import use_headless_gl
-
-use_headless_gl()
-
-from cerevla_data.perception.error_model import read_error_model  # noqa: E402
-from cerevla_data.sim.error_view import place  # noqa: E402
-from cerevla_data.sim.rollout import Runner  # noqa: E402
-from cerevla_data.sim.twin import Twin  # noqa: E402
-from cerevla_data.sim.view import TwinView  # noqa: E402
-
-MODES = ("expert", "base", "frr")
-CLOSED_LOOP = ("base", "frr")
-RESIDUAL = "noisy_expert"
+from cerevla_data.perception.error_model import read_error_model
+from cerevla_data.sim.error_calibration import DEFAULT_MODES, RESIDUAL, Governors
+from cerevla_data.sim.error_view import place
+from cerevla_data.sim.rollout import Runner
+from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.view import TwinView
 
 
 class SideBySide:
@@ -104,13 +101,14 @@ def side_by_side(rows) -> dict:
     return out
 
 
-def run_side_by_side(model_path: str, seeds: range) -> tuple[dict, dict]:
+def run_side_by_side(model_path: str, seeds: range, modes, residual: str, governors: Governors) -> tuple[dict, dict]:
     twin = Twin()
     view = SideBySide(twin, model_path)
-    runner = Runner(twin, RESIDUAL, view=view)
+    runner = Runner(twin, residual, view=view)
     rows, outcomes = [], {}
     try:
-        for mode in MODES:
+        for mode in modes:
+            runner.evaluator = governors(mode)
             for seed in seeds:
                 view.rows = []
                 ep = runner.run(seed, mode)
@@ -122,18 +120,26 @@ def run_side_by_side(model_path: str, seeds: range) -> tuple[dict, dict]:
     return side_by_side(rows), outcomes
 
 
-def closed_loop(model_path: str, seeds: range, estimator_outcomes: dict) -> dict:
+def closed_loop(model_path: str, seeds: range, estimator_outcomes: dict, modes, residual: str,
+                governors: Governors) -> dict:
     twin = Twin()
     outcomes = {"estimator": estimator_outcomes}
     for name, source in (("truth", "truth"), ("error_model", f"error_model:{model_path}")):
-        runner = Runner(twin, RESIDUAL, view=TwinView(twin, source))
-        outcomes[name] = {(m, s): runner.run(s, m).success for m in CLOSED_LOOP for s in seeds}
+        runner = Runner(twin, residual, view=TwinView(twin, source))
+        outcomes[name] = {}
+        for m in modes:
+            runner.evaluator = governors(m)
+            outcomes[name].update({(m, s): runner.run(s, m).success for s in seeds})
     out = {}
-    for m in CLOSED_LOOP:
+    for m in modes:
         out[m] = {name: f"{sum(o[(m, s)] for s in seeds)}/{len(seeds)}" for name, o in outcomes.items()}
         for name in ("truth", "error_model"):
-            same = np.mean([outcomes[name][(m, s)] == estimator_outcomes[(m, s)] for s in seeds])
-            out[m][f"{name}_same_outcome_as_estimator"] = round(float(same), 3)
+            pairs = [(outcomes[name][(m, s)], estimator_outcomes[(m, s)]) for s in seeds]
+            only_this, only_est = sum(a and not b for a, b in pairs), sum(b and not a for a, b in pairs)
+            out[m][f"{name}_same_outcome_as_estimator"] = round(float(np.mean([a == b for a, b in pairs])), 3)
+            out[m][f"{name}_only_successes"], out[m][f"estimator_only_successes_vs_{name}"] = only_this, only_est
+            n = only_this + only_est
+            out[m][f"{name}_mcnemar_p"] = round(float(binomtest(only_this, n).pvalue), 4) if n else 1.0
     return out
 
 
@@ -142,7 +148,7 @@ def speed(model_path: str, seed: int, ticks: int) -> dict:
     out = {}
     for name, source in (("truth", "truth"), ("error_model", f"error_model:{model_path}"), ("estimator", "estimator")):
         view = TwinView(twin, source)
-        runner = Runner(twin, RESIDUAL, view=view)
+        runner = Runner(twin, view=view)
         runner.run(seed, "base", max_ticks=2)  # warm up: models, render contexts
         t, c = time.perf_counter(), time.process_time()
         ep = runner.run(seed, "base", max_ticks=ticks)
@@ -161,22 +167,31 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20, help="held-out seeds per mode")
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--speed-ticks", type=int, default=150)
+    ap.add_argument("--modes", default=",".join(DEFAULT_MODES), help="modes run side by side (the non-expert ones "
+                                                                     "closed loop too)")
+    ap.add_argument("--residual", default=RESIDUAL, help="residual of the frr modes (frr:DIR, or the stand-in)")
+    ap.add_argument("--h5", help="H5 governing the governed modes")
+    ap.add_argument("--thresholds", help="the governed modes' thresholds")
     ap.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
     args = ap.parse_args()
     t0 = time.perf_counter()
     seeds = range(args.seed, args.seed + args.episodes)
+    modes = tuple(m for m in args.modes.split(",") if m)
+    governors = Governors(args.h5, args.thresholds, modes)
     lo, hi = read_error_model(args.model).calibration.get("seeds", [None, None])
     if lo is not None and lo <= seeds[-1] and seeds[0] <= hi:
         raise SystemExit(f"seeds {seeds[0]}-{seeds[-1]} overlap the model's calibration seeds {lo}-{hi}")
     print(f"side by side on seeds {seeds[0]}-{seeds[-1]} (calibration seeds {lo}-{hi}):", flush=True)
-    sbs, est_outcomes = run_side_by_side(args.model, seeds)
+    sbs, est_outcomes = run_side_by_side(args.model, seeds, modes, args.residual, governors)
     print("side by side:", json.dumps(sbs))
-    loop = closed_loop(args.model, seeds, {k: v for k, v in est_outcomes.items() if k[0] in CLOSED_LOOP})
+    loop_modes = tuple(m for m in modes if m != "expert")
+    loop = closed_loop(args.model, seeds, {k: v for k, v in est_outcomes.items() if k[0] in loop_modes}, loop_modes,
+                       args.residual, governors)
     print("closed loop:", json.dumps(loop))
     fast = speed(args.model, args.seed, args.speed_ticks)
     print("speed:", json.dumps(fast))
     e, m = sbs["estimator"], sbs["error_model"]
-    summary = {"ticks": sbs["ticks"], "seeds": [seeds[0], seeds[-1]],
+    summary = {"ticks": sbs["ticks"], "seeds": [seeds[0], seeds[-1]], "modes": list(modes), "residual": args.residual,
                "estimator_median_err_mm": e["median_err_mm"], "error_model_median_err_mm": m["median_err_mm"],
                "estimator_p95_err_mm": e["p95_err_mm"], "error_model_p95_err_mm": m["p95_err_mm"],
                "estimator_miss_rate": e["miss_rate"], "error_model_miss_rate": m["miss_rate"],

@@ -30,6 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cerevla_data  # noqa: F401, I001  (first: it picks the GL backend before mujoco loads)
 import mujoco
 import mujoco.rollout
 import numpy as np
@@ -55,7 +56,7 @@ def dataset(path: Path | None) -> Path:
 
 
 def direct_inputs(rep: Replayer, states: np.ndarray, prefixes: np.ndarray) -> tuple[np.ndarray, ...]:
-    """rollout's inputs the plain way (FIELD-NOTES.md): set the INTEGRATION snapshot, read FULLPHYSICS."""
+    """rollout's inputs the plain way (docs/field-notes.md): set the INTEGRATION snapshot, read FULLPHYSICS."""
     m, d = rep.model, rep.data
     x0 = np.empty((len(states), mujoco.mj_stateSize(m, FULLPHYSICS)))
     warm = np.empty((len(states), m.nv))

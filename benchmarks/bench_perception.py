@@ -1,6 +1,6 @@
 """Perception on the twin: the orange estimator's accuracy and cost, rendering speed, calibration.
 
-    MUJOCO_GL=egl python benchmarks/bench_perception.py [--placements 500 --episodes 20 --stride 3] [--json]
+    python benchmarks/bench_perception.py [--placements 500 --episodes 20 --stride 3] [--json]
 
 - Accuracy: >= 500 random placements (orange anywhere in the task's spawn region or in the
   basket; arm at its start posture, at random postures, or hovering 4-20 cm above the orange,
@@ -26,6 +26,7 @@ import itertools
 import json
 import time
 
+import cerevla_data  # noqa: F401, I001  (first: it picks the GL backend before mujoco loads)
 import cv2
 import mujoco
 import numpy as np

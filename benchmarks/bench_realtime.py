@@ -19,11 +19,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from cerevla_data.gl import use_headless_gl
-
-use_headless_gl()
-
-from cerevla_deploy.cli import main as deploy  # noqa: E402
+from cerevla_deploy.cli import main as deploy
 
 
 def run(args: argparse.Namespace, realtime: bool, seed: int, max_ticks: int, log_dir: Path) -> dict:

@@ -20,10 +20,8 @@ import json
 import math
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +46,7 @@ from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 from cerevla_data.tables import FEATURE_NAMES
+from cerevla_deploy.episode_pool import EXECUTORS, Retries, run_episodes
 from cerevla_deploy.governed import GovernedEvaluator
 from cerevla_deploy.planning_flags import add_planning_flags, planning_config
 from cerevla_deploy.report import GOVERNED, write_report
@@ -164,18 +163,6 @@ def _trajectory(env, states: np.ndarray) -> np.ndarray:
     return units.to_radians(states) if units is not None else states[:, :3]
 
 
-_worker: _Worker | None = None
-
-
-def _init_worker(cfg: EvalConfig) -> None:
-    global _worker
-    _worker = _Worker(cfg)
-
-
-def _run_job(job: tuple[str, int]) -> dict:
-    return _worker.run(*job)
-
-
 PARTIAL = "episodes.partial.parquet"  # the finished episodes of a run in progress
 FLUSH_S = 30.0  # how often the partial table is rewritten (and at an interruption)
 
@@ -201,9 +188,12 @@ def finished_episodes(path: Path, key: str) -> pl.DataFrame:
 
 
 def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1,
-             partial: Path | None = None, done: pl.DataFrame | None = None) -> pl.DataFrame:
+             partial: Path | None = None, done: pl.DataFrame | None = None, executor: str = "local",
+             address: str | None = None, retries: Retries | None = None) -> pl.DataFrame:
     """Per-episode outcomes of every (mode, seed), sorted by mode and seed. Episodes in `done` are
-    kept, not rerun; with `partial`, what has finished is written there as the run goes."""
+    kept, not rerun; with `partial`, what has finished is written there as the run goes. They run
+    in this process, a local pool or on Ray (`episode_pool`); `retries` collects the episodes
+    resubmitted after a Ray worker died."""
     done = pl.DataFrame(schema=EPISODE_SCHEMA) if done is None else done.filter(
         pl.col("mode").is_in(modes) & pl.col("seed").is_in(list(seeds)))
     have = set(zip(done["mode"], done["seed"]))
@@ -220,13 +210,7 @@ def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1,
             write_parquet(table().to_arrow(), partial, {"cerevla.eval_key": key})
 
     with ExitStack() as stack:
-        if workers == 1:
-            local = _Worker(cfg)
-            results = (local.run(*job) for job in jobs)
-        else:
-            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg,))
-            stack.callback(pool.shutdown, cancel_futures=True)  # an interruption does not run the queued jobs
-            results = pool.map(_run_job, jobs)
+        results = run_episodes(_Worker, cfg, jobs, workers, executor, address, stack, retries or Retries())
         stack.callback(flush)  # what finished is kept, however the loop ends
         last = time.monotonic()
         for row in tqdm(results, **bar):
@@ -388,7 +372,8 @@ def handle(args: argparse.Namespace) -> dict:
     partial = args.out / PARTIAL
     done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
     args.out.mkdir(parents=True, exist_ok=True)
-    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done)
+    retries = Retries()
+    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done, args.executor, args.address, retries)
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     partial.unlink(missing_ok=True)
     setup = [
@@ -409,6 +394,9 @@ def handle(args: argparse.Namespace) -> dict:
                   + ("its own " + str(asdict(cfg.governor_for(m))) if cfg.governor_for(m) != config else "cerevla's")
                   for m in governed if m != GOVERNED]
     setup += [f"{m}: {', '.join(f'{k} {v}' for k, v in d.items() if v is not None)}" for m, d in strategies.items()]
+    if retries.jobs:
+        setup.append(f"Ray: {len(retries.jobs)} episode(s) resubmitted after their worker died: "
+                     + ", ".join(f"{m} seed {s}" for m, s in retries.jobs))
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5",
                            local_by_mode=local_by_mode)
     rates = episodes.group_by("mode").agg(pl.col("success").mean()).sort("mode")
@@ -419,7 +407,8 @@ def handle(args: argparse.Namespace) -> dict:
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
                    else residual["stand_in"], perception=cfg.perception, planning=strategies,
                    local_by_mode={m: v.as_dict() for m, v in local_by_mode.items()}, h1=cfg.h1 if cfg.h5 else None,
-                   labels_collection=(contract or {}).get("collection"), labels_seeds=(contract or {}).get("seeds"))
+                   labels_collection=(contract or {}).get("collection"), labels_seeds=(contract or {}).get("seeds"),
+                   executor=args.executor, retried=[list(j) for j in retries.jobs])
     if not args.json:
         print((args.out / "report.md").read_text())
     return summary
@@ -451,9 +440,14 @@ def build() -> argparse.ArgumentParser:
     p.add_argument("--governor.delta", dest="delta", type=float, help=f"min ||dr_CF|| for a veto, m (default {d.delta})")
     p.add_argument("--governor.d_min", dest="d_min", type=float, help=f"min ||a_S - a_N|| that counts as a difference (default {d.d_min})")
     p.add_argument("--labels", type=Path, help="labels.parquet (held out from H5 fitting) for BR / HR / veto precision")
-    p.add_argument("--workers", type=int, default=1, help="processes (spawn; one twin each)")
+    p.add_argument("--workers", type=int, default=1, help="processes (spawn; one twin each), or the CPUs of a local Ray")
+    p.add_argument("--executor", choices=EXECUTORS, default="local",
+                   help="local: this process or a process pool; ray: Ray tasks (one CPU per episode; the same table)")
+    p.add_argument("--address", help="a Ray cluster to run on (--executor ray; default: start a local Ray with "
+                                     "--workers CPUs); every node must see the artifact paths")
     p.add_argument("--resume", action="store_true",
-                   help=f"keep the finished episodes of an interrupted run with the same flags (--out/{PARTIAL})")
+                   help=f"keep the finished episodes of an interrupted run with the same flags (--out/{PARTIAL}; "
+                        "any executor)")
     add_planning_flags(p)
     add_common(p)
     p.set_defaults(func=handle)

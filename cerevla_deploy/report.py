@@ -35,22 +35,37 @@ def native_reference(modes) -> str:
     return GOVERNOR_REFERENCE if GOVERNOR_REFERENCE in modes else NATIVE
 
 
+def reference_of(mode: str, modes) -> str | None:
+    """A row's Table I reference: a delayed row (`NAME@D`) against `base@D`, the same delay with
+    no compensation, where it ran (so the row shows what compensating the delay does, not what the
+    delay costs); every other row, and a delayed one without its base@D, against base."""
+    try:
+        delay = get_mode(mode).delay
+    except InputError:  # a name outside the registry (a hand-made table) has no delay
+        delay = 0
+    delayed = f"{REFERENCE}@{delay}"
+    if delay and mode != delayed and delayed in modes:
+        return delayed
+    return REFERENCE if REFERENCE in modes and mode != REFERENCE else None
+
+
 def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
-    """One row per mode: n, success % and its Wilson interval, R/H/Net vs base (null without base)."""
-    ref = episodes.filter(pl.col("mode") == REFERENCE) if REFERENCE in modes else None
+    """One row per mode: n, success % and its Wilson interval, R/H/Net vs its reference
+    (`reference_of`; null without one)."""
     rows = []
     for mode in modes:
         ep = episodes.filter(pl.col("mode") == mode)
         s = success_rate(ep.get_column("success").to_numpy())
+        reference = reference_of(mode, modes)
         row = {"mode": mode, "n": s.n, "successes": s.successes,
-               "success": 100 * s.rate, "low": 100 * s.low, "high": 100 * s.high,
+               "success": 100 * s.rate, "low": 100 * s.low, "high": 100 * s.high, "reference": reference,
                "n01": None, "n10": None, "recovery": None, "harm": None, "net": None, "mcnemar_p": None}
-        if ref is not None and mode != REFERENCE:
-            p = paired_recovery_harm(ref, ep)
+        if reference is not None:
+            p = paired_recovery_harm(episodes.filter(pl.col("mode") == reference), ep)
             row.update(n01=p.n01, n10=p.n10, recovery=p.recovery, harm=p.harm, net=p.net,
                        mcnemar_p=mcnemar_exact(p.n01, p.n10))
         rows.append(row)
-    return pl.DataFrame(rows, schema_overrides={k: pl.Int64 for k in ("n01", "n10")}
+    return pl.DataFrame(rows, schema_overrides={"reference": pl.String} | {k: pl.Int64 for k in ("n01", "n10")}
                         | {k: pl.Float64 for k in ("recovery", "harm", "net", "mcnemar_p")})
 
 
@@ -126,12 +141,15 @@ def _markdown(header: list[str], rows: list[list[str]]) -> str:
 
 
 def table1_markdown(table: pl.DataFrame, task: str) -> str:
+    own = any(r not in (None, REFERENCE) for r in table["reference"])  # a delayed row against its base@D
     rows = []
     for r in table.iter_rows(named=True):
         rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
         success = f"{_fmt(r['success'])} [{_fmt(r['low'], 1)}, {_fmt(r['high'], 1)}]"
-        rows.append([_title(r["mode"]), success, rhn, _p(r["mcnemar_p"]), str(r["n"])])
-    return _markdown(["Method", f"{task} success (%) [95% CI]", "R/H/Net vs Base", "McNemar p", "n"], rows)
+        vs = [] if not own else ["--" if r["reference"] is None else _title(r["reference"])]
+        rows.append([_title(r["mode"]), success, rhn, *vs, _p(r["mcnemar_p"]), str(r["n"])])
+    header = ["R/H/Net vs reference", "Reference"] if own else ["R/H/Net vs Base"]
+    return _markdown(["Method", f"{task} success (%) [95% CI]", *header, "McNemar p", "n"], rows)
 
 
 def _p(value: float | None) -> str:
@@ -228,7 +246,8 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         ax.set_xticks(list(x), [_title(m) for m in paired["mode"]], rotation=20, ha="right")
         ax.margins(y=0.15)
         ax.set_ylabel("% of paired episodes")
-        ax.set_title("Recovery / Harm vs Base (same seeds)")
+        own = any(r != REFERENCE for r in paired["reference"])
+        ax.set_title("Recovery / Harm vs Base (same seeds" + ("; delayed rows vs base at their delay)" if own else ")"))
         ax.legend()
         written.append(_save(fig, out / "recovery_harm.png"))
     return written
@@ -279,6 +298,9 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
              "exact two-sided test of the discordant pairs."]
     if REFERENCE not in modes:
         lines.append("No `base` mode ran, so there is no paired R/H/Net.")
+    if any(r not in (None, REFERENCE) for r in table["reference"]):
+        lines.append("A delayed row (d > 0) is paired with the uncompensated base at the same delay, so its R/H/Net is "
+                     "what its delay compensation does; Base (d = 0) is the first row.")
     if tests:
         lines += ["", "## The governor against FRR (mod)", "", governor_markdown(tests), "",
                   "The reference for a governed mode is `frr_mod`: the same residual and learned alpha with no veto, so "
@@ -290,7 +312,7 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
         lines += ["", "## Table II: evaluator", "", table2_markdown(gov, f"CereVLA ({evaluator})" if more else evaluator,
                                                                    more), ""]
     if more:
-        lines.append("Component rows: the same H5, H1 and thresholds, applying the eq:veto terms "
+        lines.append("Component rows: the same H5 and H1, each with the thresholds of its row, applying the eq:veto terms "
                      + "; ".join(f"{_title(m)} d * {' * '.join(MODES[m].gates)}" for m in ablations)
                      + " (the full governor: d * h1 * h5 * cf). Vetoed ticks: "
                      + ", ".join(f"{_title(m)} {_fmt(r['veto_rate'])} %" for m, r in ablations.items()) + ".")

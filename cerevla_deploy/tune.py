@@ -60,7 +60,7 @@ def handle(args: argparse.Namespace) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     partial = args.out / PARTIAL
     done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
-    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done)
+    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done, args.executor, args.address)
     write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
     partial.unlink(missing_ok=True)
 

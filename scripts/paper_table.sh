@@ -7,14 +7,16 @@
 #   3. the learned H1: collect under frr_mod -> train the RSSM (train-rssm) -> export
 #   4. the label loop, round 0: source and threshold episodes collected under frr_mod (the learned alpha
 #      the governor governs) -> labels (state-restore replays, H1 = the RSSM) -> fit H5 -> per-row
-#      thresholds on the anchors -> `cerevla-eval tune`: each governed row's candidate chosen in closed loop
-#      against frr_mod on tune seeds
-#   5. rounds 1..ROUNDS: the same, collected under cerevla governed by the round before's H5 and thresholds
+#      thresholds on the anchors
+#   5. rounds 1..ROUNDS: the same, collected under cerevla governed by the round before's H5 and thresholds;
+#      the last round's (every round's with TUNE_EVERY_ROUND=1) thresholds then go through `cerevla-eval tune`:
+#      each governed row's candidate chosen in closed loop against frr_mod on tune seeds
 #   6. the H1-geometric row (Table II): the last round's episodes labelled with the geometric H1 -> its own
 #      H5 contract, thresholds and closed-loop choice
 #   7. local BR / HR / precision anchors under cerevla governed by the last round
 #   8. the paired evaluation on disjoint seeds (Tables I / II / III; the governor against frr_mod with
-#      McNemar p and a bootstrap interval), the H1-geometric row beside it (report_h1_geometric/), and
+#      McNemar p and a bootstrap interval), the H1-geometric row beside it (report_h1_geometric/, paired
+#      in the summary with the main run's frr_mod), and
 #      each earlier round's cerevla on the same seeds (report_r0/ ...: what a round changed)
 #   9. STANDIN=1: the same seeds with the privileged stand-in residual, a labelled ablation (report_standin/)
 #
@@ -41,16 +43,20 @@ done
 # (N_EVAL=100 scripts/paper_table.sh ...), and the summary records what ran.
 if [ "$QUICK" = 1 ]; then
   defaults=(N_EM=3 N_TRAIN=10 N_RSSM=3 N_SRC=6 N_THR=4 N_TUNE=3 N_LOCAL=3 N_EVAL=8 FRR_STEPS=300 RSSM_STEPS=150
-            PEER_STEPS=300 ROUNDS=0 FOLDS=0 WORKERS=2 STANDIN=0)
+            PEER_STEPS=300 ROUNDS=0 TUNE_EVERY_ROUND=0 FOLDS=0 WORKERS=2 STANDIN=0)
 else
   defaults=(N_EM=8 N_TRAIN=120 N_RSSM=40 N_SRC=50 N_THR=20 N_TUNE=40 N_LOCAL=20 N_EVAL=200 FRR_STEPS=2000
-            RSSM_STEPS=1500 PEER_STEPS=1500 ROUNDS=1 FOLDS=5 WORKERS=2 STANDIN=0)
+            RSSM_STEPS=1500 PEER_STEPS=1500 ROUNDS=1 TUNE_EVERY_ROUND=0 FOLDS=5 WORKERS=2 STANDIN=0)
 fi
 for kv in "${defaults[@]}"; do
   name=${kv%%=*}
   [ -n "${!name:-}" ] || declare "$kv"
 done
-MODES=${MODES:-base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,future_rtc@2,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla}
+# Where the evaluations run (cerevla-eval --executor): local (a process pool of WORKERS) or ray (ADDRESS: a
+# cluster; empty: a local Ray with WORKERS CPUs). The tables are the same either way.
+EXECUTOR=${EXECUTOR:-local} ADDRESS=${ADDRESS:-}
+RUN_ON=(--workers "$WORKERS" --executor "$EXECUTOR" ${ADDRESS:+--address "$ADDRESS"})
+MODES=${MODES:-base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,base@2,future_rtc@2,base@4,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla}
 # Round r's source / threshold / tune seeds start 1000 r above round 0's.
 S_EM=50000 S_TRAIN=10000 S_RSSM=60000 S_SRC=20000 S_THR=30000 S_TUNE=70000 S_LOCAL=40000 S_EVAL=0
 export HF_HUB_OFFLINE=1
@@ -102,10 +108,11 @@ log "H1: $RSSM (learned); the geometric H1 runs as its own Table II row"
 tune() {  # THRESHOLDS_IN OUT_DIR SEED H5 H1 ROWS
   [ -f "$OUT/$2/thresholds.json" ] || q cerevla-eval tune --thresholds "$OUT/$1" --out "$OUT/$2" --seed "$3" \
       --episodes "$N_TUNE" --h5 "$OUT/$4" --h1 "$5" --modes "$6" --residual "$FRR" --perception "$PERCEPTION" \
-      --workers "$WORKERS" --resume
+      "${RUN_ON[@]}" --resume
 }
 ROWS=h1_only,h5_only,h1_h5,cerevla
 GOVERN=()
+THRESHOLDS=()
 for r in $(seq 0 "$ROUNDS"); do
   off=$(( 1000 * r ))
   if [ "$r" = 0 ]; then mode=frr_mod; else mode=cerevla; fi
@@ -116,12 +123,17 @@ for r in $(seq 0 "$ROUNDS"); do
   label "thresholds_r$r" "thresholds_r${r}_labels" "$RSSM"
   [ -f "$OUT/thresholds_r$r.json" ] || q cerevla-models choose-thresholds "$OUT/thresholds_r${r}_labels.parquet" \
       --h5 "$OUT/h5_r$r/h5.json" --min_br 0.9 --rows "$ROWS" --out "$OUT/thresholds_r$r.json"
-  tune "thresholds_r$r.json" "tune_r$r" $(( S_TUNE + off )) "h5_r$r/h5.json" "$RSSM" "$ROWS"
-  log "round $r ($mode): H5 $OUT/h5_r$r, thresholds $OUT/tune_r$r/thresholds.json"
-  GOVERN=(--h5 "$OUT/h5_r$r" --thresholds "$OUT/tune_r$r/thresholds.json")
+  thr="thresholds_r$r.json"
+  if [ "$r" = "$ROUNDS" ] || [ "$TUNE_EVERY_ROUND" = 1 ]; then  # the closed-loop choice (the last round's at least)
+    tune "thresholds_r$r.json" "tune_r$r" $(( S_TUNE + off )) "h5_r$r/h5.json" "$RSSM" "$ROWS"
+    thr="tune_r$r/thresholds.json"
+  fi
+  log "round $r ($mode): H5 $OUT/h5_r$r, thresholds $OUT/$thr"
+  GOVERN=(--h5 "$OUT/h5_r$r" --thresholds "$OUT/$thr")
+  THRESHOLDS[$r]="$OUT/$thr"
   last=$r
 done
-H5="$OUT/h5_r$last/h5.json" THR="$OUT/tune_r$last/thresholds.json"
+H5="$OUT/h5_r$last/h5.json" THR="${THRESHOLDS[$last]}"
 
 # 6. H1 geometric: the last round's episodes labelled with the geometric H1, its own contract and thresholds
 label "source_r$last" "source_geometric_labels" geometric
@@ -137,12 +149,12 @@ label local local_labels "$RSSM"
 label local local_geometric_labels geometric
 
 # 8. the paired evaluation, the H1-geometric row beside it, 9. the stand-in ablation on the same seeds
-EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" --workers "$WORKERS" --resume)  # a rerun continues
-cerevla-eval --modes frr_mod,h1_only --residual "$FRR" --h5 "$OUT/h5_geometric/h5.json" --h1 geometric \
+EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" "${RUN_ON[@]}" --resume)  # a rerun continues
+cerevla-eval --modes h1_only --residual "$FRR" --h5 "$OUT/h5_geometric/h5.json" --h1 geometric \
   --thresholds "$OUT/tune_geometric/thresholds.json" --labels "$OUT/local_geometric_labels.parquet" \
   "${EVAL[@]}" --out "$OUT/report_h1_geometric" --json > "$OUT/summary_h1_geometric.json" || { log "failed: H1 geometric"; exit 1; }
 for r in $(seq 0 $(( last - 1 ))); do  # what each round changed, in closed loop: the earlier rounds' governor
-  q cerevla-eval --modes cerevla --residual "$FRR" --h5 "$OUT/h5_r$r/h5.json" --thresholds "$OUT/tune_r$r/thresholds.json" \
+  q cerevla-eval --modes cerevla --residual "$FRR" --h5 "$OUT/h5_r$r/h5.json" --thresholds "${THRESHOLDS[$r]}" \
     "${EVAL[@]}" --out "$OUT/report_r$r"
 done
 if [ "$STANDIN" = 1 ]; then
@@ -153,25 +165,27 @@ cerevla-eval --modes "$MODES" --residual "$FRR" --h5 "$H5" --thresholds "$THR" -
   --vla_corrector.dynamics "$OUT/dynamics" --future_rtc.handoff "$OUT/handoff" \
   "${EVAL[@]}" --out "$OUT/report" --json > "$OUT/summary_main.json" || { log "failed: evaluation"; exit 1; }
 log "report: $OUT/report/report.md (H1 geometric: $OUT/report_h1_geometric/report.md)"
-python - "$OUT" "$last" <<'PY' > "$OUT/summary.json"
+python - "$OUT" "$last" "${THRESHOLDS[@]}" <<'PY' > "$OUT/summary.json"
 # The evaluation's summary, with the H1-geometric row and what each label round changed beside it.
 import json, sys
 import polars as pl
 from cerevla_models.metrics import paired_test
-out, last = sys.argv[1], int(sys.argv[2])
+out, last, thresholds = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def summary(name):
     return json.loads(open(f"{out}/{name}").read().splitlines()[-1])
 main, geo = summary("summary_main.json"), summary("summary_h1_geometric.json")
-main["h1_geometric"] = {k: geo.get(k) for k in ("modes", "vs_frr_mod", "local_by_mode", "governors", "h1", "out")}
 episodes = pl.read_parquet(f"{out}/report/episodes.parquet")
 ref = episodes.filter(pl.col("mode") == "frr_mod")
+main["h1_geometric"] = {k: geo.get(k) for k in ("modes", "local_by_mode", "governors", "h1", "out")}
+geo_ep = pl.read_parquet(f"{out}/report_h1_geometric/episodes.parquet").filter(pl.col("mode") == "h1_only")
+main["h1_geometric"]["vs_frr_mod"] = paired_test(ref, geo_ep, "frr_mod").as_dict() if ref.height else None
 rounds = {}
 for r in range(last + 1):
     h5 = json.loads(open(f"{out}/h5_r{r}/h5.json").read())
     ep = episodes if r == last else pl.read_parquet(f"{out}/report_r{r}/episodes.parquet")
     t = paired_test(ref, ep.filter(pl.col("mode") == "cerevla"), "frr_mod").as_dict() if ref.height else None
     rounds[r] = {"collection": h5["contract"].get("collection"), "training": h5.get("training"), "cv": h5.get("cv"),
-                 "governor": json.loads(open(f"{out}/tune_r{r}/thresholds.json").read())["governor"],
+                 "governor": json.loads(open(thresholds[r]).read())["governor"],
                  "cerevla_vs_frr_mod": t}
 main["rounds"] = rounds
 print(json.dumps(main, sort_keys=True))

@@ -16,9 +16,8 @@ from functools import lru_cache
 
 import pytest
 
-from cerevla_data.gl import gl_problem, use_headless_gl
+from cerevla_data.gl import gl_problem  # importing cerevla_data picks the GL backend
 
-use_headless_gl()
 NO_GL = "offscreen rendering is unavailable"
 # The LIBERO tests run in their own venv (`make test-libero`; CI's LIBERO step sets
 # CEREVLA_REQUIRE_LIBERO=1, where a missing extra is an error); elsewhere they skip, saying why.

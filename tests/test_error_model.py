@@ -282,3 +282,59 @@ def test_calibrate_cli_fits_a_model_from_rendered_episodes(gl, tmp_path, capsys)
     assert figures["emulation_held_agreement"] > 0.95 and figures["emulation_front_seen_agreement"] > 0.95
     assert figures["rendered_median_err_mm"] < 5 and not out.with_name("em.json.work").exists()
     assert model.stats()["front/*/*"]["n_seen"] > 50
+
+
+def _ar1(rng, n: int, rho: float, sigma: float) -> np.ndarray:
+    """(n, 3) errors of an AR(1) process with lag-1 autocorrelation rho and marginal std sigma."""
+    e = np.empty((n, 3))
+    e[0] = rng.normal(0, sigma, 3)
+    for t in range(1, n):
+        e[t] = rho * e[t - 1] + rng.normal(0, sigma * np.sqrt(1 - rho * rho), 3)
+    return e
+
+
+def test_persistence_is_fitted_as_the_lag1_autocorrelation_within_episodes(config):
+    """Consecutive ticks of one episode only: the same errors shuffled across ticks carry none."""
+    rec = synthetic(config, n=2000, sigma=0.0)
+    rng = np.random.default_rng(4)
+    ticks = np.tile(np.arange(200), 10)
+    rec.update(mode=np.repeat(["base"], 2000), seed=np.repeat(np.arange(10), 200), tick=ticks)
+    for cam in config.cameras:
+        err = np.concatenate([_ar1(rng, 200, 0.8, 0.003) for _ in range(10)])
+        rec[f"{cam}.r_xyz"] = rec[f"{cam}.e_xyz"] + err
+    model = ErrorModel(config).fit(rec)
+    assert abs(model.persistence_ - 0.8) < 0.05 and model.persistence_fit_["pairs"] == 2 * 10 * 199
+    assert abs(model.persistence_fit_["lag5"] - 0.8 ** 5) < 0.1
+    shuffled = dict(rec, tick=rng.permutation(ticks))
+    assert ErrorModel(config).fit(shuffled).persistence_ < 0.1
+    without = {k: v for k, v in rec.items() if k not in ("mode", "seed", "tick")}
+    assert ErrorModel(config).fit(without).persistence_ == 0.0  # no episodes, nothing to measure
+
+
+@pytest.mark.parametrize("persistence", [0.0, 0.8])
+def test_error_model_draws_hold_as_long_as_the_measured_persistence(config, tmp_path, persistence):
+    """The source's per-camera errors on a resting orange have the lag-1 autocorrelation the model
+    was calibrated to (within sampling noise over 400 ticks), and a restored tick draws the same."""
+    model = ErrorModel(config).fit(synthetic(config, sigma=0.003))
+    model.persistence_ = persistence
+    path = write_error_model(model, tmp_path / "em.json")
+    assert read_error_model(path).persistence_ == persistence
+    twin = Twin()
+    view = TwinView(twin, f"error_model:{path}")
+    twin.reset(7)
+    view.reset(7)
+    hold = twin.observe().joints
+    front = []
+    for _ in range(400):
+        front.append(view(twin.observe()).perception[:3].astype(np.float64))
+        twin.step(hold)
+    front = np.array(front)
+    from cerevla_data.perception.error_model import lag_autocorrelation
+
+    rho, pairs = lag_autocorrelation(front[50:], np.zeros(350), np.arange(350))  # the arm settled
+    assert pairs == 349 and abs(rho - persistence) < 0.15
+    snap = twin.snapshot()
+    first = view(twin.observe()).perception.tobytes()
+    view.reset(7)  # a fresh view state: the renewal tick is found again from the seed and the tick
+    twin.restore(snap)
+    assert view(twin.observe()).perception.tobytes() == first

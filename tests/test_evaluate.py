@@ -345,3 +345,23 @@ def test_governed_collection_is_the_next_round_of_labels(artifacts, tmp_path):
     assert collection({"cerevla.mode": "base"})["alpha"] is None and collection({}) is None
     assert data_main(["collect", "--mode", "cerevla", "--residual", "noisy_expert", "--episodes", "1",
                       "--out", str(tmp_path / "x")]) == 2  # a governed collection needs its H5
+
+
+def test_error_model_calibrated_on_the_governed_mode_it_stands_in_for(artifacts, tmp_path, gl, capsys):
+    """calibrate-error-model runs the governed mode with its H5 (the estimator as the governor's
+    perception) and records what governed it; a governed mode without --h5 is one line."""
+    import json
+
+    from cerevla_data.perception.error_model import read_error_model
+
+    out = tmp_path / "em.json"
+    assert data_main(["calibrate-error-model", "--episodes", "1", "--seed", "7", "--modes", "cerevla", "--residual",
+                      "noisy_expert", "--h5", str(artifacts["h5"]), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    calibration = read_error_model(out).calibration
+    assert calibration["modes"] == ["cerevla"] and calibration["residual"] == "noisy_expert"
+    assert calibration["governors"]["cerevla"]["h5"] == str(artifacts["h5"]) and summary["ticks"] > 50
+    assert data_main(["calibrate-error-model", "--episodes", "1", "--modes", "base,h5_only",
+                      "--out", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "h5_only are governed: they need --h5" in err and "\n" not in err

@@ -38,3 +38,20 @@ def test_rows_use_the_registry_titles_and_the_ablations_fill_table_ii(tmp_path):
     assert set(summary["ablations"]) == {"h1_only"} and summary["cerevla"] is not None
     assert np.isclose(summary["ablations"]["h1_only"]["veto_rate"], 100 * ep.filter(pl.col("mode") == "h1_only")["vetoes"].sum()
                       / ep.filter(pl.col("mode") == "h1_only")["ticks"].sum())
+
+
+def test_a_delayed_row_is_paired_with_base_at_its_own_delay(tmp_path):
+    """future_rtc@4 against base@4 (what compensation does), not against base at d = 0 (what the delay
+    costs); a delayed row whose base@D did not run stays against base."""
+    ep = _episodes({"base": [True] * 4, "base@4": [False, False, True, True], "future_rtc@4": [True, False, True, False],
+                    "rtc@2": [False] * 4})
+    modes = ["base", "base@4", "future_rtc@4", "rtc@2"]
+    table = paired_table(ep, modes)
+    rows = {r["mode"]: r for r in table.iter_rows(named=True)}
+    assert rows["future_rtc@4"]["reference"] == "base@4" and (rows["future_rtc@4"]["n01"], rows["future_rtc@4"]["n10"]) == (1, 1)
+    assert rows["base@4"]["reference"] == "base" and rows["base@4"]["net"] == -50.0
+    assert rows["rtc@2"]["reference"] == "base" and rows["base"]["reference"] is None
+    write_report(tmp_path, "so101_orange_basket", ep, modes, [], None, "H5")
+    text = (tmp_path / "report.md").read_text()
+    assert "| FutureRTC (d = 4) | 50.00 [15.0, 85.0] | 25.00/25.00/+0.00 | Base (d = 4, uncompensated) |" in text
+    assert "paired with the uncompensated base at the same delay" in text

@@ -6,7 +6,6 @@ import argparse
 import importlib
 
 from cerevla_data.cli.runner import build_parser, run
-from cerevla_data.gl import use_headless_gl
 
 # Subcommands in data-flow order; each module registers its own parser and handler.
 COMMANDS = ("info", "convert", "collect", "perceive", "calibrate_error_model", "anchors", "label", "twin_check")
@@ -22,5 +21,4 @@ def build() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    use_headless_gl()  # before the subcommands import mujoco: `collect --cameras` renders
     return run(build(), argv)

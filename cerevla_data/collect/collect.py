@@ -31,7 +31,7 @@ from cerevla_data.collect.writer import (RECORD_IMAGE_SIZE, EpisodeWriter, featu
 from cerevla_data.errors import InputError
 from cerevla_data.sim.policies.base import CHUNK
 from cerevla_data.execution.modes import COLLECT_MODES, GOVERNED_MODES, MODES
-from cerevla_data.execution.sources import describe
+from cerevla_data.execution.sources import describe, governed_evaluator
 from cerevla_data.sim.backends import check_task, make_env
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.rollout import Runner
@@ -41,7 +41,6 @@ SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
 # What a resumed dataset must share with the run that continues it.
 SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras", "governor")
-EVALUATOR_GROUP = "cerevla.evaluators"  # who builds the consequence layer of a governed collection
 
 
 def _spec(task: str, mode: str, seed: int, runner: Runner, layout, governor: dict | None) -> dict[str, Any]:
@@ -68,20 +67,6 @@ def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: in
         raise InputError(None, f"--mode {mode} needs --residual: frr:DIR (a trained FRR) or noisy_expert (the stand-in)")
     if episodes < 1 or seed < 0 or commit_every < 1:
         raise InputError(None, "--episodes and --commit_every must be >= 1 and --seed >= 0")
-
-
-def _evaluator(h5: str, thresholds: str | None, mode: str, perception: str, task: str):
-    """The consequence layer of a governed collection, from the package that declares it."""
-    from importlib.metadata import entry_points
-
-    found = list(entry_points(group=EVALUATOR_GROUP, name="h5"))
-    if not found:
-        raise InputError(None, "a governed collection needs the deploy extra (pip install -e .[deploy])")
-    try:
-        factory = found[0].load()
-    except ImportError as err:
-        raise InputError(None, f"a governed collection needs the models and deploy extras: {err}") from None
-    return factory(h5, thresholds, mode, perception, task)
 
 
 def _old(out: Path) -> Path:
@@ -196,7 +181,8 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     elif cameras:  # the twin's are rendered afterwards from the recorded states
         layout = replace(layout, cameras=tuple(cameras), image_size=tuple(image_size))
     view = None if libero else TwinView(env, perception)
-    evaluator, governor = _evaluator(h5, thresholds, mode, getattr(view, "source", "truth"), task) if h5 else (None, None)
+    source = getattr(view, "source", "truth")
+    evaluator, governor = governed_evaluator(h5, thresholds, mode, source, task) if h5 else (None, None)
     runner = Runner(env, residual if MODES[mode].residual else None, view=view, evaluator=evaluator)
     spec = _spec(task, mode, seed, runner, layout, governor)
     has_dataset = out.is_dir() and any(out.iterdir())

@@ -1,7 +1,8 @@
 """Residual sources by spec: `noisy_expert` (the twin's named stand-in) or `KIND:ARG` from a
 package that declares a factory in the entry-point group `cerevla.residuals` (cerevla_models
 declares `frr`, so `frr:DIR` loads a `cerevla-models train-frr` checkpoint without this package
-importing cerevla_models)."""
+importing cerevla_models); and the consequence layer of a governed mode, from the group
+`cerevla.evaluators` (cerevla_deploy declares `h5`)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from cerevla_data.errors import InputError
 from cerevla_data.execution.tick import ResidualSource
 
 RESIDUAL_GROUP = "cerevla.residuals"
+EVALUATOR_GROUP = "cerevla.evaluators"  # who builds the consequence layer of a governed mode
 STAND_IN = "noisy_expert"
 
 
@@ -41,3 +43,16 @@ def describe(source: ResidualSource | None) -> dict | None:
     if hasattr(source, "describe"):
         return source.describe()
     return {"source": getattr(source, "spec", source.name), "stand_in": bool(getattr(source, "stand_in", False))}
+
+
+def governed_evaluator(h5: str, thresholds: str | None, mode: str, perception: str, task: str):
+    """(evaluator, description): the consequence layer of a governed mode's episodes (a governed
+    collection, a calibration), from the package that declares it (cerevla_data cannot import it)."""
+    found = list(entry_points(group=EVALUATOR_GROUP, name="h5"))
+    if not found:
+        raise InputError(None, "a governed mode needs the deploy extra (pip install -e .[deploy])")
+    try:
+        factory = found[0].load()
+    except ImportError as err:
+        raise InputError(None, f"a governed mode needs the models and deploy extras: {err}") from None
+    return factory(h5, thresholds, mode, perception, task)

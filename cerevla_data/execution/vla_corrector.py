@@ -143,8 +143,12 @@ class ErrorDetector:
         if fired:
             self.alert, self.cooldown = True, max(0, c.cooldown_steps)
             self.over = self.hard = self.under = 0
-        self.clean.append(min(ebar, on) if self.alert else ebar)
+        self.clean.append(self._history_value(ebar, on))
         return fired
+
+    def _history_value(self, ebar: float, on: float) -> float:
+        """What enters the clean history: while alerted, E-bar clipped to T_on."""
+        return min(ebar, on) if self.alert else ebar
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ Two kernels compute the branches, with bit-identical results (tests/test_replay_
   mj_forward before the relation is read. `Twin.step` adds only derived quantities, which mj_step
   recomputes itself. It is the fallback for backends whose controllers run in Python.
 - `RolloutReplayer`: the same physics in C through `mujoco.rollout`, all branches of a block in
-  one call on N threads (FIELD-NOTES.md, "MuJoCo's rollout").
+  one call on N threads (docs/field-notes.md, "MuJoCo's rollout").
 `make_replayer` picks the kernel registered for the task (`KERNELS`).
 """
 

@@ -14,7 +14,15 @@ the rendered estimator departs from that emulation, measured per camera and situ
 - `p_add` / `added`: the emulation sees nothing, the rendered estimator sees the orange (its
   error from the truth, confidence, held test, pixels).
 A class with fewer than MIN_EVENTS calibration ticks falls back to the camera's visibility class
-over all places, then to the camera. Plain JSON; `fit` returns self, learned attributes end in _.
+over all places, then to the camera.
+- `persistence_`: the rendered estimator's errors are correlated in time (the same blob edge, the
+  same shading, from one tick to the next), so the model holds a draw for a while: each tick
+  renews the draws with probability 1 - persistence_, else repeats the last tick's (in the same
+  class, the same pool entry), which makes the lag-k autocorrelation of a class's errors
+  persistence_ ** k. Fitted as the lag-1 autocorrelation of the per-camera residuals (rendered -
+  emulated position) over consecutive calibration ticks of one episode where both see the orange;
+  0 (a fresh draw every tick) for a model calibrated before it was measured.
+Plain JSON; `fit` returns self, learned attributes end in _.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ POOL_DECIMALS = 6  # metres: 1 um
 RESIDUAL_COLS = ("dx", "dy", "dz", "dconf", "flip_held_test")
 REFERENCES = ("emulation", "truth")  # what a class's residual positions are relative to
 ADDED_COLS = ("dx", "dy", "dz", "conf", "at_grasp", "pixels")
+MAX_PERSISTENCE = 0.99  # a draw is always renewed eventually
 
 
 def visibility(fraction: float) -> str:
@@ -106,6 +115,21 @@ class ClassStats:
         return cls(n_seen, n_drop, n_unseen, n_add, residual, added, reference)
 
 
+def lag_autocorrelation(errors: np.ndarray, episode: np.ndarray, tick: np.ndarray, lag: int = 1) -> tuple[float, int]:
+    """(autocorrelation, pairs) of error vectors (n, d) at `lag` ticks within an episode: the mean
+    removed, the inner products of the pairs over the geometric mean of their squared norms."""
+    errors = np.asarray(errors, np.float64)
+    ok = np.isfinite(errors).all(axis=1)
+    key = {(e, t): i for i, (e, t, good) in enumerate(zip(episode.tolist(), tick.tolist(), ok)) if good}
+    pairs = np.array([(i, key[(e, t + lag)]) for (e, t), i in key.items() if (e, t + lag) in key], dtype=int)
+    if len(pairs) < 2:
+        return 0.0, 0
+    centred = errors - errors[ok].mean(axis=0)
+    a, b = centred[pairs[:, 0]], centred[pairs[:, 1]]
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    return (float((a * b).sum() / den) if den > 0 else 0.0), len(pairs)
+
+
 def _pool(rows: np.ndarray, width: int) -> np.ndarray:
     """At most MAX_POOL rows, rounded as the JSON keeps them (so stats survive a round trip)."""
     rows = np.asarray(rows, np.float64).reshape(-1, width)
@@ -123,13 +147,17 @@ class ErrorModel:
         self.config = config
         self.calibration = dict(calibration or {})  # provenance: episodes, seeds, modes, ticks, figures
         self.max_samples = int(max_samples)  # the emulation's ray-cast samples per camera (`RayCaster`)
+        self.persistence_ = 0.0
+        self.persistence_fit_: dict[str, Any] = {}
 
     # -- fitting --------------------------------------------------------------------------
     def fit(self, records: Mapping[str, np.ndarray]) -> "ErrorModel":
         """`records`: per tick `place` (index into PLACES), `truth` (n, 3), and per camera
         `<cam>.fraction`, `<cam>.{e,r}_seen`, `<cam>.{e,r}_xyz` (n, 3), `<cam>.{e,r}_conf`,
-        `<cam>.{e,r}_at`, `<cam>.r_pixels`: e = emulation, r = rendered estimator."""
+        `<cam>.{e,r}_at`, `<cam>.r_pixels`: e = emulation, r = rendered estimator; with `mode`,
+        `seed` and `tick` (which episode, which tick) the draws' persistence is fitted too."""
         place = np.asarray(records["place"])
+        self._fit_persistence(records)
         self.classes_: dict[str, ClassStats] = {}
         every = np.ones(len(place), bool)
         for cam in self.config.cameras:
@@ -140,6 +168,22 @@ class ErrorModel:
                     sel = at & (every if v == ANY else vis == v)
                     self.classes_[class_key(cam, p, v)] = self._class(records, cam, sel)
         return self
+
+    def _fit_persistence(self, r: Mapping[str, np.ndarray]) -> None:
+        if not all(k in r for k in ("mode", "seed", "tick")):
+            return
+        episode = np.array([f"{m}/{s}" for m, s in zip(r["mode"], r["seed"])])
+        errs, eps, ticks = [], [], []
+        for cam in self.config.cameras:
+            both = r[f"{cam}.e_seen"].astype(bool) & r[f"{cam}.r_seen"].astype(bool)
+            errs.append(np.where(both[:, None], r[f"{cam}.r_xyz"] - r[f"{cam}.e_xyz"], np.nan))
+            eps.append(np.char.add(episode, f"/{cam}"))
+            ticks.append(np.asarray(r["tick"]))
+        errs, eps, ticks = np.concatenate(errs), np.concatenate(eps), np.concatenate(ticks)
+        rho, pairs = lag_autocorrelation(errs, eps, ticks, 1)
+        rho5, _ = lag_autocorrelation(errs, eps, ticks, 5)
+        self.persistence_ = float(np.clip(rho, 0.0, MAX_PERSISTENCE))
+        self.persistence_fit_ = {"lag1": round(rho, 4), "lag5": round(rho5, 4), "pairs": pairs}
 
     @staticmethod
     def _class(r: Mapping[str, np.ndarray], cam: str, sel: np.ndarray) -> ClassStats:
@@ -206,6 +250,7 @@ class ErrorModel:
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "perception": self.config.to_dict(), "emulation": {"max_samples": self.max_samples},
                 "calibration": self.calibration, "stats": self.stats(),
+                "persistence": {"value": self.persistence_, **self.persistence_fit_},
                 "classes": {k: st.to_dict() for k, st in self.classes_.items()}}
 
     @classmethod
@@ -224,6 +269,12 @@ class ErrorModel:
         if not isinstance(classes, dict):
             raise InputError(path, "no 'classes' table")
         model.classes_ = {k: ClassStats.from_dict(v, k, path) for k, v in classes.items()}
+        persistence = d.get("persistence", {"value": 0.0})  # absent: a model from before it was measured
+        value = persistence.get("value") if isinstance(persistence, dict) else None
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= MAX_PERSISTENCE:
+            raise InputError(path, f"persistence.value must be a number in [0, {MAX_PERSISTENCE}], got {value!r}")
+        model.persistence_ = float(value)
+        model.persistence_fit_ = {k: v for k, v in persistence.items() if k != "value"}
         missing = [class_key(c, ANY, ANY) for c in model.config.cameras if class_key(c, ANY, ANY) not in model.classes_]
         if missing:
             raise InputError(path, f"classes lack {', '.join(missing)} (every camera needs its overall class)")

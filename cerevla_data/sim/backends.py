@@ -2,10 +2,11 @@
 
 `so101_orange_basket` runs on the SO-101 twin (raw MuJoCo, this package). `libero_goal/<task>`
 and `libero_10/<task>` run on LIBERO (robosuite, `cerevla_data.sim.libero`, imported only when
-such a task is asked for: it needs the `libero` extra and its own venv, DESIGN.md "Replay
-backends"). Both environments have the twin's surface (reset, step, observe, snapshot/restore,
-relation, is_success, time_up, tick, control_dt); `parts(env)` gives the privileged expert, the
-nominal stand-in, the robot's view and the safety layer of its action space.
+such a task is asked for: it needs the `libero` extra and its own venv, docs/field-notes.md
+"Replay backends (from the original plan)"). Both environments have the twin's surface (reset,
+step, observe, snapshot/restore, relation, is_success, time_up, tick, control_dt); `parts(env)`
+gives the privileged expert, the nominal stand-in, the robot's view and the safety layer of its
+action space.
 """
 
 from __future__ import annotations

@@ -2,11 +2,15 @@
 emulation on twin episodes, and the error model fitted to the difference.
 
 Episodes run closed loop with the rendered estimator as the perception source (the view the
-`estimator` source is: same cameras, size, estimator and RobotObs), under `expert`, `base` and
-`frr` with the `noisy_expert` stand-in, so approach, grasp, carry, release and failures all
-occur; every mode runs the same seeds (placements). Per tick the rendered estimator's camera
+`estimator` source is: same cameras, size, estimator and RobotObs), by default under `expert`,
+`base` and `frr` with the `noisy_expert` stand-in, so approach, grasp, carry, release and
+failures all occur; the modes the model will stand in for can be named instead (a learned
+`frr:DIR` residual, `frr_mod`, and the governed modes with their H5 and thresholds). Every mode
+runs the same seeds (placements). Per tick the rendered estimator's camera
 estimates are recorded beside the emulation's on the same state. Work goes to `<out>.work/` as
-one Parquet shard per episode, written atomically; `--resume` keeps finished shards.
+one Parquet shard per episode, written atomically; `--resume` keeps finished shards. The
+model's persistence (how long a draw holds) is the lag-1 autocorrelation of the rendered
+estimator's per-camera errors over consecutive ticks of these episodes.
 """
 
 from __future__ import annotations
@@ -23,15 +27,18 @@ from tqdm import tqdm
 
 from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
+from cerevla_data.execution.modes import MODES
 from cerevla_data.execution.observation import RobotObs
+from cerevla_data.execution.sources import governed_evaluator
 from cerevla_data.perception.error_model import ANY, MIN_EVENTS, PLACES, ErrorModel, write_error_model
 from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.sim.error_view import Emulation, place
+from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.twin import Observation, Twin
 from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, perceived
 
-MODES = ("expert", "base", "frr")
+DEFAULT_MODES = ("expert", "base", "frr")
 RESIDUAL = "noisy_expert"
 
 
@@ -89,15 +96,33 @@ def records(table: pl.DataFrame) -> dict[str, np.ndarray]:
     return {c: table[c].to_numpy() for c in table.columns}
 
 
-def _identity(modes, image_size, view: RecordingView) -> dict[str, Any]:
-    return {"modes": list(modes), "residual": RESIDUAL, "image_size": list(image_size),
-            "max_samples": view.emulation.caster.max_samples, "perception": view.estimator.config.to_dict()}
+class Governors:
+    """Each governed mode's consequence layer (one H5, each mode's thresholds), built once; None
+    for the other modes. `described` is what the calibration records of them."""
+
+    def __init__(self, h5: str | None, thresholds: str | None, modes, perception: str = "estimator"):
+        governed = [m for m in modes if MODES[m].governed]
+        if governed and h5 is None:
+            raise InputError(None, f"mode(s) {', '.join(governed)} are governed: they need --h5")
+        self.evaluators = {m: governed_evaluator(h5, thresholds, m, perception, DEFAULT_TASK) for m in governed}
+        self.described = {m: d for m, (_, d) in self.evaluators.items()}
+
+    def __call__(self, mode: str):
+        return self.evaluators[mode][0] if mode in self.evaluators else None
 
 
-def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAULT_IMAGE_SIZE,
-              resume: bool = False, records_out: Path | None = None) -> dict[str, Any]:
+def _identity(modes, image_size, view: RecordingView, residual: str, governors: Governors) -> dict[str, Any]:
+    return {"modes": list(modes), "residual": residual, "image_size": list(image_size),
+            "max_samples": view.emulation.caster.max_samples, "perception": view.estimator.config.to_dict(),
+            **({"governors": governors.described} if governors.described else {})}
+
+
+def calibrate(episodes: int, seed: int, out: Path, modes=DEFAULT_MODES, image_size=DEFAULT_IMAGE_SIZE,
+              resume: bool = False, records_out: Path | None = None, residual: str = RESIDUAL,
+              h5: str | None = None, thresholds: str | None = None) -> dict[str, Any]:
     """`episodes` seeds (seed, seed+1, ...) under each mode -> the error model at `out` (and the
-    per-tick measurements at `records_out`)."""
+    per-tick measurements at `records_out`). `residual` drives the frr modes; the governed modes
+    run the consequence layer of `h5` with their `thresholds`."""
     if episodes < 1:
         raise InputError(None, f"--episodes must be at least 1, got {episodes}")
     t0 = time.perf_counter()
@@ -107,15 +132,16 @@ def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAU
     work.mkdir(parents=True, exist_ok=True)
     from cerevla_data.sim.rollout import Runner
 
+    governors = Governors(h5, thresholds, modes)
     twin = Twin()
     view = RecordingView(twin, image_size)
-    identity = _identity(modes, image_size, view)
+    identity = _identity(modes, image_size, view, residual, governors)
     stamp = work / "config.json"
     if stamp.exists() and json.loads(stamp.read_text()) != identity:
         raise InputError(work, "--resume: these shards were made with other modes, image size or cameras; "
                          "rerun without --resume")
     write_json(identity, stamp)
-    runner = Runner(twin, RESIDUAL, view=view)
+    runner = Runner(twin, residual, view=view)
     jobs = [(m, s) for m in modes for s in range(seed, seed + episodes)]
     shards, episodes_meta, rendered_ticks, rendered_s = [], [], 0, 0.0
     try:
@@ -123,6 +149,7 @@ def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAU
             path = work / f"{mode}-{s:06d}.parquet"
             if not path.exists():
                 t = time.perf_counter()
+                runner.evaluator = governors(mode)
                 ep = runner.run(s, mode)
                 rendered_s += time.perf_counter() - t
                 rendered_ticks += ep.ticks
@@ -147,7 +174,8 @@ def calibrate(episodes: int, seed: int, out: Path, modes=MODES, image_size=DEFAU
     own = sum(1 for k, st in model.classes_.items() if ANY not in k and st.n_seen >= MIN_EVENTS)
     return {"out": str(out), "episodes": len(jobs), "ticks": table.height, "modes": list(modes),
             "seeds": [seed, seed + episodes - 1], "classes": len(model.classes_), "classes_with_own_stats": own,
-            **figures, "rendered_ticks_per_s": round(rendered_ticks / rendered_s, 1) if rendered_s else None,
+            **figures, "persistence": {"value": model.persistence_, **model.persistence_fit_},
+            "rendered_ticks_per_s": round(rendered_ticks / rendered_s, 1) if rendered_s else None,
             "seconds": round(time.perf_counter() - t0, 1)}
 
 

@@ -5,8 +5,10 @@ created) is posed, each calibrated camera's view of the orange is ray-cast
 (`perception.raycast`), the views go through the estimator's own steps after segmentation, and
 the calibrated `ErrorModel` turns those camera estimates into what the rendered estimator
 reports (misses, errors, held-test disagreements), drawing from a generator seeded by the
-episode seed and the tick: the same episode gives the same perception, and a restored tick
-draws what it drew before. A stand-in for the rendered estimator that every table names.
+episode seed and the tick at which the draws were last renewed (each tick renews them with
+probability 1 - the model's persistence, itself drawn from the seed and the tick): the same
+episode gives the same perception, and a restored tick draws what it drew before. A stand-in
+for the rendered estimator that every table names.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from cerevla_data.sim.twin import Observation, Twin
 from cerevla_data.sim.view import perceived
 
 SALT = 0x0E770  # keeps these draws apart from every other stream seeded by the episode seed
+RENEW_SALT = 0x0E771  # the stream that decides at which ticks the draws are renewed
 RESTING_BAND = 0.005  # m above the rest height that still counts as on the table
 
 
@@ -68,13 +71,33 @@ class ErrorModelView:
         self.estimator = OrangeEstimator(self.model.config)
         self.emulation = Emulation(twin, self.estimator, max_samples=self.model.max_samples)
         self.seed = 0
+        self._last = (-2, 0)  # (tick, the tick its draws were renewed at)
 
     def reset(self, seed: int) -> None:
         self.seed = int(seed)
+        self._last = (-2, 0)
+
+    def _renewed(self, tick: int) -> bool:
+        return tick <= 0 or np.random.default_rng([RENEW_SALT, self.seed, tick]).random() >= self.model.persistence_
+
+    def renewal(self, tick: int) -> int:
+        """The tick whose draws this tick repeats: itself, or the last one before it that renewed
+        them (a function of the seed and the tick alone, so a restored tick draws the same)."""
+        if self.model.persistence_ <= 0.0:
+            return tick
+        last_tick, last_block = self._last
+        if tick == last_tick + 1:  # the usual case: one tick after the last
+            block = tick if self._renewed(tick) else last_block
+        else:
+            block = tick
+            while not self._renewed(block):
+                block -= 1
+        self._last = (tick, block)
+        return block
 
     def __call__(self, o: Observation) -> RobotObs:
         views, per_cam, grasp = self.emulation(o)
-        rng = np.random.default_rng([SALT, self.seed, self.twin.tick])
+        rng = np.random.default_rng([SALT, self.seed, self.renewal(self.twin.tick)])
         per_cam = self.model.perturb(per_cam, {n: v.fraction for n, v in views.items()}, place(self.twin, o),
                                      o.env_state[:3], self.estimator.closed(o.joints), rng)
         return perceived(o, self.estimator, self.estimator.combine(per_cam, grasp))

@@ -1,7 +1,7 @@
 """MuJoCo physics for the twin, with exact snapshots.
 
 Exact state is MuJoCo's `mjSTATE_INTEGRATION` vector (time, qpos, qvel, act, warmstart, ctrl,
-...): restoring it and stepping is bit-identical to the original run (FIELD-NOTES.md), where
+...): restoring it and stepping is bit-identical to the original run (docs/field-notes.md), where
 `mjSTATE_FULLPHYSICS` is not. We call `mj_forward` at the start of every control tick, recorded
 or replayed (at the end of `step` and in `set_state`), so what a tick observes never lags the
 state and a restored snapshot is indistinguishable from the recorded one.

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import atexit
 import logging
-import os
 from dataclasses import dataclass
 
 import mujoco
@@ -44,7 +43,6 @@ ROT_RATE = 0.153  # rad
 
 
 def _quiet_imports() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     logging.getLogger("robosuite").setLevel(logging.ERROR)  # "no private macro file" on every import
 
 

@@ -1,0 +1,54 @@
+"""The GL backend is chosen once, by importing cerevla_data, for every entry point: a headless
+Linux machine renders with MUJOCO_GL unset and no display (GLFW there aborts the process)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cerevla_data import gl
+
+ROOT = Path(__file__).resolve().parents[1]
+# What a user's own script does: import the package, then render the twin's cameras.
+USER_SCRIPT = """
+import os
+import cerevla_data
+from cerevla_data.sim.render.cameras import TwinCameras
+from cerevla_data.sim.twin import Twin
+frames = TwinCameras(width=64, height=48).render(Twin().physics.data)
+assert frames["front"].shape == (48, 64, 3) and frames["front"].any()
+print(os.environ["MUJOCO_GL"])
+"""
+
+
+def _headless_env() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY")}
+
+
+@pytest.mark.parametrize("env, libraries, expected", [
+    ({}, {"EGL", "OSMesa"}, "egl"),
+    ({}, {"OSMesa"}, "osmesa"),  # only OSMesa installed
+    ({}, set(), "egl"),  # neither: EGL, whose failure gl_problem() names
+    ({"MUJOCO_GL": "glfw"}, {"EGL"}, None),  # the user's choice stands
+    ({"DISPLAY": ":0"}, {"EGL"}, None),  # a display: MuJoCo's own default
+])
+def test_headless_backend(monkeypatch, env, libraries, expected):
+    for k in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(gl, "find_library", lambda name: name if name in libraries else None)
+    monkeypatch.setattr(gl.sys, "platform", "linux")
+    assert gl.headless_backend() == expected
+
+
+@pytest.mark.slow
+def test_a_user_script_renders_with_mujoco_gl_unset_and_no_display(gl):
+    done = subprocess.run([sys.executable, "-c", USER_SCRIPT], env=_headless_env(), cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() in ("egl", "osmesa")
