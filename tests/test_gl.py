@@ -52,3 +52,21 @@ def test_a_user_script_renders_with_mujoco_gl_unset_and_no_display(gl):
                           text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() in ("egl", "osmesa")
+
+
+def test_without_gl_rendering_is_one_line_and_state_only_work_goes_on(monkeypatch, tmp_path, capsys):
+    """No working GL: a rendering command exits 2 with one line; a state-only one still runs."""
+    import mujoco
+
+    from cerevla_data.cli import main
+
+    def no_gl(*args, **kwargs):
+        raise mujoco.FatalError("gladLoadGL error")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)
+    assert main(["collect", "--mode", "base", "--episodes", "1", "--perception", "truth", "--cameras", "front",
+                 "--out", str(tmp_path / "cams")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "offscreen rendering is unavailable" in err and "\n" not in err
+    assert main(["collect", "--mode", "base", "--episodes", "1", "--perception", "truth", "--out",
+                 str(tmp_path / "state")]) == 0

@@ -14,6 +14,7 @@ from typing import Mapping
 import mujoco
 import numpy as np
 
+from cerevla_data.errors import InputError
 from cerevla_data.perception.calibration import CameraCalibration, Pose
 from cerevla_data.sim.physics import STATE_SPEC
 from cerevla_data.sim.render.model import ORANGE_GROUP, RenderModelConfig, build_render_model, quat_mat
@@ -82,7 +83,8 @@ class TwinCameras:
             except Exception:
                 from cerevla_data.gl import gl_problem
 
-                raise RuntimeError(gl_problem() or "cannot create a MuJoCo renderer") from None
+                # one line and exit 2 from the tools (InputError): rendering cannot run on this machine
+                raise InputError(None, gl_problem() or "cannot create a MuJoCo renderer") from None
             # Freed before interpreter shutdown tears down the EGL bindings it needs.
             self._finalizer = weakref.finalize(self, _close_renderer, self._renderer)
         return self._renderer
