@@ -8,7 +8,9 @@ from typing import Any
 
 from cerevla_data.cli.collect import _names, _size
 from cerevla_data.cli.runner import add_common
-from cerevla_data.sim.error_calibration import DEFAULT_MODES, RESIDUAL
+from cerevla_data.errors import InputError
+from cerevla_data.execution.modes import COLLECT_MODES
+from cerevla_data.sim.error_calibration import DEFAULT_MODES, RESIDUAL, calibrate
 from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE
 
 
@@ -43,10 +45,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args: argparse.Namespace) -> dict[str, Any]:
-    from cerevla_data.errors import InputError
-    from cerevla_data.execution.modes import COLLECT_MODES
-    from cerevla_data.sim.error_calibration import calibrate
-
     unknown = [m for m in args.modes if m not in COLLECT_MODES]
     if unknown or not args.modes:
         raise InputError(None, f"unknown mode(s) {', '.join(unknown) or '(none)'}; known: {', '.join(COLLECT_MODES)}")
