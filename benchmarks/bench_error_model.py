@@ -32,9 +32,9 @@ import numpy as np
 from scipy.stats import binomtest
 
 from cerevla_data.perception.error_model import read_error_model
-from cerevla_data.sim.error_calibration import DEFAULT_MODES, RESIDUAL, Governors
+from cerevla_data.rollout.error_calibration import DEFAULT_MODES, RESIDUAL, Governors
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.error_view import place
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.view import TwinView
 

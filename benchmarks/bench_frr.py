@@ -25,11 +25,11 @@ import numpy as np
 import polars as pl
 import torch
 
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.policies import ScriptedNominal
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
-from cerevla_data.sim.view import TwinView
 from cerevla_data.sim.units import clip_units
+from cerevla_data.sim.view import TwinView
 from cerevla_models.frr import FRRConfig, FRRModel, FRRResidual, PAPER_PARAMS, count_params
 from cerevla_models.metrics import paired_recovery_harm, success_rate
 
@@ -79,7 +79,7 @@ ABLATION = {"default": {}, "paper_state": {"state": "paper"}, "no_correction_wei
 
 def ablation() -> None:
     from cerevla_models.frr import FRRTrainConfig, config_for_frames, frames_to_data, propose, train
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
 
     frames = frames_from_runs(Twin(), (0, 2, 3, 5, 4), mode="frr", chunks=True)
     held = pl.col("episode_index") == 4

@@ -32,9 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the sy
 from synthetic_labels import synthetic_labels  # noqa: E402
 
 from cerevla_data.tables import FEATURE_NAMES  # noqa: E402
-from cerevla_models.governor import Governor, GovernorConfig  # noqa: E402
-from cerevla_models.h5 import H5Classifier, h5_sample_weights  # noqa: E402
-from cerevla_models.h5_artifact import H5Scorer, save_h5  # noqa: E402
+from cerevla_models.consequence.governor import Governor, GovernorConfig  # noqa: E402
+from cerevla_models.h5.artifact import H5Scorer, save_h5  # noqa: E402
+from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights  # noqa: E402
 
 BUDGET_MS = 0.5
 
@@ -47,9 +47,9 @@ def per_call_us(fn, number: int = 2000, repeat: int = 25) -> float:
 
 def evaluator_tick_ms(h5_path: Path) -> dict:
     """GovernedEvaluator.step over one recorded frr episode of the twin (seed 3, 328 ticks), 5 passes."""
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_data.sim.twin import Twin
-    from cerevla_deploy.governed import GovernedEvaluator, TickInput
+    from cerevla_models.consequence.evaluator import GovernedEvaluator, TickInput
 
     ep = frames_from_runs(Twin(), [3], "frr")
     vec = ("state", "action_nominal", "action_native", "eef_pos", "env_state")

@@ -19,8 +19,8 @@ import time
 import numpy as np
 
 from cerevla_data.labels.replay import EnvReplayer, LabelConfig, label_episode
-from cerevla_data.sim.libero.check import rates
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.libero_check import rates
+from cerevla_data.rollout.runner import Runner
 
 
 def main() -> None:

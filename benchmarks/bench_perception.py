@@ -34,10 +34,10 @@ import numpy as np
 from cerevla_data.perception.board import BoardConfig, calibrate, detect
 from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.perception.twin import basket_goal, twin_perception_config
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.render import RenderModelConfig, TwinCameras
 from cerevla_data.sim.render.cameras import BoardCameras
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 
 VISIBLE_FRACTION = 0.5

@@ -19,7 +19,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from cerevla_deploy.cli import main as deploy
+from cerevla_deploy.control.cli import main as deploy
 
 
 def run(args: argparse.Namespace, realtime: bool, seed: int, max_ticks: int, log_dir: Path) -> dict:

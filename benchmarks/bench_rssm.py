@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from cerevla_data.sim.frames import frames_from_runs
+from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.sim.twin import Twin
 from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMModel, RSSMTrainConfig
 from cerevla_models.rssm.training import count_params, prepare, train

@@ -42,19 +42,19 @@ from synthetic_labels import synthetic_labels  # noqa: E402
 from cerevla_data.labels.h1 import relations  # noqa: E402
 from cerevla_data.perception.orange import OrangeEstimator  # noqa: E402
 from cerevla_data.perception.twin import twin_perception_config  # noqa: E402
+from cerevla_data.rollout.runner import Runner  # noqa: E402
+from cerevla_data.runtime.tick import as_recorded, shifted_plan  # noqa: E402
 from cerevla_data.sim.render import TwinCameras  # noqa: E402
-from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE  # noqa: E402
-from cerevla_data.execution.tick import as_recorded, shifted_plan  # noqa: E402
-from cerevla_data.sim.rollout import Runner  # noqa: E402
 from cerevla_data.sim.tasks.base import utility  # noqa: E402
 from cerevla_data.sim.twin import Twin  # noqa: E402
 from cerevla_data.sim.units import clip_units  # noqa: E402
+from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE  # noqa: E402
 from cerevla_data.tables import FEATURE_NAMES  # noqa: E402
-from cerevla_deploy.online_features import OnlineFeatures  # noqa: E402
+from cerevla_models.consequence.governor import Governor, GovernorConfig  # noqa: E402
+from cerevla_models.consequence.online_features import OnlineFeatures  # noqa: E402
 from cerevla_models.frr import ArmState, FRRConfig, FRRModel, FRRResidual  # noqa: E402
-from cerevla_models.governor import Governor, GovernorConfig  # noqa: E402
-from cerevla_models.h5 import H5Classifier, h5_sample_weights  # noqa: E402
-from cerevla_models.h5_artifact import H5Scorer, save_h5  # noqa: E402
+from cerevla_models.h5.artifact import H5Scorer, save_h5  # noqa: E402
+from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights  # noqa: E402
 from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM  # noqa: E402
 from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMModel  # noqa: E402
 

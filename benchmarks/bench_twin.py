@@ -11,9 +11,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.runner import Runner
+from cerevla_data.rollout.twin_check import rates
 from cerevla_data.sim.twin import Twin
-from cerevla_data.sim.twin_check import rates
 
 
 def main() -> None:

@@ -16,9 +16,9 @@ import json
 import time
 from pathlib import Path
 
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.backends import make_env
 from cerevla_data.sim.libero.suites import task_names
-from cerevla_data.sim.rollout import Runner
 from cerevla_models.metrics import success_rate
 
 

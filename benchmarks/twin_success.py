@@ -13,7 +13,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from functools import lru_cache
 
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_models.metrics import success_rate
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
@@ -35,3 +36,17 @@ def table_metadata(path: str | Path) -> dict[str, str]:
         raise InputError(path, f"cannot read the Parquet schema ({type(err).__name__})") from None
     prefix = b"cerevla."
     return {k[len(prefix):].decode(): v.decode() for k, v in meta.items() if k.startswith(prefix)}
+
+
+def column_matrix(frames: pl.DataFrame, name: str) -> np.ndarray:
+    """A fixed-size vector column as an (n, d) float64 array (Array or equal-length List dtype)."""
+    col = frames.get_column(name)
+    if isinstance(col.dtype, pl.Array):
+        dim = int(col.dtype.size)
+    else:
+        lengths = col.list.len().unique()
+        if len(lengths) > 1:
+            raise InputError(None, f"column {name!r} holds vectors of different lengths")
+        dim = int(lengths[0]) if len(lengths) else 0
+        col = col.list.to_array(dim)
+    return col.to_numpy().astype(np.float64, copy=False).reshape(len(frames), dim)

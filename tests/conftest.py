@@ -78,7 +78,7 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
 def peer_models(tmp_path_factory) -> dict:
     """VLA-Corrector's dynamics model and FutureRTC's handoff predictor, fitted with the real
     commands (`train-dynamics`, `train-handoff`) on 6 nominal (base) twin episodes."""
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_data.sim.twin import Twin
     from cerevla_models.cli import main as models_main
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from cerevla_data.labels.h1 import column_matrix
 from cerevla_data.sim.tasks.base import PLACE
+from cerevla_data.tables_io import column_matrix
 from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM
 
 

@@ -13,11 +13,11 @@ import pytest
 from cerevla_data.perception.board import BoardConfig
 from cerevla_data.perception.config import read_config
 from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.render.cameras import BoardCameras
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
-from cerevla_deploy.cli import main
+from cerevla_deploy.control.cli import main
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("gl")]
 BOARD = BoardConfig(origin=[0.14, 0.12], z=0.001)
@@ -123,7 +123,7 @@ class _Stills:
 
 
 def test_live_capture_takes_one_frame_per_enter(shots, tmp_path, capsys):
-    from cerevla_deploy.calibrate import CalibrateConfig, CaptureConfig, capture, run
+    from cerevla_deploy.control.calibrate import CalibrateConfig, CaptureConfig, capture, run
 
     root, truth = shots
     views = sorted((root / "views").glob("*.png"))[:8]

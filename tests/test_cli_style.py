@@ -9,7 +9,7 @@ import pytest
 
 from cerevla_data.cli import build as build_data
 from cerevla_data.cli.runner import modern_spellings
-from cerevla_deploy.evaluate import build as build_eval
+from cerevla_deploy.evaluation.evaluate import build as build_eval
 from cerevla_models.cli import build as build_models
 
 
@@ -41,8 +41,8 @@ def test_values_and_unknown_flags_are_left_alone(capsys):
 
 
 def test_deploy_takes_the_governor_flags_as_eval_spells_them(tmp_path, capsys):
-    from cerevla_deploy.cli import _normalize, governor_config
-    from cerevla_deploy.configuration_deploy import GovernorSection
+    from cerevla_deploy.control.cli import _normalize, governor_config
+    from cerevla_deploy.control.configuration_deploy import GovernorSection
 
     assert _normalize(["--governor.tauK=0.3", "--json"]) == ["--governor.tau_k=0.3", "--json=true"]
     assert "--governor.tauK is deprecated; use --governor.tau_k" in capsys.readouterr().err

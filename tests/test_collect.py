@@ -1,7 +1,7 @@
 """`cerevla-data collect`: twin episodes -> a LeRobot v3.0 dataset that LeRobot and `convert` both read.
 
 Seeds 1 and 2 were picked to give one failure (the full 600 ticks) and one success under `frr`; the
-expected outcomes come from running the same seeds through `cerevla_data.sim.rollout.Runner`.
+expected outcomes come from running the same seeds through `cerevla_data.rollout.runner.Runner`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from cerevla_data.cli import main
 from cerevla_data.collect import SIDECAR
 from cerevla_data.collect.writer import _lerobot_dataset
 from cerevla_data.errors import InputError
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_CANDIDATES
 
@@ -145,6 +145,17 @@ def test_deterministic_and_resumable(collected, tmp_path):
     assert len(list(again.glob("data/chunk-*/file-*.parquet"))) == 2  # resume appends a file, never rewrites
     assert _data(again).equals(reference)
     assert json.loads((again / SIDECAR).read_text()) == json.loads((out / SIDECAR).read_text()) | {"repo_id": "cerevla/again"}
+
+
+@pytest.mark.slow
+def test_a_process_pool_writes_the_same_dataset(collected, tmp_path):
+    """Episodes run on two spawned workers come back in any order and are written in seed order."""
+    out, summary = collected
+    pooled = _collect(tmp_path / "pooled", "--workers", "2")
+    assert _data(tmp_path / "pooled").equals(_data(out))
+    assert json.loads((tmp_path / "pooled" / SIDECAR).read_text()) == \
+        json.loads((out / SIDECAR).read_text()) | {"repo_id": "cerevla/pooled"}
+    assert pooled["successes"] == summary["successes"] and pooled["retried"] == []
 
 
 @pytest.mark.slow

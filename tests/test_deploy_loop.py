@@ -10,15 +10,15 @@ import pytest
 
 from mcap.reader import make_reader
 
-from cerevla_data.execution.modes import MODES
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.execution.safety import SafetyLayer
-from cerevla_data.execution.tick import TickStep
-from cerevla_deploy.cli import main
-from cerevla_deploy.configuration_deploy import DeployConfig
-from cerevla_deploy.loop import ControlLoop
-from cerevla_deploy.robots import SimRobot
-from cerevla_deploy.runlog import TICK_TOPIC, RunLog, read_ticks
+from cerevla_data.runtime.modes import MODES
+from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.runtime.safety import SafetyLayer
+from cerevla_data.runtime.tick import TickStep
+from cerevla_deploy.control.cli import main
+from cerevla_deploy.control.configuration_deploy import DeployConfig
+from cerevla_deploy.control.loop import ControlLoop
+from cerevla_deploy.control.robots import SimRobot
+from cerevla_deploy.control.runlog import TICK_TOPIC, RunLog, read_ticks
 
 TICK_FIELDS = {"frame_index", "t", "observation", "replanned", "plan_age", "alpha", "a_N", "a_S", "a_G", "a_exec",
                "veto", "q1", "qK", "cf_norm", "reason", "safety", "timings"}
@@ -32,7 +32,7 @@ def _last_json(capsys) -> dict:
 def h5_path(tmp_path_factory) -> Path:
     """A real H5 artifact: twin frr episodes -> parquet -> `cerevla-data label` -> `cerevla-models fit-h5`."""
     from cerevla_data.cli import main as data_main
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_data.sim.twin import Twin
     from cerevla_models.cli import main as models_main
 
@@ -81,8 +81,8 @@ def test_run_cerevla_on_the_twin_end_to_end(tmp_path, h5_path, capsys):
 
 
 def test_base_and_frr_reproduce_the_rollout_runner(tmp_path, capsys):
-    """Same twin, seed and policies: the deploy loop executes what `cerevla_data.sim.rollout` does."""
-    from cerevla_data.sim.rollout import Runner
+    """Same twin, seed and policies: the deploy loop executes what `cerevla_data.rollout.runner` does."""
+    from cerevla_data.rollout.runner import Runner
     from cerevla_data.sim.twin import Twin
 
     runner = Runner(Twin(), "noisy_expert")
@@ -293,8 +293,8 @@ def test_frr_residual_checkpoint_on_the_twin(tmp_path, h5_path, frr_checkpoint, 
 
 
 def test_governor_thresholds_file_and_explicit_flags(tmp_path):
-    from cerevla_deploy.cli import governor_config
-    from cerevla_deploy.configuration_deploy import GovernorSection
+    from cerevla_deploy.control.cli import governor_config
+    from cerevla_deploy.control.configuration_deploy import GovernorSection
 
     f = tmp_path / "thresholds.json"
     f.write_text(json.dumps({"governor": {"tau1": 0.5, "tauK": -0.2, "delta": 0.003, "d_min": 0.1}}))
@@ -315,7 +315,7 @@ def test_sigint_on_a_real_time_run_stops_safely(tmp_path):
     import sys
     import time
 
-    cmd = [sys.executable, "-m", "cerevla_deploy.cli", "run", "--robot.type=sim", "--robot.perception=truth", "--mode=base",
+    cmd = [sys.executable, "-m", "cerevla_deploy.control.cli", "run", "--robot.type=sim", "--robot.perception=truth", "--mode=base",
            "--max_ticks=100000",
            "--robot.stop_on_success=false", f"--log.dir={tmp_path}", "--log.name=sig", "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

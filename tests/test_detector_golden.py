@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cerevla_data.execution.vla_corrector import DetectorConfig, ErrorDetector
+from cerevla_data.runtime.vla_corrector import DetectorConfig, ErrorDetector
 
 GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "vla_corrector" / "detector_golden.json"
 # The original's published defaults (RobustThresholdState; cooldown from its evaluation command).

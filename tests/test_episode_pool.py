@@ -1,5 +1,5 @@
-"""cerevla-eval on Ray: the same episodes table as the process pool, and a Ray worker killed in
-the middle of an episode changes nothing but the report's retry line."""
+"""Episodes on Ray: cerevla-eval gives the process pool's table, and a Ray worker killed in the
+middle of an episode changes nothing but the report's retry line; collect writes the same dataset."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from cerevla_deploy.evaluate import build, handle
+from cerevla_deploy.evaluation.evaluate import build, handle
 
 pytestmark = pytest.mark.slow
 TIMING = ("overhead_ms", "overhead_p50_ms")  # measured wall time: the only columns that may differ
@@ -70,9 +70,18 @@ def test_ray_gives_the_pools_table_and_survives_a_killed_worker(tmp_path, ray_lo
 
 
 def test_address_without_ray_is_one_line(tmp_path, capsys):
-    from cerevla_deploy.evaluate import main
+    from cerevla_deploy.evaluation.cli import main
 
     assert main(["--modes", "base", "--episodes", "1", "--perception", "truth", "--address", "ray://x:10001",
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert "--address names a Ray cluster: it needs --executor ray" in err and "\n" not in err
+
+
+def test_collect_on_ray_writes_the_in_process_dataset(tmp_path, ray_local):
+    from test_collect import _collect, _data
+
+    _collect(tmp_path / "here")
+    summary = _collect(tmp_path / "ray", "--executor", "ray", "--workers", "2")
+    assert summary["executor"] == "ray" and summary["retried"] == []
+    assert _data(tmp_path / "ray").equals(_data(tmp_path / "here"))

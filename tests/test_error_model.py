@@ -13,10 +13,10 @@ from cerevla_data.errors import InputError
 from cerevla_data.perception.error_model import ErrorModel, read_error_model, write_error_model
 from cerevla_data.perception.orange import PERCEPTION_NAMES, CameraEstimate, OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.error_view import Emulation
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.render import TwinCameras
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks.base import APPROACH
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.view import TwinView
@@ -282,6 +282,15 @@ def test_calibrate_cli_fits_a_model_from_rendered_episodes(gl, tmp_path, capsys)
     assert figures["emulation_held_agreement"] > 0.95 and figures["emulation_front_seen_agreement"] > 0.95
     assert figures["rendered_median_err_mm"] < 5 and not out.with_name("em.json.work").exists()
     assert model.stats()["front/*/*"]["n_seen"] > 50
+
+
+@pytest.mark.slow
+def test_calibration_on_two_workers_fits_the_same_model(gl, tmp_path, capsys):
+    """Each worker writes its own episodes' shards; the model is the one the serial run fits."""
+    common = ["calibrate-error-model", "--episodes", "1", "--seed", "3", "--modes", "expert,base", "--json"]
+    assert cli([*common, "--out", str(tmp_path / "serial.json")]) == 0
+    assert cli([*common, "--out", str(tmp_path / "pooled.json"), "--workers", "2"]) == 0
+    assert (tmp_path / "pooled.json").read_bytes() == (tmp_path / "serial.json").read_bytes()
 
 
 def _ar1(rng, n: int, rho: float, sigma: float) -> np.ndarray:

@@ -8,9 +8,10 @@ import polars as pl
 import pytest
 
 from cerevla_data.cli import main as data_main
-from cerevla_data.sim.frames import frames_from_runs
+from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.sim.twin import Twin
-from cerevla_deploy.evaluate import build, handle, main
+from cerevla_deploy.evaluation.cli import main
+from cerevla_deploy.evaluation.evaluate import build, handle
 from cerevla_models.cli import main as models_main
 
 pytestmark = pytest.mark.slow
@@ -105,7 +106,7 @@ def test_two_workers_give_the_one_worker_episodes_table(artifacts, run, tmp_path
 def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
     """Ctrl-C after 3 of 6 episodes keeps those 3; `--resume` runs only the other 3, and the table
     is the uninterrupted run's. Other flags refuse the partial table in one line."""
-    from cerevla_deploy import evaluate as ev
+    from cerevla_deploy.evaluation import evaluate as ev
 
     def argv(out, modes="base,frr"):
         return ["--modes", modes, "--residual", "noisy_expert", "--perception", "truth", "--episodes", "3",
@@ -193,7 +194,7 @@ def test_bad_h5_exits_2(tmp_path, capsys):
 @pytest.mark.parametrize("native", ["frr_mod", "frr"])
 def test_motion_deltas_use_the_common_success_subset(native):
     """Against frr_mod (the governor's reference) when it ran, else native FRR."""
-    from cerevla_deploy.report import common_success, governed_row, native_reference
+    from cerevla_deploy.evaluation.report import common_success, governed_row, native_reference
 
     rows = []
     for mode, ticks, success in ((native, [100, 200, 600], [True, True, False]),
@@ -223,7 +224,7 @@ def test_report_command_reads_run_logs(tmp_path, capsys):
     """`cerevla-eval report RUN_DIR`: Table III from MCAP logs; a real-robot log needs --outcomes."""
     import json
 
-    from cerevla_deploy.cli import main as deploy_main
+    from cerevla_deploy.control.cli import main as deploy_main
 
     runs = tmp_path / "runs"
     for seed in (1, 2):
@@ -251,7 +252,7 @@ def test_seeds_are_recorded_and_overlaps_refused(artifacts, tmp_path, capsys):
     fitted H5 are refused by choose-thresholds, and an evaluation on seeds an artifact came from refuses."""
     import json
 
-    from cerevla_models.contract import contract_from_labels
+    from cerevla_models.h5.contract import contract_from_labels
 
     assert json.loads(artifacts["h5"].read_text())["contract"]["seeds"] == [[500, 502]]
     assert contract_from_labels(artifacts["labels"])["seeds"] == [[510, 511]]
@@ -276,9 +277,9 @@ def test_per_row_thresholds_reach_their_modes(artifacts, tmp_path):
     """choose-thresholds writes one choice per governed row; the evaluation runs each row with its own."""
     import json
 
-    from cerevla_deploy.evaluate import EvalConfig
-    from cerevla_models.governor import GovernorConfig
-    from cerevla_models.thresholds import read_thresholds
+    from cerevla_deploy.evaluation.evaluate import EvalConfig
+    from cerevla_models.consequence.governor import GovernorConfig
+    from cerevla_models.consequence.thresholds import read_thresholds
 
     thr = tmp_path / "thr.json"
     assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr),
@@ -331,7 +332,7 @@ def test_tune_chooses_each_rows_candidate_in_closed_loop(artifacts, tmp_path, ca
 def test_governed_collection_is_the_next_round_of_labels(artifacts, tmp_path):
     """Collected under cerevla with an H5, the dataset, its frames and its labels name the mode,
     the learned alpha and round (the H5's + 1); collected under frr, alpha 1 and round 0."""
-    from cerevla_models.contract import collection, contract_from_labels
+    from cerevla_models.h5.contract import collection, contract_from_labels
 
     ds = tmp_path / "gov"
     assert data_main(["collect", "--mode", "cerevla", "--residual", "noisy_expert", "--perception", "truth", "--h5",

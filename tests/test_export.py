@@ -14,8 +14,9 @@ import torch
 
 from cerevla_data.cli import main as data_main
 from cerevla_data.errors import InputError
-from cerevla_data.labels.h1 import column_matrix, relations, score_h1
+from cerevla_data.labels.h1 import relations, score_h1
 from cerevla_data.sim.twin import Twin
+from cerevla_data.tables_io import column_matrix
 from cerevla_data.tables_io import read_table
 from cerevla_models.cli import main
 from cerevla_models.frr import FRRModel, FRRResidual, config_for_frames, decide, draw_noise, frames_to_data

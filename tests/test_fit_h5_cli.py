@@ -12,9 +12,9 @@ from synthetic_labels import synthetic_labels, write_labels
 
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_models.cli import main
-from cerevla_models.governor import GovernorConfig
-from cerevla_models.h5 import H5Classifier, h5_sample_weights
-from cerevla_models.h5_artifact import H5Scorer
+from cerevla_models.consequence.governor import GovernorConfig
+from cerevla_models.h5.artifact import H5Scorer
+from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights
 
 
 @pytest.fixture(scope="module")

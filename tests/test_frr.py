@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from cerevla_data.cli import main as data_main
-from cerevla_data.sim.frames import frames_from_runs
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.frames import frames_from_runs
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_models.cli import main
 from cerevla_models.frr import (FRRConfig, FRRModel, FRRResidual, FRRTrainConfig, config_for_frames, decide,

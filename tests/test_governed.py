@@ -14,17 +14,17 @@ import pytest
 
 from cerevla_data.labels.features import compute_features
 from cerevla_data.labels.h1 import GeometricH1
-from cerevla_data.sim.frames import frames_from_runs
-from cerevla_data.execution.tick import TickInput
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.frames import frames_from_runs
+from cerevla_data.rollout.runner import Runner
+from cerevla_data.runtime.tick import TickInput
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_deploy.governed import GovernedEvaluator
-from cerevla_deploy.online_features import OnlineFeatures
-from cerevla_models import governor as g
-from cerevla_models.governor import GovernorConfig
-from cerevla_models.h5 import H5Classifier
-from cerevla_models.h5_artifact import H5Scorer, save_h5
+from cerevla_models.consequence import governor as g
+from cerevla_models.consequence.evaluator import GovernedEvaluator
+from cerevla_models.consequence.governor import GovernorConfig
+from cerevla_models.consequence.online_features import OnlineFeatures
+from cerevla_models.h5.artifact import H5Scorer, save_h5
+from cerevla_models.h5.classifier import H5Classifier
 
 SEEDS = (3, 7)  # one episode of each outcome length: 328 ticks and a 600-tick timeout (windows saturate)
 ALWAYS = GovernorConfig(tau1=math.inf, tauK=math.inf, delta=0.0)  # veto every differing tick

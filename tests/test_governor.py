@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from cerevla_models import governor as g
-from cerevla_models.governor import Governor, GovernorConfig, veto_mask
+from cerevla_models.consequence import governor as g
+from cerevla_models.consequence.governor import Governor, GovernorConfig, veto_mask
+from cerevla_models.consequence.thresholds import choose_thresholds
 from cerevla_models.metrics import local_decision_metrics
-from cerevla_models.thresholds import choose_thresholds
 
 CFG = GovernorConfig(tau1=0.0, tauK=0.0, delta=0.1, d_min=1e-3)
 A_N = np.zeros(6)
@@ -93,7 +93,7 @@ def _anchors(n: int = 600, seed: int = 1):
 def test_choose_thresholds_is_grid_optimal_per_row_without_open_values(min_br, row):
     """Each Table II row is searched over the terms it applies, none of them at its open value
     (tau = inf, delta = 0); the terms it leaves out stay open."""
-    from cerevla_data.execution.modes import CF, H1, H5, MODES
+    from cerevla_data.runtime.modes import CF, H1, H5, MODES
 
     gates = MODES[row].gates
     label, q1, qK, log_cf = _anchors()

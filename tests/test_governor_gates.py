@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from cerevla_data.execution.modes import CF, GATES, H1, H5, MODES
-from cerevla_models import governor as g
-from cerevla_models.governor import Governor, GovernorConfig, veto_mask
+from cerevla_data.runtime.modes import CF, GATES, H1, H5, MODES
+from cerevla_models.consequence import governor as g
+from cerevla_models.consequence.governor import Governor, GovernorConfig, veto_mask
 
 CFG = GovernorConfig(tau1=0.0, tauK=0.0, delta=0.1, d_min=1e-3)
 A_N, A_S = np.zeros(6), np.full(6, 0.01)

@@ -12,8 +12,8 @@ from synthetic_labels import synthetic_labels
 
 from cerevla_data.errors import InputError
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_models.h5 import H5Classifier, h5_sample_weights
-from cerevla_models.h5_artifact import H5Scorer, save_h5
+from cerevla_models.h5.artifact import H5Scorer, save_h5
+from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights
 
 
 def expected_failed_checks(estimator: H5Classifier) -> dict[str, str]:

@@ -18,9 +18,9 @@ import pytest
 
 from cerevla_data.atomic import current_umask
 from cerevla_data.cli import main
+from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
-from cerevla_data.sim.frames import frames_from_runs
 
 FIXTURE = Path(__file__).resolve().parents[1].parent / "shared/fixtures/lerobot/so101_orange_record_v30"
 

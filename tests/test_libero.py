@@ -55,7 +55,7 @@ def env_of(task: str):
 
 
 def _run(task: str, seed: int, mode: str, ticks: int | None = None):
-    from cerevla_data.sim.rollout import Runner
+    from cerevla_data.rollout.runner import Runner
 
     return Runner(env_of(task), "noisy_expert").run(seed, mode, record=True, record_expert=False, max_ticks=ticks)
 
@@ -219,7 +219,7 @@ def test_labels_include_the_closure_stage(drawer_dataset, tmp_path):
 
 
 def test_cerevla_eval_expert_and_base(tmp_path, capsys):
-    from cerevla_deploy.evaluate import main
+    from cerevla_deploy.evaluation.cli import main
 
     rc = main(["--task", DRAWER, "--modes", "expert,base", "--episodes", "1", "--seed", "0", "--out", str(tmp_path),
                "--json"])
@@ -289,8 +289,8 @@ def test_peer_models_know_the_osc_action_space(drawer_peer_models):
     the committed deltas alone already lands nearer the true EEF position than the stale one."""
     import polars as pl
 
-    from cerevla_data.execution.future_rtc import proxy_state, right_aligned
-    from cerevla_data.labels.h1 import column_matrix
+    from cerevla_data.runtime.future_rtc import proxy_state, right_aligned
+    from cerevla_data.tables_io import column_matrix
 
     handoff = json.loads((drawer_peer_models / "handoff/config.json").read_text())
     dynamics = json.loads((drawer_peer_models / "dynamics/config.json").read_text())
@@ -309,11 +309,11 @@ def test_peer_modes_run_on_libero(drawer_peer_models):
     """FutureRTC at d = 0 is base bit for bit; each peer mode is deterministic per seed and
     differs from base (VLA-Corrector with a hair-trigger detector, so that 80 ticks see its
     consequence errors fire a replan)."""
-    from cerevla_data.execution.future_rtc import FutureRTCConfig
-    from cerevla_data.execution.modes import get_mode
-    from cerevla_data.execution.planners import PlanningConfig
-    from cerevla_data.execution.vla_corrector import DetectorConfig, VLACorrectorConfig
-    from cerevla_data.sim.rollout import Runner
+    from cerevla_data.runtime.future_rtc import FutureRTCConfig
+    from cerevla_data.runtime.modes import get_mode
+    from cerevla_data.runtime.planners import PlanningConfig
+    from cerevla_data.runtime.vla_corrector import DetectorConfig, VLACorrectorConfig
+    from cerevla_data.rollout.runner import Runner
 
     hair = DetectorConfig(base_noise_floor=0.0, bootstrap_queue_size=1, trigger_margin=-1.0, trigger_consecutive_steps=1)
     planning = PlanningConfig(
@@ -366,8 +366,8 @@ def _tiny_libero_policy(root, size: int = 64):
 
 def test_lerobot_policy_drives_libero(tmp_path):
     from cerevla_data.sim.backends import make_env
-    from cerevla_data.sim.rollout import Runner
-    from cerevla_deploy.evaluate import policy_env_options
+    from cerevla_data.rollout.runner import Runner
+    from cerevla_deploy.evaluation.evaluate import policy_env_options
     from cerevla_models.nominal import LeRobotChunkPolicy
 
     path = _tiny_libero_policy(tmp_path)

@@ -15,8 +15,8 @@ import torch  # noqa: E402
 
 from cerevla_data.collect.collect import collect  # noqa: E402
 from cerevla_data.sim.twin import Twin  # noqa: E402
-from cerevla_data.sim.view import TwinView  # noqa: E402
 from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW  # noqa: E402
+from cerevla_data.sim.view import TwinView  # noqa: E402
 from cerevla_models.cli import main  # noqa: E402
 from cerevla_models.nominal import LeRobotChunkPolicy  # noqa: E402
 from cerevla_models.nominal.training import NominalTrainConfig, save, train  # noqa: E402
@@ -108,7 +108,7 @@ def test_adapter_chunks_shape_finite_in_range(trained):
 
 @pytest.mark.slow
 def test_runner_drives_twin_with_act(trained):
-    from cerevla_data.sim.rollout import Runner
+    from cerevla_data.rollout.runner import Runner
 
     _, out = trained
     runner = Runner(Twin(), nominal=LeRobotChunkPolicy.from_pretrained(out))

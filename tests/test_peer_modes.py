@@ -9,14 +9,14 @@ import numpy as np
 import polars as pl
 import pytest
 
-from cerevla_data.execution.future_rtc import FutureRTCConfig
-from cerevla_data.execution.modes import get_mode
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.execution.planners import PlanningConfig
-from cerevla_data.execution.vla_corrector import VLACorrectorConfig, consequence_error
-from cerevla_data.labels.h1 import column_matrix
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.rollout.runner import Runner
+from cerevla_data.runtime.future_rtc import FutureRTCConfig
+from cerevla_data.runtime.modes import get_mode
+from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.runtime.planners import PlanningConfig
+from cerevla_data.runtime.vla_corrector import VLACorrectorConfig, consequence_error
 from cerevla_data.sim.twin import Twin
+from cerevla_data.tables_io import column_matrix
 from cerevla_models.cli import main as models_main
 
 pytestmark = pytest.mark.slow
@@ -67,7 +67,7 @@ def test_bad_frames_are_one_line(models, tmp_path, capsys, command):
 def test_dynamics_predicts_the_direction_of_unseen_changes(models):
     """On another nominal episode, f's 10-tick predictions point along what happened clearly
     better than the training set's mean change does (E: 0 same direction, 1 orthogonal)."""
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_models.dynamics import DynamicsPredictor
     from cerevla_models.dynamics.training import prepare
 
@@ -82,7 +82,7 @@ def test_dynamics_predicts_the_direction_of_unseen_changes(models):
 def test_handoff_predictor_beats_the_stale_observation(models):
     """On another nominal episode, the predicted joints and object at the handoff are closer to
     the truth than the stale observation's."""
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_models.handoff import HandoffPredictor
 
     h = HandoffPredictor.load(models["handoff"])
@@ -132,7 +132,7 @@ def test_vla_corrector_triggers_replan_off_schedule(runner, planning):
 
 # ------------------------------------------------------------------------------ bad configs
 def test_deploy_refuses_a_peer_mode_without_its_model(tmp_path, capsys):
-    from cerevla_deploy.cli import main
+    from cerevla_deploy.control.cli import main
 
     for argv, needle in ((["--mode=vla_corrector"], "--vla_corrector.dynamics"),
                          (["--mode=future_rtc@2"], "--future_rtc.handoff"),
@@ -144,7 +144,7 @@ def test_deploy_refuses_a_peer_mode_without_its_model(tmp_path, capsys):
 
 
 def test_eval_refuses_a_peer_mode_without_its_model(tmp_path, capsys):
-    from cerevla_deploy.evaluate import main
+    from cerevla_deploy.evaluation.cli import main
 
     assert main(["--modes", "base,future_rtc@2", "--episodes", "1", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -154,7 +154,7 @@ def test_eval_refuses_a_peer_mode_without_its_model(tmp_path, capsys):
 def test_a_model_of_another_robot_is_one_line(planning):
     """The twin's models record the SO-101 they were trained on; LIBERO's Panda refuses them."""
     from cerevla_data.errors import InputError
-    from cerevla_data.execution.planners import check_models
+    from cerevla_data.runtime.planners import check_models
     from cerevla_data.sim.backends import robot_type_of
 
     for mode, flag in (("future_rtc@2", "--future_rtc.handoff"), ("vla_corrector", "--vla_corrector.dynamics")):

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.future_rtc import (apply_residual, handoff_inputs, nearest_branch, proxy_state, right_aligned,
+from cerevla_data.runtime.future_rtc import (apply_residual, handoff_inputs, nearest_branch, proxy_state, right_aligned,
                                               state_residual)
-from cerevla_data.execution.modes import MODES, get_mode
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.execution.planning import FIRST, SCHEDULE, TRIGGER, SchedulePlanner, advance
-from cerevla_data.execution.rtc import RTCConfig, RTCPlanner, blend_prefix, prefix_weights
-from cerevla_data.execution.vla_corrector import (DetectorConfig, ErrorDetector, VLACorrectorConfig,
+from cerevla_data.runtime.modes import MODES, get_mode
+from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.runtime.planning import FIRST, SCHEDULE, TRIGGER, SchedulePlanner, advance
+from cerevla_data.runtime.rtc import RTCConfig, RTCPlanner, blend_prefix, prefix_weights
+from cerevla_data.runtime.vla_corrector import (DetectorConfig, ErrorDetector, VLACorrectorConfig,
                                                   VLACorrectorPlanner, consequence_error, consequence_state)
 
 

@@ -14,9 +14,9 @@ from cerevla_data.perception.calibration import sphere_image_centre
 from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
 from cerevla_data.perception.orange import PERCEPTION_NAMES, OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.render.model import build_render_model
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.scene import SceneConfig, build_model
 from cerevla_data.sim.tasks.base import APPROACH, PLACE
 from cerevla_data.sim.twin import Twin

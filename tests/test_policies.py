@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.policies import CHUNK, Expert, NominalConfig, ScriptedNominal
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.view import TwinView
 
@@ -59,8 +59,8 @@ def test_nominal_plans_from_perception_not_truth(twin):
 def test_nominal_staleness_is_counted_in_ticks_not_calls(twin, mode):
     """Whatever the replan schedule (every 5 ticks, every tick, a delayed query), the object the
     nominal plans from is the one perceived `lag` = 6 ticks before the observation it plans on."""
-    from cerevla_data.execution.modes import get_mode
-    from cerevla_data.execution.tick import TickStep
+    from cerevla_data.runtime.modes import get_mode
+    from cerevla_data.runtime.tick import TickStep
 
     obs0 = TwinView()(twin.reset(0))
     nom = ScriptedNominal(twin, NominalConfig(imperfection=0.0))

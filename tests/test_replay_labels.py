@@ -87,7 +87,7 @@ def recorded():
     """Anchor inputs (X_t, native, nominal, stage) of two recorded twin episodes."""
     from cerevla_data.labels.anchors import select_anchors
     from cerevla_data.labels.job import anchor_batch, anchor_groups, partition_episodes
-    from cerevla_data.sim.frames import frames_from_runs
+    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_data.sim.twin import Twin
 
     frames = frames_from_runs(Twin(), [0, 1], max_ticks=120)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from cerevla_deploy.evaluate import EPISODE_SCHEMA
-from cerevla_deploy.report import paired_table, write_plots, write_report
+from cerevla_deploy.evaluation.evaluate import EPISODE_SCHEMA
+from cerevla_deploy.evaluation.report import paired_table, write_plots, write_report
 
 
 def _episodes(modes: dict[str, list[bool]]) -> pl.DataFrame:

@@ -12,9 +12,10 @@ import torch
 
 from cerevla_data.errors import InputError
 from cerevla_data.labels.features import compute_features
-from cerevla_data.labels.h1 import GeometricH1, H1Provider, column_matrix, make_h1, relations, score_h1
-from cerevla_data.sim.frames import frames_from_runs
+from cerevla_data.labels.h1 import GeometricH1, H1Provider, make_h1, relations, score_h1
+from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.sim.twin import Twin
+from cerevla_data.tables_io import column_matrix
 
 import cerevla_models.rssm as rssm
 from cerevla_models.rssm import RSSMConfig, RSSMH1, RSSMModel, RSSMTrainConfig

@@ -18,13 +18,13 @@ from fake_feetech_bus import FakeFeetechBus
 from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.modes import MODES
-from cerevla_data.execution.safety import SafetyLayer
-from cerevla_data.execution.tick import TickStep
-from cerevla_deploy.configuration_deploy import DeployConfig, SafetyConfig, SO101RobotConfig
-from cerevla_deploy.loop import ControlLoop
-from cerevla_deploy.robots import MOTORS, LeRobotFollower
-from cerevla_deploy.runlog import RunLog, read_ticks
+from cerevla_data.runtime.modes import MODES
+from cerevla_data.runtime.safety import SafetyLayer
+from cerevla_data.runtime.tick import TickStep
+from cerevla_deploy.control.configuration_deploy import DeployConfig, SafetyConfig, SO101RobotConfig
+from cerevla_deploy.control.loop import ControlLoop
+from cerevla_deploy.control.robots import MOTORS, LeRobotFollower
+from cerevla_deploy.control.runlog import RunLog, read_ticks
 
 MAX_STEP, GRIPPER_STEP = 4.0, 8.0
 
@@ -249,7 +249,7 @@ def test_ctrl_c_stops_safely_and_closes_log(tmp_path):
 
 def test_governed_on_real_arm_without_perception_executes_nominal(tmp_path, h5_artifact):
     """No eef/object evidence on a bare arm: every corrected tick is vetoed, the arm runs a_N."""
-    from cerevla_deploy.governed import GovernedEvaluator
+    from cerevla_models.consequence.evaluator import GovernedEvaluator
 
     class GentleNominal:
         name = "gentle"
@@ -287,8 +287,8 @@ def h5_artifact(tmp_path_factory) -> Path:
     from synthetic_labels import synthetic_labels
 
     from cerevla_data.tables import FEATURE_NAMES
-    from cerevla_models.h5 import H5Classifier, h5_sample_weights
-    from cerevla_models.h5_artifact import save_h5
+    from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights
+    from cerevla_models.h5.artifact import save_h5
 
     table = synthetic_labels(seed=3)
     y = table.get_column("label").to_numpy()
@@ -326,8 +326,8 @@ def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_pat
     from cerevla_data.perception.twin import twin_perception_config
     from cerevla_data.sim.render import TwinCameras
     from cerevla_data.sim.twin import Twin
-    from cerevla_deploy.governed import GovernedEvaluator
-    from cerevla_models.governor import GovernorConfig
+    from cerevla_models.consequence.evaluator import GovernedEvaluator
+    from cerevla_models.consequence.governor import GovernorConfig
 
     class Nominal:
         name = "toward"

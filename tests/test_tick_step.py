@@ -1,4 +1,4 @@
-"""The one tick step (`cerevla_data.execution.tick.TickStep`) and its users: every mode's decision,
+"""The one tick step (`cerevla_data.runtime.tick.TickStep`) and its users: every mode's decision,
 and the same seed and mode executing the same actions in `cerevla-eval` and `cerevla-deploy run`."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from cerevla_data.execution.modes import MODES, get_mode
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.execution.safety import SafetyLayer
-from cerevla_data.execution.tick import TickStep
 from cerevla_data.errors import InputError
+from cerevla_data.runtime.modes import MODES, get_mode
+from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.runtime.safety import SafetyLayer
+from cerevla_data.runtime.tick import TickStep
 
 
 class Ramp:
@@ -164,8 +164,8 @@ def h5_path(tmp_path_factory):
     from synthetic_labels import synthetic_labels
 
     from cerevla_data.tables import FEATURE_NAMES
-    from cerevla_models.h5 import H5Classifier, h5_sample_weights
-    from cerevla_models.h5_artifact import save_h5
+    from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights
+    from cerevla_models.h5.artifact import save_h5
 
     table = synthetic_labels(seed=5)
     model = H5Classifier(alpha=1.0).fit(table.select(FEATURE_NAMES).to_numpy(), table["label"].to_numpy(),
@@ -180,13 +180,13 @@ def h5_path(tmp_path_factory):
 def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, peer_models, mode, seed, capsys):
     """`cerevla-eval`'s worker and `cerevla-deploy run --robot.type=sim` on one seed and mode (the
     full governor with the estimator on rendered frames, the others with the truth stand-in)."""
-    from cerevla_data.execution.future_rtc import FutureRTCConfig
-    from cerevla_data.execution.planners import PlanningConfig
-    from cerevla_data.execution.vla_corrector import VLACorrectorConfig
-    from cerevla_deploy.cli import main
-    from cerevla_deploy.evaluate import EvalConfig, _Worker
-    from cerevla_deploy.runlog import read_ticks
-    from cerevla_models.governor import GovernorConfig
+    from cerevla_data.runtime.future_rtc import FutureRTCConfig
+    from cerevla_data.runtime.planners import PlanningConfig
+    from cerevla_data.runtime.vla_corrector import VLACorrectorConfig
+    from cerevla_deploy.control.cli import main
+    from cerevla_deploy.evaluation.evaluate import EvalConfig, _Worker
+    from cerevla_deploy.control.runlog import read_ticks
+    from cerevla_models.consequence.governor import GovernorConfig
 
     gov = GovernorConfig(delta=1e-3)
     governed = get_mode(mode).governed

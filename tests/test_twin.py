@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.physics import Snapshot
-from cerevla_data.sim.rollout import Runner
 from cerevla_data.sim.tasks.base import APPROACH, PLACE, utility
 from cerevla_data.sim.twin import Twin
 from cerevla_data.sim.units import JointUnits

@@ -9,8 +9,9 @@ from typing import Any
 from cerevla_data.cli.collect import _names, _size
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
-from cerevla_data.execution.modes import COLLECT_MODES
-from cerevla_data.sim.error_calibration import DEFAULT_MODES, RESIDUAL, calibrate
+from cerevla_data.rollout.error_calibration import DEFAULT_MODES, RESIDUAL, calibrate
+from cerevla_data.rollout.pool import add_executor_flags
+from cerevla_data.runtime.modes import COLLECT_MODES
 from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE
 
 
@@ -40,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--records", type=Path, metavar="FILE",
                    help="also write the per-tick measurements (rendered beside emulated, Parquet)")
     p.add_argument("--resume", action="store_true", help="keep the episodes an interrupted run finished")
+    add_executor_flags(p)
     add_common(p)
     p.set_defaults(func=handle)
 
@@ -49,7 +51,7 @@ def handle(args: argparse.Namespace) -> dict[str, Any]:
     if unknown or not args.modes:
         raise InputError(None, f"unknown mode(s) {', '.join(unknown) or '(none)'}; known: {', '.join(COLLECT_MODES)}")
     s = calibrate(args.episodes, args.seed, args.out, args.modes, args.image_size, args.resume, args.records,
-                  args.residual, args.h5, args.thresholds)
+                  args.residual, args.h5, args.thresholds, args.workers, args.executor, args.address)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes, {s['ticks']} ticks ({', '.join(s['modes'])}); rendered "
               f"estimator median {s['rendered_median_err_mm']} mm, p95 {s['rendered_p95_err_mm']} mm, miss "

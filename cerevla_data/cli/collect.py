@@ -7,9 +7,10 @@ from pathlib import Path
 from typing import Any
 
 from cerevla_data.cli.runner import add_common
-from cerevla_data.collect.writer import RECORD_IMAGE_SIZE
-from cerevla_data.execution.modes import COLLECT_MODES
+from cerevla_data.rollout.pool import add_executor_flags
+from cerevla_data.runtime.modes import COLLECT_MODES
 from cerevla_data.sim.backends import describe_tasks
+from cerevla_data.sim.layout import RECORD_IMAGE_SIZE
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT
 
@@ -49,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "LIBERO's agentview,eye_in_hand (default: none, state-only)")
     p.add_argument("--image_size", type=_size, default=RECORD_IMAGE_SIZE, metavar="WxH",
                    help="the twin's camera image size (default 640x480)")
+    add_executor_flags(p)
     add_common(p)
     p.set_defaults(func=handle)
 
@@ -69,7 +71,8 @@ def handle(args: argparse.Namespace) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
     s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual,
-                args.cameras, args.image_size, args.perception, args.h5, args.thresholds)
+                args.cameras, args.image_size, args.perception, args.h5, args.thresholds, args.workers, args.executor,
+                args.address)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

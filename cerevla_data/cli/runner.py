@@ -19,8 +19,15 @@ import sys
 from cerevla_data.errors import InputError
 
 
-def build_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    return argparse.ArgumentParser(prog=prog, description=description)
+def build_parser(prog: str, description: str, epilog: str | None = None) -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter if epilog else argparse.HelpFormatter)
+
+
+def summary_of(doc: str) -> str:
+    """A module docstring's first paragraph, without its "`command ...`: " lead, as one line."""
+    first = " ".join(doc.strip().split("\n\n", 1)[0].split())
+    return first.split("`: ", 1)[1] if first.startswith("`") and "`: " in first else first
 
 
 def add_common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

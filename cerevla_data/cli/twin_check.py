@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
-from cerevla_data.execution.modes import SOURCE_MODES
 from cerevla_data.labels.anchors import HORIZON
+from cerevla_data.runtime.modes import SOURCE_MODES
 from cerevla_data.sim.backends import check_task, describe_tasks
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.tasks import DEFAULT_TASK
@@ -26,7 +26,7 @@ def register(sub) -> None:
 def run(args) -> dict:
     check_task(args.task)
     if is_libero_name(args.task):
-        from cerevla_data.sim.libero.check import libero_check
+        from cerevla_data.rollout.libero_check import libero_check
 
         out = libero_check(args.task, seed=args.seed, anchors=args.anchors or 4, k=args.k, mode=args.mode)
         if not args.json:
@@ -37,7 +37,7 @@ def run(args) -> dict:
             print(f"{out['env_steps_per_s']:,} env steps/s (robosuite's env.step: {out['robosuite_steps_per_s']:,}, "
                   f"x{out['speedup_vs_robosuite']}); restore {out['restore_us']} us")
     else:
-        from cerevla_data.sim.twin_check import twin_check
+        from cerevla_data.rollout.twin_check import twin_check
 
         out = twin_check(seed=args.seed, anchors=args.anchors or 8, k=args.k, mode=args.mode, task=args.task)
         if not args.json:

@@ -15,8 +15,8 @@ import os
 import shutil
 import tempfile
 import time
-from contextlib import contextmanager
-from dataclasses import replace
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, replace
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -26,21 +26,70 @@ from tqdm import tqdm
 
 import cerevla_data
 from cerevla_data.atomic import write_json
-from cerevla_data.collect.writer import (RECORD_IMAGE_SIZE, EpisodeWriter, features, layout_of, lerobot_version,
+from cerevla_data.sim.layout import RECORD_IMAGE_SIZE, layout_of
+from cerevla_data.collect.writer import (EpisodeWriter, features, lerobot_version,
                                          twin_cameras)
 from cerevla_data.errors import InputError
-from cerevla_data.sim.policies.base import CHUNK
-from cerevla_data.execution.modes import COLLECT_MODES, GOVERNED_MODES, MODES
-from cerevla_data.execution.sources import describe, governed_evaluator
+from cerevla_data.rollout.pool import Retries, run_episodes
+from cerevla_data.rollout.runner import EpisodeResult, Runner
+from cerevla_data.runtime.modes import COLLECT_MODES, GOVERNED_MODES, MODES
+from cerevla_data.runtime.sources import describe, governed_evaluator
 from cerevla_data.sim.backends import check_task, make_env
 from cerevla_data.sim.libero.suites import is_libero_name
-from cerevla_data.sim.rollout import Runner
+from cerevla_data.sim.policies.base import CHUNK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 
 SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
 # What a resumed dataset must share with the run that continues it.
 SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras", "governor")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What a worker process needs to run a collection's episodes (models are read by path)."""
+
+    task: str
+    residual: str | None
+    perception: str
+    cameras: tuple[str, ...]
+    h5: str | None
+    thresholds: str | None
+    mode: str
+
+
+class Episodes:
+    """The env, its view, the residual and the consequence layer of one collection: built once per
+    process (`cerevla_data.rollout.pool`), `run(mode, seed)` -> the recorded episode."""
+
+    def __init__(self, cfg: CollectConfig):
+        libero = is_libero_name(cfg.task)
+        self.env = make_env(cfg.task, **({"cameras": cfg.cameras} if cfg.cameras and libero else {}))
+        self.view = None if libero else TwinView(self.env, cfg.perception)
+        source = getattr(self.view, "source", "truth")
+        self.evaluator, self.governor = (governed_evaluator(cfg.h5, cfg.thresholds, cfg.mode, source, cfg.task)
+                                         if cfg.h5 else (None, None))
+        self.runner = Runner(self.env, cfg.residual if MODES[cfg.mode].residual else None, view=self.view,
+                             evaluator=self.evaluator)
+
+    def run(self, mode: str, seed: int) -> EpisodeResult:
+        return self.runner.run(seed, mode, record=True)
+
+
+def _results(local: Episodes, cfg: CollectConfig, seeds: range, workers: int, executor: str, address: str | None,
+             stack: ExitStack, retries: Retries) -> Iterator[EpisodeResult]:
+    """The episodes of `seeds` in seed order, however many processes run them."""
+    if workers == 1 and executor == "local":  # this process, with the episodes object already built
+        yield from (local.run(cfg.mode, s) for s in seeds)
+        return
+    done: dict[int, EpisodeResult] = {}
+    results = run_episodes(Episodes, cfg, [(cfg.mode, s) for s in seeds], workers, executor, address, stack, retries,
+                           "cerevla-data collect")
+    for s in seeds:
+        while s not in done:
+            result = next(results)
+            done[result.seed] = result
+        yield done.pop(s)
 
 
 def _spec(task: str, mode: str, seed: int, runner: Runner, layout, governor: dict | None) -> dict[str, Any]:
@@ -157,12 +206,15 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
             commit_every: int = 50, residual: str | None = None, cameras: Sequence[str] = (),
             image_size: tuple[int, int] = RECORD_IMAGE_SIZE, perception: str = PERCEPTION_DEFAULT,
-            h5: str | None = None, thresholds: str | None = None) -> dict[str, Any]:
+            h5: str | None = None, thresholds: str | None = None, workers: int = 1, executor: str = "local",
+            address: str | None = None) -> dict[str, Any]:
     """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
     residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes. `cameras` (e.g.
     ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h).
     `perception` is the robot's view of the orange (`cerevla_data.sim.view`). A governed mode
-    (`cerevla`, ...) runs the consequence layer of `h5` with that mode's `thresholds`."""
+    (`cerevla`, ...) runs the consequence layer of `h5` with that mode's `thresholds`. Episodes
+    run on `workers` processes or Ray (`executor`, `address`) and are written in seed order, so
+    the dataset is the same for any of them."""
     started = time.perf_counter()
     _check_args(task, mode, episodes, seed, commit_every, residual, h5)
     check_source(perception)
@@ -173,18 +225,16 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     _recover(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
-    env = make_env(task, **({"cameras": tuple(cameras)} if cameras and libero else {}))
+    cfg = CollectConfig(task, residual, perception, tuple(cameras), h5, thresholds, mode)
+    local = Episodes(cfg)
+    env, runner = local.env, local.runner
     layout = layout_of(env)
     if libero:  # LIBERO renders its own cameras while it runs
         if cameras and tuple(cameras) != layout.cameras:
             raise InputError(None, f"--cameras: task {task!r} records {', '.join(layout.cameras) or 'no cameras'}")
     elif cameras:  # the twin's are rendered afterwards from the recorded states
         layout = replace(layout, cameras=tuple(cameras), image_size=tuple(image_size))
-    view = None if libero else TwinView(env, perception)
-    source = getattr(view, "source", "truth")
-    evaluator, governor = governed_evaluator(h5, thresholds, mode, source, task) if h5 else (None, None)
-    runner = Runner(env, residual if MODES[mode].residual else None, view=view, evaluator=evaluator)
-    spec = _spec(task, mode, seed, runner, layout, governor)
+    spec = _spec(task, mode, seed, runner, layout, local.governor)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:
         raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")
@@ -196,13 +246,16 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     instruction = env.task.instruction
     feats = features(env.physics.state_size, CHUNK * layout.action_dim, layout)
     new_frames = 0
-    with tqdm(total=episodes, initial=min(len(done), episodes), unit="episode", desc=f"collect {mode}",
-              disable=None) as bar:
+    retries = Retries()
+    with ExitStack() as stack, tqdm(total=episodes, initial=min(len(done), episodes), unit="episode",
+                                    desc=f"collect {mode}", disable=None) as bar:
+        results = _results(local, cfg, range(seed + len(done), seed + episodes), workers, executor, address, stack,
+                           retries)
         for start in range(len(done), episodes, commit_every):
             with _staged(out, copy_existing=has_dataset) as root:
                 writer = EpisodeWriter(root, repo_id, None if has_dataset else feats, layout, renderer)
                 for i in range(start, min(start + commit_every, episodes)):
-                    result = runner.run(seed + i, mode, record=True)
+                    result = next(results)
                     frames = writer.write(result, instruction)
                     done.append({"episode_index": i, "seed": seed + i, "success": result.success, "frames": frames})
                     new_frames += frames
@@ -223,6 +276,8 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
         "frames": sum(e["frames"] for e in done),
         "new_frames": new_frames,
         "successes": successes,
+        "executor": executor,
+        "retried": [list(j) for j in retries.jobs],
         "success_rate": round(successes / len(done), 4),
         "seconds": round(seconds, 3),
         "frames_per_s": round(new_frames / seconds, 1),

@@ -8,7 +8,6 @@ it, and only `collect` needs it. Feature names are the first candidates of
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -18,39 +17,9 @@ import numpy as np
 from cerevla_data.atomic import write_json
 from cerevla_data.errors import InputError
 from cerevla_data.perception.orange import PERCEPTION_NAMES
-from cerevla_data.sim.rollout import EpisodeResult
-from cerevla_data.sim.scene import SceneConfig
-from cerevla_data.sim.units import ACTION_NAMES, ROBOT_TYPE
+from cerevla_data.rollout.runner import EpisodeResult
+from cerevla_data.sim.layout import XYZ, Layout
 from cerevla_data.tables import image_key
-
-RECORD_IMAGE_SIZE = (640, 480)  # (width, height) of recorded camera videos, as lerobot-record's default
-FPS = round(SceneConfig.control_hz)  # the twin records one frame per control tick
-XYZ = ["x", "y", "z"]
-
-
-@dataclass(frozen=True)
-class Layout:
-    """What a backend's episodes record; the defaults are the SO-101 twin's."""
-
-    fps: int = FPS
-    robot_type: str = ROBOT_TYPE
-    action_names: tuple[str, ...] = ACTION_NAMES
-    state_names: tuple[str, ...] = ACTION_NAMES
-    env_state_names: tuple[str, ...] = tuple([f"orange.{a}" for a in XYZ] + [f"basket.{a}" for a in XYZ])
-    closure: bool = False  # record the relation's articulated-joint error (`observation.closure_error`)
-    perception: bool = True  # record the estimator's features (`observation.perception`): the twin's
-    cameras: tuple[str, ...] = ()  # `observation.images.<camera>` video features, as lerobot-record writes them
-    image_size: tuple[int, int] = RECORD_IMAGE_SIZE  # width, height
-
-    @property
-    def action_dim(self) -> int:
-        return len(self.action_names)
-
-
-def layout_of(env) -> Layout:
-    """The env's layout (a backend may define `dataset_layout()`), the twin's otherwise."""
-    make = getattr(env, "dataset_layout", None)
-    return make() if make is not None else Layout()
 
 
 def features(sim_state_size: int, expert_chunk_size: int, layout: Layout = Layout()) -> dict[str, dict[str, Any]]:

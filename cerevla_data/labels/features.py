@@ -38,9 +38,10 @@ import numpy as np
 import polars as pl
 
 from cerevla_data.errors import InputError
-from cerevla_data.labels.h1 import RELATION_COLUMNS, H1Provider, column_matrix, relations, score_h1
+from cerevla_data.labels.h1 import RELATION_COLUMNS, H1Provider, relations, score_h1
 from cerevla_data.sim.tasks.orange_basket import OrangeBasket
 from cerevla_data.tables import FEATURE_NAMES, STAGES, WINDOWS
+from cerevla_data.tables_io import column_matrix
 
 KEYS = ("episode_index", "frame_index")
 TIME_LIMIT_TICKS = OrangeBasket.time_limit_ticks  # the default task's episode limit

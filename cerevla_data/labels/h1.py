@@ -21,6 +21,7 @@ from cerevla_data.sim.scene import ARM_JOINTS, build_model
 from cerevla_data.sim.tasks.base import PLACE, REL_CLOSURE, REL_OBJ_EEF, REL_OBJ_GOAL, RELATION_DIM, utility
 from cerevla_data.sim.units import JointUnits, clip_units
 from cerevla_data.tables import STAGES
+from cerevla_data.tables_io import column_matrix
 
 # Columns r_t is built from (`relations`): grasp point, and orange xyz + goal xyz.
 RELATION_COLUMNS = ("eef_pos", "env_state")
@@ -95,20 +96,6 @@ def score_h1(
     u_native = _stage_utility(relation + d_native, stage)
     u_nominal = _stage_utility(relation + d_nominal, stage)
     return u_native - u_nominal, d_native - d_nominal
-
-
-def column_matrix(frames: pl.DataFrame, name: str) -> np.ndarray:
-    """A fixed-size vector column as an (n, d) float64 array (Array or equal-length List dtype)."""
-    col = frames.get_column(name)
-    if isinstance(col.dtype, pl.Array):
-        dim = int(col.dtype.size)
-    else:
-        lengths = col.list.len().unique()
-        if len(lengths) > 1:
-            raise InputError(None, f"column {name!r} holds vectors of different lengths")
-        dim = int(lengths[0]) if len(lengths) else 0
-        col = col.list.to_array(dim)
-    return col.to_numpy().astype(np.float64, copy=False).reshape(len(frames), dim)
 
 
 class GraspPointFK:
@@ -252,7 +239,7 @@ def _geometric(arg: str, task: str | None = None) -> H1Provider:
     from cerevla_data.sim.libero.suites import is_libero_name
 
     if task is not None and is_libero_name(task):  # OSC deltas: the kinematics of that action space
-        from cerevla_data.sim.libero.h1 import LiberoGeometricH1
+        from cerevla_data.labels.libero_h1 import LiberoGeometricH1
 
         return LiberoGeometricH1()
     return GeometricH1()

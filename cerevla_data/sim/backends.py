@@ -5,26 +5,19 @@ and `libero_10/<task>` run on LIBERO (robosuite, `cerevla_data.sim.libero`, impo
 such a task is asked for: it needs the `libero` extra and its own venv, docs/field-notes.md
 "Replay backends (from the original plan)"). Both environments have the twin's surface (reset,
 step, observe, snapshot/restore, relation, is_success, time_up, tick, control_dt); `parts(env)`
-gives the privileged expert, the nominal stand-in, the robot's view and the safety layer of its
-action space.
+(`cerevla_data.sim.parts`) gives the privileged expert, the nominal stand-in, the robot's view and
+the safety layer of its action space.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
 from cerevla_data.errors import InputError
-from cerevla_data.sim.libero.suites import INSTALL_HINT, SUITES, is_libero_name, task_names
+from cerevla_data.sim.libero.suites import INSTALL_HINT, STEP_CAPS, SUITES, is_libero_name, task_files, task_names
+from cerevla_data.sim.libero.suites import ROBOT_TYPE as LIBERO_ROBOT
+from cerevla_data.sim.parts import EnvParts, twin_parts
 from cerevla_data.sim.tasks import TASKS
-
-
-@dataclass
-class EnvParts:
-    expert: Any  # privileged ChunkPolicy (closed loop)
-    nominal: Any  # the scripted nominal "VLA" stand-in
-    view: Any  # truth Observation -> RobotObs
-    safety: Any  # SafetyLayer of the env's action space
+from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.units import ROBOT_TYPE
 
 
 def known_tasks() -> list[str]:
@@ -40,8 +33,6 @@ def check_task(task: str, flag: str = "--task") -> None:
     if task in TASKS:
         return
     if is_libero_name(task):
-        from cerevla_data.sim.libero.suites import task_files
-
         try:
             task_files(task)
         except KeyError as err:
@@ -53,8 +44,6 @@ def check_task(task: str, flag: str = "--task") -> None:
 def time_limit_of(task: str) -> int:
     """Episode step cap of a task (the twin's task limit; LIBERO's evaluation caps), without building it."""
     if is_libero_name(task):
-        from cerevla_data.sim.libero.suites import STEP_CAPS
-
         return STEP_CAPS[task.partition("/")[0]]
     return int(TASKS[task].time_limit_ticks)
 
@@ -66,37 +55,29 @@ def delta_actions(task: str) -> bool:
 
 def delta_actions_of_robot(robot_type: str | None) -> bool:
     """The same from the robot that recorded a dataset (a frames table's `cerevla.robot_type`)."""
-    from cerevla_data.sim.libero.env import ROBOT_TYPE as LIBERO_ROBOT
-
     return robot_type == LIBERO_ROBOT
 
 
 def robot_type_of(task: str) -> str:
     """The LeRobot robot type that a task's episodes record."""
-    from cerevla_data.sim.libero.env import ROBOT_TYPE as LIBERO_ROBOT
-    from cerevla_data.sim.units import ROBOT_TYPE
-
     return LIBERO_ROBOT if is_libero_name(task) else ROBOT_TYPE
 
 
 def make_env(task: str, **options):
     """The environment of a task: the twin, or a LIBERO env (`options`: cameras=, image_size=)."""
     if is_libero_name(task):
-        try:
+        try:  # the libero extra: only a LIBERO task gets here
             from cerevla_data.sim.libero.env import LiberoEnv
         except ImportError as err:
             raise InputError(None, f"task {task!r}: cannot import LIBERO ({err}); {INSTALL_HINT}") from None
         return LiberoEnv(task, **options)
-    from cerevla_data.sim.twin import Twin
-
     return Twin(task)
 
 
 def parts(env) -> EnvParts:
-    if hasattr(env, "parts"):
-        return env.parts()
-    from cerevla_data.execution.safety import SafetyLayer
-    from cerevla_data.sim.policies import Expert, ScriptedNominal
-    from cerevla_data.sim.view import TwinView
+    """The expert, nominal stand-in, view and safety layer of the twin or of a LIBERO env."""
+    if getattr(env, "robot_type", ROBOT_TYPE) != LIBERO_ROBOT:
+        return twin_parts(env)
+    from cerevla_data.sim.libero.parts import libero_parts  # the libero extra: only a LIBERO env gets here
 
-    return EnvParts(Expert(env), ScriptedNominal(env), TwinView(), SafetyLayer.default())
+    return libero_parts(env)

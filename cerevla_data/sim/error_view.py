@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
 from cerevla_data.perception.error_model import ErrorModel, read_error_model
 from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.perception.raycast import MAX_SAMPLES, RayCaster, View
+from cerevla_data.runtime.observation import RobotObs, perceived
 from cerevla_data.sim.twin import Observation, Twin
-from cerevla_data.sim.view import perceived
 
 SALT = 0x0E770  # keeps these draws apart from every other stream seeded by the episode seed
 RENEW_SALT = 0x0E771  # the stream that decides at which ticks the draws are renewed

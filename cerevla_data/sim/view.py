@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs, perceived
+from cerevla_data.sim.error_view import ErrorModelView
 from cerevla_data.sim.twin import Observation, Twin
 
 PERCEPTION_SOURCES = ("truth", "estimator", "error_model:FILE")
@@ -62,8 +63,6 @@ class TwinView:
         self.twin, self.source, self.image_size = twin, source, tuple(image_size)
         self._cameras = self._estimator = self._model = None
         if kind == ERROR_MODEL:
-            from cerevla_data.sim.error_view import ErrorModelView
-
             self._model = ErrorModelView(twin, path)
 
     def reset(self, seed: int) -> None:
@@ -101,8 +100,3 @@ class TwinView:
             self._cameras.close()
             self._cameras = None
 
-
-def perceived(o: Observation, estimator, est, images: dict | None = None) -> RobotObs:
-    """The RobotObs of an estimate (`OrangeEstimate` of `estimator`) at the twin's observation."""
-    return RobotObs(o.joints.copy(), {**o.as_dict(), **(images or {})}, o.eef_pos.copy(), estimator.env_state(est),
-                    estimator.stage(est), est.held, est.features(), o)

@@ -17,12 +17,12 @@ from pathlib import Path
 from cerevla_data.atomic import write_json
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_data.runtime.modes import MODES
 from cerevla_data.tables import FEATURE_NAMES
 from cerevla_models.cli.fit_h5 import read_labels, require_both_classes
-from cerevla_models.contract import contract_from_labels, disjoint
-from cerevla_models.h5_artifact import H5Scorer
-from cerevla_data.execution.modes import MODES
-from cerevla_models.thresholds import GOVERNED_ROWS, choose_thresholds
+from cerevla_models.consequence.thresholds import GOVERNED_ROWS, choose_thresholds
+from cerevla_models.h5.artifact import H5Scorer
+from cerevla_models.h5.contract import contract_from_labels, disjoint
 
 
 def handle(args: argparse.Namespace) -> dict:

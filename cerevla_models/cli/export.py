@@ -14,15 +14,22 @@ from pathlib import Path
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
+from cerevla_models.pretrained import CONFIG_NAME, STATS_NAME, WEIGHTS_NAME, kind_of
+
+EXPORTABLE = ("frr", "rssm")
 
 
 def checkpoint_kind(path: Path) -> str:
-    """"frr" or "rssm", from the files the training commands write."""
+    """"frr" or "rssm": the type its config records (folders written before it was recorded: RSSM
+    is the one with normalization stats)."""
     if not path.is_dir():
         raise InputError(path, "no such checkpoint folder")
-    if not (path / "model.safetensors").is_file() or not (path / "config.json").is_file():
-        raise InputError(path, "not a checkpoint folder: needs model.safetensors and config.json")
-    return "rssm" if (path / "normalization.json").is_file() else "frr"
+    if not (path / WEIGHTS_NAME).is_file() or not (path / CONFIG_NAME).is_file():
+        raise InputError(path, f"not a checkpoint folder: needs {WEIGHTS_NAME} and {CONFIG_NAME}")
+    kind = kind_of(path) or ("rssm" if (path / STATS_NAME).is_file() else "frr")
+    if kind not in EXPORTABLE:
+        raise InputError(path, f"a {kind} checkpoint; export takes {' or '.join(EXPORTABLE)} (the per-tick models)")
+    return kind
 
 
 def handle(args: argparse.Namespace) -> dict:
@@ -39,11 +46,7 @@ def handle(args: argparse.Namespace) -> dict:
     else:
         from cerevla_models.rssm.export import export
         from cerevla_models.rssm.modeling_rssm import RSSMModel as load
-    try:
-        load.from_pretrained(args.checkpoint)
-    except (OSError, ValueError, KeyError, RuntimeError, TypeError) as err:
-        raise InputError(args.checkpoint, f"unreadable {kind.upper()} checkpoint ({type(err).__name__}: "
-                                          f"{' '.join(str(err).split())[:200]})") from None
+    load.from_pretrained(args.checkpoint)  # InputError naming the folder where it is unreadable
     written = export(args.checkpoint)
     graphs = [str(p) for p in (written if isinstance(written, list) else [written])]
     summary = {"checkpoint": str(args.checkpoint), "kind": kind, "graphs": graphs,

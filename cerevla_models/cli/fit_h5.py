@@ -16,11 +16,11 @@ from tqdm import tqdm
 
 from cerevla_data.cli.runner import add_common
 from cerevla_data.errors import InputError
-from cerevla_data.tables_io import read_table
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_models.h5 import H5Classifier, h5_sample_weights
-from cerevla_models.contract import contract_from_labels
-from cerevla_models.h5_artifact import save_h5
+from cerevla_data.tables_io import read_table
+from cerevla_models.h5.artifact import save_h5
+from cerevla_models.h5.classifier import H5Classifier, h5_sample_weights
+from cerevla_models.h5.contract import contract_from_labels
 from cerevla_models.metrics import local_decision_metrics
 
 # Name families with several members (stage_onehot_*, alpha_mean_*, ...): a column of such a

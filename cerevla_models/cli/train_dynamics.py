@@ -21,27 +21,27 @@ from cerevla_data.seeds import frames_seeds
 from cerevla_data.tables_io import read_table, table_metadata
 from cerevla_models.dynamics import DynamicsConfig, DynamicsPredictor
 from cerevla_models.dynamics.training import prepare, train
-from cerevla_models.small_models import FitConfig
+from cerevla_models.pretrained import TrainConfig
 
 
 def add_fit_flags(p: argparse.ArgumentParser, steps: int) -> None:
-    d = FitConfig()
+    d = TrainConfig()
     p.add_argument("--steps", type=int, default=steps)
     p.add_argument("--batch_size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--seed", type=int, default=d.seed)
 
 
-def fit_config(args: argparse.Namespace) -> FitConfig:
+def fit_config(args: argparse.Namespace) -> TrainConfig:
     for name in ("steps", "batch_size"):
         if getattr(args, name) < 1:
             raise InputError(None, f"--{name} must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(None, f"--lr must be positive, got {args.lr}")
-    return FitConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    return TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
 
 
-def finish(args: argparse.Namespace, predictor, data_rows: int, fit_cfg: FitConfig, result, t0: float, what: str) -> dict:
+def finish(args: argparse.Namespace, predictor, data_rows: int, fit_cfg: TrainConfig, result, t0: float, what: str) -> dict:
     predictor.save(args.out)
     params = sum(p.numel() for p in predictor.model.parameters())
     summary = {"out": str(args.out), "samples": data_rows, "steps": fit_cfg.steps, "seed": fit_cfg.seed,

@@ -9,28 +9,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cerevla_data.execution.planning import register_model
+from cerevla_data.runtime.planning import register_model
 from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
-from cerevla_models.dynamics.modeling_dynamics import STAT_KEYS, DynamicsModel, cosine_loss
-from cerevla_models.small_models import load_pretrained, save_pretrained, standardize
+from cerevla_models.dynamics.modeling_dynamics import DynamicsModel, cosine_loss
+from cerevla_models.small_models import standardize
 
 
 class DynamicsPredictor:
-    """f for `cerevla_data.execution.vla_corrector.VLACorrectorPlanner`: raw units in and out."""
+    """f for `cerevla_data.runtime.vla_corrector.VLACorrectorPlanner`: raw units in and out."""
 
     def __init__(self, model: DynamicsModel, stats: dict[str, np.ndarray], path: str | None = None):
-        self.model, self.stats, self.path = model.eval(), stats, path
+        model.set_stats(stats)
+        self.model, self.stats, self.path = model.eval(), model.stats, path
         self.k, self.robot_type = model.cfg.k, model.cfg.robot_type
         self.scale = stats["dz_scale"]
         self._t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.items()}
 
     @classmethod
     def load(cls, path: str | Path) -> "DynamicsPredictor":
-        model, _, stats = load_pretrained(path, DynamicsConfig, DynamicsModel, STAT_KEYS, "dynamics")
-        return cls(model, stats, str(path))
+        model = DynamicsModel.from_pretrained(path)
+        return cls(model, model.stats, str(path))
 
     def save(self, out: Path) -> None:
-        save_pretrained(out, self.model, self.model.cfg, self.stats)
+        self.model.save_pretrained(out)
 
     def _inputs(self, z: np.ndarray, a: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         s = self._t

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
-from cerevla_data.execution.vla_corrector import Z_DIM
+from cerevla_data.runtime.vla_corrector import Z_DIM
 from cerevla_data.sim.units import ROBOT_TYPE
+from cerevla_models.pretrained import PretrainedConfig
 
 
 @dataclass(frozen=True)
-class DynamicsConfig:
+class DynamicsConfig(PretrainedConfig):
+    type: ClassVar[str] = "dynamics"
     z_dim: int = Z_DIM  # grasp point (3), gripper (1), perceived object (3)
     action_dim: int = 6  # the SO-101's goal positions; LIBERO: OSC deltas + gripper (7)
     robot_type: str = ROBOT_TYPE  # of the frames it was trained on (checked against the task)

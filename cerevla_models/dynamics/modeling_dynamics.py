@@ -9,10 +9,12 @@ by their mean and spread, dz by its spread (`dz_scale`), the units the cosine is
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
 from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
+from cerevla_models.pretrained import PretrainedModel
 
 STAT_KEYS = ("z_mean", "z_std", "a_mean", "a_std", "dz_scale")
 
@@ -26,10 +28,14 @@ class _Block(nn.Module):
         return x + self.fc2(nn.functional.silu(self.fc1(self.norm(x))))
 
 
-class DynamicsModel(nn.Module):
+class DynamicsModel(PretrainedModel, nn.Module):
+    config_class = DynamicsConfig
+    stat_keys = STAT_KEYS
+
     def __init__(self, cfg: DynamicsConfig):
         super().__init__()
         self.cfg = cfg
+        self.stats: dict[str, np.ndarray] = {}  # the standardization (`normalization.json`)
         self.action_proj = nn.Linear(cfg.action_dim, cfg.action_embed_dim)
         self.in_proj = nn.Linear(cfg.z_dim + cfg.action_embed_dim, cfg.width)
         self.blocks = nn.ModuleList([_Block(cfg.width) for _ in range(cfg.blocks)])
@@ -46,6 +52,12 @@ class DynamicsModel(nn.Module):
         for block in self.blocks:
             x = block(x)
         return self.out_proj(self.out_norm(x))
+
+    def set_stats(self, stats) -> None:
+        self.stats = {k: np.asarray(stats[k], dtype=np.float64) for k in self.stat_keys}
+
+    def get_stats(self):
+        return self.stats
 
 
 def cosine_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

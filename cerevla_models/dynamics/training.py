@@ -13,11 +13,12 @@ import polars as pl
 import torch
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.vla_corrector import consequence_states
-from cerevla_data.labels.h1 import column_matrix
+from cerevla_data.runtime.vla_corrector import consequence_states
+from cerevla_data.tables_io import column_matrix
 from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
 from cerevla_models.dynamics.modeling_dynamics import DynamicsModel, cosine_loss
-from cerevla_models.small_models import FitConfig, FitResult, fit, spread, standardize
+from cerevla_models.pretrained import TrainConfig
+from cerevla_models.small_models import FitResult, fit, spread, standardize
 
 REQUIRED = ("episode_index", "frame_index", "state", "eef_pos", "env_state", "action")
 
@@ -62,7 +63,7 @@ def stats_of(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             "a_std": spread(data["a"]), "dz_scale": spread(data["dz"])}
 
 
-def train(data: dict[str, np.ndarray], cfg: DynamicsConfig, fit_cfg: FitConfig,
+def train(data: dict[str, np.ndarray], cfg: DynamicsConfig, fit_cfg: TrainConfig,
           progress: bool = True) -> tuple[DynamicsModel, dict[str, np.ndarray], FitResult]:
     if cfg.loss not in ("cosine", "both"):
         raise InputError(None, f"--loss must be cosine or both, got {cfg.loss!r}")

@@ -5,7 +5,8 @@ per-tick proposal exports to one ONNX graph (`cerevla-models export DIR`, frr/ex
 from cerevla_models.frr.arm_state import ArmState
 from cerevla_models.frr.configuration_frr import FRRConfig, FRRTrainConfig
 from cerevla_models.frr.dataset import config_for_frames, frames_to_data
-from cerevla_models.frr.inference import FRRResidual, decide, draw_noise, propose
+from cerevla_models.frr.decision import decide, draw_noise, propose
+from cerevla_models.frr.inference import FRRResidual
 from cerevla_models.frr.modeling_frr import FRRModel
 from cerevla_models.frr.training import PAPER_PARAMS, count_params, train
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass
-from pathlib import Path
+from typing import ClassVar
 
 from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY
 from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW
 from cerevla_models.perception import VisualContext
+from cerevla_models.pretrained import PretrainedConfig, TrainConfig
 
 # SO-101 follower action bounds (follower units).
 SO101_ACTION_LOW = tuple(UNIT_LOW.tolist())
@@ -17,7 +16,9 @@ SO101_ACTION_HIGH = tuple(UNIT_HIGH.tolist())
 
 
 @dataclass
-class FRRConfig(VisualContext):
+class FRRConfig(VisualContext, PretrainedConfig):
+    type: ClassVar[str] = "frr"
+    title: ClassVar[str] = "FRR"
     # -- shapes (set from the frames table at training time) -------------------------------
     chunk_len: int = CHUNK
     action_dim: int = 6
@@ -49,34 +50,8 @@ class FRRConfig(VisualContext):
     heun_steps: int = 4
 
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FRRConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown FRR config keys: {', '.join(sorted(unknown))}")
-        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        return cls(**d)
-
-    def save(self, path: Path) -> None:
-        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
-
-    @classmethod
-    def load(cls, path: Path) -> "FRRConfig":
-        return cls.from_dict(json.loads(path.read_text()))
-
-
 @dataclass
-class FRRTrainConfig:
-    steps: int = 2000
+class FRRTrainConfig(TrainConfig):
     batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
     warmup_steps: int = 100
-    grad_clip: float = 1.0
-    seed: int = 0
     device: str = "cpu"
-    threads: int | None = 1  # torch intra-op threads while training (None: leave as is)

@@ -1,6 +1,6 @@
 """FRR's whole per-tick proposal as one ONNX graph, run by onnxruntime on one CPU thread.
 
-`export(dir)` traces `inference.decide` (encode, heads, generation mode, 4 candidates x 4 Heun
+`export(dir)` traces `decision.decide` (encode, heads, generation mode, 4 candidates x 4 Heun
 steps, residual scaling, clipping, reference selection, alpha, the non-finite fallback) for batch
 1 into `DIR/frr.onnx`, next to the checkpoint. The sampling noise is a graph input, drawn by the
 residual's seeded torch generator as on the eager path, so both select the same candidate. The
@@ -17,9 +17,10 @@ import torch
 
 from cerevla_data.errors import InputError
 from cerevla_models.frr.dataset import Context
-from cerevla_models.frr.inference import Proposal, decide
-from cerevla_models.frr.modeling_frr import CONFIG_NAME, WEIGHTS_NAME, FRRModel
+from cerevla_models.frr.decision import Proposal, decide
+from cerevla_models.frr.modeling_frr import FRRModel
 from cerevla_models.onnx_runtime import check_source, save_graph, session, source_digest
+from cerevla_models.pretrained import CONFIG_NAME, WEIGHTS_NAME
 
 ONNX_NAME = "frr.onnx"
 INPUTS = (*Context._fields, "noise")

@@ -9,21 +9,16 @@ buffers, so they travel inside `model.safetensors`.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import nn
 
-from cerevla_data.atomic import atomic_path
 from cerevla_models.frr.configuration_frr import FRRConfig
 from cerevla_models.frr.dataset import Context, FRRData, visual_block
+from cerevla_models.pretrained import PretrainedModel
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
 STATS = ("state_mean", "state_std", "delta_std", "action_mean", "action_std", "plan_rel_std",
          "visual_mean", "visual_std", "residual_scale")
 
@@ -65,7 +60,9 @@ class MixerBlock(nn.Module):
         return x + self.channel_mix(F.layer_norm(x, (self.width,)) * scale_c + shift_c)
 
 
-class FRRModel(nn.Module):
+class FRRModel(PretrainedModel, nn.Module):
+    config_class = FRRConfig
+    weights_metadata = {"format": "cerevla.frr"}
     HEADS = ("ref", "alpha", "dynamics", "risk", "recovery", "progress", "value")
     INFERENCE_HEADS = ("ref", "alpha", "risk", "recovery")  # what propose reads
 
@@ -275,22 +272,3 @@ class FRRModel(nn.Module):
         total = flow + ref + self.cfg.smooth_weight * smooth + self.cfg.aux_weight * sum(aux.values())
         parts = {"flow": flow, "smooth": smooth, "ref": ref, **aux}
         return total, {k: float(v.detach()) for k, v in parts.items()}
-
-    # -- checkpoint ------------------------------------------------------------------------
-    def save_pretrained(self, out: Path) -> None:
-        out.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        with atomic_path(out / WEIGHTS_NAME) as tmp:
-            save_file(state, str(tmp), metadata={"format": "cerevla.frr"})
-        with atomic_path(out / CONFIG_NAME) as tmp:
-            self.cfg.save(tmp)
-
-    @classmethod
-    def from_pretrained(cls, path: Path, device: str = "cpu") -> "FRRModel":
-        path = Path(path)
-        try:
-            model = cls(FRRConfig.load(path / CONFIG_NAME))
-            model.load_state_dict(load_file(str(path / WEIGHTS_NAME), device=device))
-        except SafetensorError as err:  # not an OSError / ValueError: the loaders' callers would miss it
-            raise ValueError(f"unreadable {WEIGHTS_NAME} ({err})") from None
-        return model.to(device).eval()

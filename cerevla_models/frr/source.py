@@ -1,4 +1,4 @@
-"""The trained FRR as a residual source of the tick step (`cerevla_data.execution.tick.ResidualSource`),
+"""The trained FRR as a residual source of the tick step (`cerevla_data.runtime.tick.ResidualSource`),
 found by the spec `frr:DIR` through the entry-point group `cerevla.residuals`.
 
 FRR reads what the robot has: joints and the grasp point from forward kinematics (and, with a
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs
 from cerevla_models.frr.inference import FRRResidual
 
 

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator
 
 import torch
 from tqdm import tqdm
@@ -14,6 +12,7 @@ from tqdm import tqdm
 from cerevla_models.frr.configuration_frr import FRRConfig, FRRTrainConfig
 from cerevla_models.frr.dataset import FRRData, compute_stats
 from cerevla_models.frr.modeling_frr import FRRModel
+from cerevla_models.pretrained import reproducible
 
 PAPER_PARAMS = 8.06e6  # the paper's whole CereVLA execution layer, for scale
 
@@ -38,20 +37,6 @@ class TrainResult:
 def count_params(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
-
-@contextmanager
-def reproducible(threads: int | None) -> Iterator[None]:
-    """Deterministic kernels and a fixed thread count (float reductions depend on the split),
-    restored afterwards so a library caller's settings survive."""
-    prev_det, prev_threads = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
-    torch.use_deterministic_algorithms(True)
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(prev_det)
-        torch.set_num_threads(prev_threads)
 
 
 def _lr_factor(step: int, tcfg: FRRTrainConfig) -> float:

@@ -8,30 +8,31 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cerevla_data.execution.future_rtc import apply_residual, handoff_inputs, right_aligned
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.execution.planning import register_model
+from cerevla_data.runtime.future_rtc import apply_residual, handoff_inputs, right_aligned
+from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.runtime.planning import register_model
 from cerevla_data.sim.tasks.base import PLACE
 from cerevla_models.handoff.configuration_handoff import HandoffConfig
-from cerevla_models.handoff.modeling_handoff import STAT_KEYS, HandoffModel
-from cerevla_models.small_models import load_pretrained, save_pretrained, standardize
+from cerevla_models.handoff.modeling_handoff import HandoffModel
+from cerevla_models.small_models import standardize
 
 
 class HandoffPredictor:
-    """For `cerevla_data.execution.future_rtc.FutureRTCPlanner`: the observation at the handoff."""
+    """For `cerevla_data.runtime.future_rtc.FutureRTCPlanner`: the observation at the handoff."""
 
     def __init__(self, model: HandoffModel, stats: dict[str, np.ndarray], path: str | None = None):
-        self.model, self.stats, self.path = model.eval(), stats, path
+        model.set_stats(stats)
+        self.model, self.stats, self.path = model.eval(), model.stats, path
         self.cfg = model.cfg
         self.max_delay, self.robot_type = self.cfg.max_delay, self.cfg.robot_type
 
     @classmethod
     def load(cls, path: str | Path) -> "HandoffPredictor":
-        model, _, stats = load_pretrained(path, HandoffConfig, HandoffModel, STAT_KEYS, "handoff")
-        return cls(model, stats, str(path))
+        model = HandoffModel.from_pretrained(path)
+        return cls(model, model.stats, str(path))
 
     def save(self, out: Path) -> None:
-        save_pretrained(out, self.model, self.cfg, self.stats)
+        self.model.save_pretrained(out)
 
     def predict(self, stale: RobotObs, committed: np.ndarray, delay: int):
         """(state, grasp point or None, object or None) at the handoff, from the stale

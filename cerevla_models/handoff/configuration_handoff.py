@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_data.sim.units import ROBOT_TYPE
+from cerevla_models.pretrained import PretrainedConfig
 
 
 @dataclass(frozen=True)
-class HandoffConfig:
+class HandoffConfig(PretrainedConfig):
+    type: ClassVar[str] = "handoff"
     state_dim: int = 6  # the SO-101's joints; LIBERO: EEF position, axis-angle, fingers (8)
     action_dim: int = 6  # goal positions; LIBERO: OSC deltas + gripper (7)
     delta_actions: bool = False  # the actions are increments (OSC), not goal positions

@@ -17,13 +17,14 @@ import polars as pl
 import torch
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.future_rtc import handoff_inputs, state_residual
+from cerevla_data.runtime.future_rtc import handoff_inputs, state_residual
 from cerevla_data.sim.backends import delta_actions_of_robot
 from cerevla_data.sim.tasks.base import PLACE
 from cerevla_models.dynamics.training import episode_pairs, matrices
 from cerevla_models.handoff.configuration_handoff import HandoffConfig
 from cerevla_models.handoff.modeling_handoff import HandoffModel
-from cerevla_models.small_models import FitConfig, FitResult, fit, spread, standardize
+from cerevla_models.pretrained import TrainConfig
+from cerevla_models.small_models import FitResult, fit, spread, standardize
 
 
 def state_groups(cfg: HandoffConfig) -> list[range]:
@@ -85,7 +86,7 @@ def prepare(frames: pl.DataFrame, cfg: HandoffConfig, path=None,
     return cfg, data
 
 
-def train(data: dict[str, np.ndarray], cfg: HandoffConfig, fit_cfg: FitConfig,
+def train(data: dict[str, np.ndarray], cfg: HandoffConfig, fit_cfg: TrainConfig,
           progress: bool = True) -> tuple[HandoffModel, dict[str, np.ndarray], FitResult]:
     stats = {"robot_mean": data["robot"].mean(0), "robot_std": spread(data["robot"]),
              "object_mean": data["objects"].mean(0), "object_std": spread(data["objects"]),

@@ -1,5 +1,5 @@
 """Any LeRobot policy folder as the frozen nominal policy of the tick step
-(`cerevla_data.execution.tick.ChunkSource`), on the twin and on the arm.
+(`cerevla_data.runtime.tick.ChunkSource`), on the twin and on the arm.
 
 `LeRobotChunkPolicy.from_pretrained(DIR)` loads the policy class named in DIR/config.json
 (`PreTrainedConfig.from_pretrained` -> `get_policy_class(cfg.type).from_pretrained`) and the saved
@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from cerevla_data.errors import InputError
-from cerevla_data.execution.observation import RobotObs
-from cerevla_data.sim.libero.env import ROBOT_TYPE as LIBERO_ROBOT_TYPE
+from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.sim.libero.suites import ROBOT_TYPE as LIBERO_ROBOT_TYPE
 from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY, ChunkPolicy
 from cerevla_data.sim.units import ROBOT_TYPE
 

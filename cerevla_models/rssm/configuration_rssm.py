@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass
-from pathlib import Path
+from typing import ClassVar
 
 from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_models.perception import VisualContext
+from cerevla_models.pretrained import PretrainedConfig, TrainConfig
 
 
 @dataclass
-class RSSMConfig(VisualContext):
+class RSSMConfig(VisualContext, PretrainedConfig):
+    type: ClassVar[str] = "rssm"
+    title: ClassVar[str] = "RSSM"
     # -- shapes (set from the frames table at training time) -------------------------------
     action_dim: int = 6  # SO-101: 5 arm joints + gripper, follower units
     robot_dim: int = 9  # robot state: joint positions (6) + grasp point (3, m)
@@ -68,32 +69,11 @@ class RSSMConfig(VisualContext):
     def action_feat_dim(self) -> int:
         return 2 * self.action_dim  # normalized target and normalized increment (a - q)
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "RSSMConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown RSSM config keys: {', '.join(sorted(unknown))}")
-        return cls(**d)
-
-    def save(self, path: Path) -> None:
-        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
-
-    @classmethod
-    def load(cls, path: Path) -> "RSSMConfig":
-        return cls.from_dict(json.loads(path.read_text()))
-
 
 @dataclass
-class RSSMTrainConfig:
+class RSSMTrainConfig(TrainConfig):
     steps: int = 1500
     batch_size: int = 32  # windows per step
     window: int = 32  # ticks per window (truncated BPTT; the belief starts at 0 in each window)
-    lr: float = 1e-3
     weight_decay: float = 1e-5
     grad_clip: float = 10.0
-    seed: int = 0
-    threads: int | None = 1  # torch intra-op threads while training (None: leave as is)

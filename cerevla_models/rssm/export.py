@@ -17,7 +17,8 @@ import torch
 
 from cerevla_data.errors import InputError
 from cerevla_models.onnx_runtime import check_source, save_graph, session, source_digest
-from cerevla_models.rssm.modeling_rssm import CONFIG_NAME, STATS_NAME, WEIGHTS_NAME, RSSMModel
+from cerevla_models.pretrained import CONFIG_NAME, STATS_NAME, WEIGHTS_NAME
+from cerevla_models.rssm.modeling_rssm import RSSMModel
 
 TICK_NAME, ADVANCE_NAME = "rssm_tick.onnx", "rssm_advance.onnx"
 TICK_IO = (("obs", "h", "q", "a_n", "a_s"), ("e", "z", "d_n", "d_s", "h_n", "h_s"))

@@ -20,25 +20,18 @@ in `model.safetensors`, the config in `config.json`: no pickle.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn import functional as F
 
-from cerevla_data.atomic import atomic_path, write_json
 from cerevla_data.errors import InputError
 from cerevla_models.perception import derived_features
+from cerevla_models.pretrained import PretrainedModel
 from cerevla_models.rssm.configuration_rssm import RSSMConfig
 
-WEIGHTS_NAME = "model.safetensors"
-CONFIG_NAME = "config.json"
-STATS_NAME = "normalization.json"
 STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std", "inc_mean", "inc_std",
              "drobot_mean", "drobot_std", "drel_mean", "drel_std")
 
@@ -94,7 +87,9 @@ def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_out))
 
 
-class RSSMModel(nn.Module):
+class RSSMModel(PretrainedModel, nn.Module):
+    config_class = RSSMConfig
+    stat_keys = STAT_KEYS
     def __init__(self, cfg: RSSMConfig):
         super().__init__()
         self.cfg = cfg
@@ -113,6 +108,9 @@ class RSSMModel(nn.Module):
     # -- normalization ------------------------------------------------------------------------
     def set_stats(self, stats: Mapping[str, np.ndarray]) -> None:
         self.stats = {k: torch.as_tensor(np.asarray(stats[k], np.float32)) for k in STAT_KEYS}
+
+    def get_stats(self) -> Mapping[str, torch.Tensor]:
+        return self.stats
 
     def norm_obs(self, obs: torch.Tensor) -> torch.Tensor:
         """Raw x_t -> the encoder's input: derived inputs added, continuous block normalized."""
@@ -169,32 +167,6 @@ class RSSMModel(nn.Module):
     def advance(self, h: torch.Tensor, e: torch.Tensor, z: torch.Tensor, q: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """h_{t+1} = GRU([e_t, z_t, a_t^exec], h_t) (eq:belief) for an executed action a (follower units)."""
         return self.step(h, e, z, self.action_features(a, q))
-
-    # -- persistence ----------------------------------------------------------------------------
-    def save_pretrained(self, out: Path) -> None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        with atomic_path(out / WEIGHTS_NAME) as tmp:
-            save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
-        with atomic_path(out / CONFIG_NAME) as tmp:
-            self.cfg.save(tmp)
-        write_json({k: [float(x) for x in v.numpy().ravel()] for k, v in self.stats.items()}, out / STATS_NAME)
-
-    @classmethod
-    def from_pretrained(cls, path: str | Path) -> "RSSMModel":
-        path = Path(path)
-        for name in (WEIGHTS_NAME, CONFIG_NAME, STATS_NAME):
-            if not (path / name).is_file():
-                raise InputError(path, f"not an RSSM checkpoint: missing {name}")
-        try:
-            cfg = RSSMConfig.load(path / CONFIG_NAME)
-            stats = json.loads((path / STATS_NAME).read_text())
-            model = cls(cfg)
-            model.load_state_dict(load_file(str(path / WEIGHTS_NAME)))
-            model.set_stats(stats)
-        except (ValueError, KeyError, RuntimeError, TypeError, json.JSONDecodeError, SafetensorError) as err:
-            raise InputError(path, f"unreadable RSSM checkpoint ({err.__class__.__name__}: {str(err)[:120]})") from None
-        return model.eval()
 
 
 def row_observation(cfg: RSSMConfig, row: Mapping[str, Any], a_prev: np.ndarray | None) -> np.ndarray:

@@ -22,7 +22,7 @@ import polars as pl
 import torch
 
 from cerevla_data.errors import InputError
-from cerevla_data.labels.h1 import column_matrix
+from cerevla_data.tables_io import column_matrix
 from cerevla_models.rssm.modeling_rssm import RSSMModel, row_observation
 from cerevla_models.rssm.training import build_inputs
 

@@ -13,9 +13,7 @@ in the basket; the distance test drops the in-basket-released ticks).
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 import polars as pl
@@ -24,10 +22,12 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from cerevla_data.errors import InputError
-from cerevla_data.labels.h1 import column_matrix, relations
+from cerevla_data.labels.h1 import relations
 from cerevla_data.sim.tasks.base import PLACE
-from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
+from cerevla_data.tables_io import column_matrix
 from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM
+from cerevla_models.pretrained import reproducible
+from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
 from cerevla_models.rssm.modeling_rssm import STAT_KEYS, RSSMModel, expand, observation, plan_window
 
 INPUTS = ("episode_index", "frame_index", "state", "eef_pos", "action", "action_nominal")
@@ -166,16 +166,6 @@ def compute_stats(data: RSSMData, cfg: RSSMConfig) -> dict[str, np.ndarray]:
 def count_params(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
-
-@contextlib.contextmanager
-def reproducible(threads: int | None) -> Iterator[None]:
-    before = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 @dataclass

@@ -14,14 +14,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from cerevla_data.sim.layout import Layout
 from cerevla_data.sim.libero.physics import ACTION_DIM, LiberoPhysics
+from cerevla_data.sim.libero.suites import ROBOT_TYPE
 from cerevla_data.sim.libero.task import LiberoTask
 from cerevla_data.sim.task_env import TaskEnv
 from cerevla_data.sim.twin import Observation
 
 ACTION_NAMES = ("x", "y", "z", "ax", "ay", "az", "gripper")  # OSC_POSE deltas + gripper
 STATE_NAMES = ("eef.x", "eef.y", "eef.z", "eef.ax", "eef.ay", "eef.az", "gripper.left", "gripper.right")
-ROBOT_TYPE = "panda"
 # Recorded camera name -> robosuite camera (the names LIBERO's datasets use, without the robot prefix).
 CAMERA_NAMES = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
 
@@ -88,9 +89,7 @@ class LiberoEnv(TaskEnv):
                            stage=t.stage(p), grasped=t.is_grasped(p), closure_error=closure)
 
     def dataset_layout(self):
-        """What `collect` records for LIBERO (`cerevla_data.collect.writer.Layout`)."""
-        from cerevla_data.collect.writer import Layout
-
+        """What `collect` records for LIBERO (`cerevla_data.sim.layout.Layout`)."""
         return Layout(fps=self.fps, robot_type=ROBOT_TYPE, action_names=ACTION_NAMES, state_names=STATE_NAMES,
                       env_state_names=("object.x", "object.y", "object.z", "goal.x", "goal.y", "goal.z"),
                       closure=True, perception=False, cameras=self.cameras,
@@ -100,14 +99,3 @@ class LiberoEnv(TaskEnv):
         """This tick's frames as LIBERO's LeRobot datasets store them: robosuite's bottom-up buffer
         turned 180 degrees (what LeRobot's `LiberoProcessorStep` hands a policy)."""
         return {cam: self.physics.render(CAMERA_NAMES[cam])[:, ::-1].copy() for cam in self.cameras}
-
-    def parts(self):
-        """Expert, nominal stand-in, view and safety layer of this env (`cerevla_data.sim.backends`)."""
-        from cerevla_data.execution.safety import SafetyLayer
-        from cerevla_data.sim.backends import EnvParts
-        from cerevla_data.sim.libero.policies import LiberoExpert, LiberoNominal
-        from cerevla_data.sim.libero.view import LiberoView
-
-        low = np.full(ACTION_DIM, self.action_low)
-        return EnvParts(LiberoExpert(self), LiberoNominal(self), LiberoView(self),
-                        SafetyLayer.for_deltas(low, -low))

@@ -15,15 +15,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.libero.env import LiberoEnv, quat_to_axisangle
 from cerevla_data.sim.libero.geometry import collision_geoms, own_surface
 from cerevla_data.sim.libero.goals import PLACE_KINDS
 from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
 from cerevla_data.sim.libero.skills import Pose, View, plan, rotvec
 from cerevla_data.sim.policies.base import CHUNK, ChunkPolicy
+from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig
 from cerevla_data.sim.policies.nominal import NominalConfig, StaleEstimate
-from cerevla_data.sim.residual import NoisyExpertConfig
 
 GRIP_RATE = 0.25  # gripper command per tick (robosuite: 0.01 per 2 ms substep)
 K_POS = 12.0  # 1/m: action per metre of position error

@@ -15,6 +15,7 @@ from pathlib import Path
 # Episode step caps as LIBERO's evaluation uses them (LeRobot's LIBERO env: max steps per suite).
 STEP_CAPS = {"libero_goal": 300, "libero_10": 520}
 SUITES = tuple(STEP_CAPS)
+ROBOT_TYPE = "panda"  # the LeRobot robot type of LIBERO's datasets
 # Tasks the scripted expert covers (its success over the 50 init states: benchmarks/libero_success.py,
 # figures in benchmarks/README.md). The others load, step, restore and label; the expert does not solve them.
 COVERED = tuple(f"libero_goal/{t}" for t in (

@@ -1,4 +1,4 @@
-"""The robot's view of a LIBERO env, as `RobotObs` (`cerevla_data.execution.observation`).
+"""The robot's view of a LIBERO env, as `RobotObs` (`cerevla_data.runtime.observation`).
 
 `state` is LIBERO's robot state as LeRobot's LIBERO processor builds it (EEF position, EEF
 axis-angle, finger joints: 8 values); `env_state` the active subgoal's object and goal points
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.libero.policies import view
 from cerevla_data.sim.twin import Observation
 

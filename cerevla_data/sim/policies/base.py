@@ -6,14 +6,14 @@ import abc
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs
 
 CHUNK = 50  # actions per chunk, as the paper's VLAs
 REPLAN_EVERY = 5  # R: ticks between nominal queries (the paper's replan interval)
 
 
 class ChunkPolicy(abc.ABC):
-    """A `cerevla_data.execution.tick.ChunkSource` on the twin."""
+    """A `cerevla_data.runtime.tick.ChunkSource` on the twin."""
 
     name: str
     replan_every: int  # R: ticks between chunks (1 = closed loop)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.policies.base import ChunkPolicy
 from cerevla_data.sim.policies.planner import Planner, PlannerConfig
 from cerevla_data.sim.twin import Twin

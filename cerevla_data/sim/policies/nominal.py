@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cerevla_data.execution.observation import RobotObs
+from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.policies.base import REPLAN_EVERY, ChunkPolicy
 from cerevla_data.sim.policies.planner import Planner, PlannerConfig
 from cerevla_data.sim.twin import Twin

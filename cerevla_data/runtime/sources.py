@@ -1,0 +1,58 @@
+"""Residual sources by spec: `noisy_expert` (the twin's named stand-in) or `KIND:ARG` from a
+package that declares a factory in the entry-point group `cerevla.residuals` (cerevla_models
+declares `frr`, so `frr:DIR` loads a `cerevla-models train-frr` checkpoint without this package
+importing cerevla_models); and the consequence layer of a governed mode, from the group
+`cerevla.evaluators` (cerevla_deploy declares `h5`)."""
+
+from __future__ import annotations
+
+from importlib.metadata import entry_points
+
+from cerevla_data.errors import InputError
+from cerevla_data.runtime.tick import ResidualSource
+
+RESIDUAL_GROUP = "cerevla.residuals"
+EVALUATOR_GROUP = "cerevla.evaluators"  # who builds the consequence layer of a governed mode
+STAND_IN = "noisy_expert"
+
+
+def make_residual(spec: str, expert=None, **options) -> ResidualSource:
+    """A residual source from its spec; the stand-in needs the twin's `Expert`. `options` go to
+    the factory of a plugin (e.g. `device=` for FRR)."""
+    kind, _, arg = spec.partition(":")
+    if kind == STAND_IN:
+        if arg or expert is None:
+            raise InputError(None, f"residual {spec!r}: the stand-in takes no argument and needs the twin's expert")
+        from cerevla_data.sim.policies.noisy_expert import NoisyExpertResidual
+
+        return NoisyExpertResidual(expert)
+    factories = [ep for ep in entry_points(group=RESIDUAL_GROUP, name=kind)]
+    if not factories:
+        raise InputError(None, f"unknown residual {spec!r}; known: {STAND_IN}, frr:DIR")
+    try:
+        factory = factories[0].load()
+    except ImportError as err:  # e.g. frr on a core install without torch
+        raise InputError(None, f"residual {spec!r} needs the models extra (pip install -e .[models]): {err}") from None
+    return factory(arg, **options)
+
+
+def describe(source: ResidualSource | None) -> dict | None:
+    """What a dataset's metadata and a table record about the residual that ran."""
+    if source is None:
+        return None
+    if hasattr(source, "describe"):
+        return source.describe()
+    return {"source": getattr(source, "spec", source.name), "stand_in": bool(getattr(source, "stand_in", False))}
+
+
+def governed_evaluator(h5: str, thresholds: str | None, mode: str, perception: str, task: str):
+    """(evaluator, description): the consequence layer of a governed mode's episodes (a governed
+    collection, a calibration), from the package that declares it (cerevla_data cannot import it)."""
+    found = list(entry_points(group=EVALUATOR_GROUP, name="h5"))
+    if not found:
+        raise InputError(None, "a governed mode needs the deploy extra (pip install -e .[deploy])")
+    try:
+        factory = found[0].load()
+    except ImportError as err:
+        raise InputError(None, f"a governed mode needs the models and deploy extras: {err}") from None
+    return factory(h5, thresholds, mode, perception, task)

@@ -1,0 +1,49 @@
+"""The model sources of a `DeployConfig`: the nominal chunk (every R ticks) and the residual.
+
+Nominal (`--policy.type`): the twin's `ScriptedNominal` (the VLA stand-in), its `Expert`
+(privileged reference), or any LeRobot policy folder (`cerevla_models.nominal.LeRobotChunkPolicy`).
+Residual (`--residual.type`): a trained FRR (`frr:DIR`, found through an entry point) or the
+twin's named stand-in `NoisyExpertResidual`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cerevla_data.errors import InputError
+
+
+def make_nominal(cfg, robot) -> Any:
+    """The nominal chunk source of a `DeployConfig` (its `policy` section)."""
+    p = cfg.policy
+    if p.type in ("scripted", "expert"):
+        if not getattr(robot, "is_sim", False):
+            raise InputError(None, f"--policy.type={p.type} drives the twin only; give --policy.path=DIR on a real robot")
+        from cerevla_data.sim.policies import Expert, NominalConfig, ScriptedNominal
+
+        if p.type == "expert":
+            return Expert(robot.twin)
+        return ScriptedNominal(robot.twin, NominalConfig(replan_every=p.replan_every, imperfection=p.imperfection))
+    from cerevla_models.nominal import LeRobotChunkPolicy
+
+    task = p.task
+    if task is None:
+        task = robot.twin.task.instruction if getattr(robot, "is_sim", False) else ""
+    return LeRobotChunkPolicy.from_pretrained(p.path, p.replan_every, task, p.device, p.use_amp)
+
+
+def make_residual(cfg, robot, nominal=None) -> Any | None:
+    """The residual source of a `DeployConfig` (its `residual` section), or None when the mode has
+    none. The stand-in shares the expert when the nominal is one."""
+    from cerevla_data.runtime.sources import make_residual as from_spec
+
+    if not cfg.execution_mode.residual:
+        return None
+    r = cfg.residual
+    if r.type == "noisy_expert":
+        from cerevla_data.sim.policies import Expert
+        from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig, NoisyExpertResidual
+
+        expert = nominal if isinstance(nominal, Expert) else Expert(robot.twin)
+        return NoisyExpertResidual(expert, NoisyExpertConfig(r.bias_std, r.noise_std, r.max_delta, r.alpha))
+    return from_spec(f"{r.type}:{r.path}", device=r.device)
