@@ -1,13 +1,13 @@
 """The error model beside the rendered estimator it stands in for, on held-out episodes.
 
     LP_NUM_THREADS=1 python benchmarks/bench_error_model.py --model em.json \
-        [--episodes 20 --seed 1000 --speed-ticks 150] [--modes expert,base,frr --residual noisy_expert]
-        [--h5 H5 --thresholds FILE] [--json]
+        [--episodes 20 --seed 1000 --speed-ticks 150] [--modes expert,base,frr --residual.type=noisy_expert]
+        [--h5 H5 --governor.thresholds FILE] [--json]
 
 `em.json` comes from `cerevla-data calibrate-error-model`; the seeds here must be disjoint from
 its calibration seeds (checked).
 - Side by side, per tick on the same states: episodes under each of --modes (default `expert`,
-  `base` and `frr` with the `noisy_expert` stand-in; the learned ones with `--residual frr:DIR`,
+  `base` and `frr` with the `noisy_expert` stand-in; the learned ones with `--residual.type=frr --residual.path=DIR`,
   the governed ones with `--h5`) on seeds S..S+N-1, driven by the rendered estimator (TwinView's
   `estimator` source, 320x240); on every tick `TwinView(twin, "error_model:FILE")` perceives
   the same state. For each source against the simulator's truth: median / p95 3-D error of
@@ -171,7 +171,7 @@ def main() -> None:
                                                                      "closed loop too)")
     ap.add_argument("--residual", default=RESIDUAL, help="residual of the frr modes (frr:DIR, or the stand-in)")
     ap.add_argument("--h5", help="H5 governing the governed modes")
-    ap.add_argument("--thresholds", help="the governed modes' thresholds")
+    ap.add_argument("--governor.thresholds", help="the governed modes' thresholds")
     ap.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
     args = ap.parse_args()
     t0 = time.perf_counter()

@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--modes", default="base,frr")
     ap.add_argument("--seed", type=int, default=100)
     args = ap.parse_args()
-    common = ["--perception", "truth", "--residual", "noisy_expert", "--seed", str(args.seed)]
+    common = ["--perception.source", "truth", "--residual.type=noisy_expert", "--seed", str(args.seed)]
     out: dict = {"episodes": args.episodes, "workers": args.workers, "modes": args.modes}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

@@ -41,7 +41,7 @@ from cerevla_data.labels.replay import FULLPHYSICS, LabelConfig, Replayer, Rollo
 from cerevla_data.sim.physics import STATE_SPEC
 
 CACHE = Path(tempfile.gettempdir()) / "cerevla-bench" / "frr24"
-COLLECT = ["collect", "--task", "so101_orange_basket", "--mode", "frr", "--residual", "noisy_expert", "--perception", "truth",
+COLLECT = ["collect", "--task", "so101_orange_basket", "--mode", "frr", "--residual.type=noisy_expert", "--perception.source", "truth",
            "--episodes", "24", "--seed", "0"]  # a kernel benchmark: the fast state-only stand-ins, named
 
 

@@ -1,7 +1,7 @@
 """The governed twin loop paced at 30 Hz with the full learned stack, over >= 3,000 ticks.
 
-    python benchmarks/bench_realtime.py --frr FRR_DIR --h5 DIR/h5.json [--h1 rssm:RSSM_DIR] \
-        [--perception error_model:FILE] [--ticks 3000] [--seed 0] [--mode cerevla]
+    python benchmarks/bench_realtime.py --frr FRR_DIR --h5 DIR/h5.json [--governor.h1 rssm:RSSM_DIR] \
+        [--perception.source error_model:FILE] [--ticks 3000] [--seed 0] [--mode cerevla]
 
 Runs `cerevla-deploy run --robot.type=sim --realtime=true` (the real command, in this process)
 on consecutive seeds until the ticks add up to `--ticks`, then reports over all of them the
@@ -24,7 +24,7 @@ from cerevla_deploy.control.cli import main as deploy
 
 def run(args: argparse.Namespace, realtime: bool, seed: int, max_ticks: int, log_dir: Path) -> dict:
     name = f"{'rt' if realtime else 'free'}_{seed}"
-    argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--robot.perception={args.perception}",
+    argv = ["run", "--robot.type=sim", f"--seed={seed}", f"--perception.config={args.perception}",
             f"--mode={args.mode}", "--residual.type=frr", f"--residual.path={args.frr}", f"--h5={args.h5}",
             f"--realtime={'true' if realtime else 'false'}", f"--max_ticks={max_ticks}", f"--log.dir={log_dir}",
             f"--log.name={name}"]
@@ -55,8 +55,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frr", required=True, help="FRR folder (exported: frr.onnx beside the weights)")
     p.add_argument("--h5", required=True, help="h5.json fitted with the H1 given")
-    p.add_argument("--h1", help="H1 provider (rssm:DIR); default: the H5 artifact's")
-    p.add_argument("--perception", default="estimator", help="estimator | error_model:FILE | truth")
+    p.add_argument("--governor.h1", help="H1 provider (rssm:DIR); default: the H5 artifact's")
+    p.add_argument("--perception.source", default="estimator", help="estimator | error_model:FILE | truth")
     p.add_argument("--mode", default="cerevla")
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--seed", type=int, default=0)

@@ -2,7 +2,7 @@
 
     python benchmarks/frr_correction_error.py FRAMES.parquet [FRAMES.parquet ...]
 
-On held-out frames collected under an FRR mode (`collect --mode frr_mod --residual frr:DIR`, which
+On held-out frames collected under an FRR mode (`collect --mode frr_mod --residual.type=frr --residual.path=DIR`, which
 records the expert's chunk as FRR's target), per tick: the nominal's error ||a_N - e_0||, the
 native action's ||a_S - e_0|| (e_0 the expert's action for the same tick, follower units over the
 six joints), and whether FRR moved the action toward the expert. Per stage (as perceived) and

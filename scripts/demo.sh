@@ -23,17 +23,17 @@ cerevla-data convert "$SAMPLE" --out "$OUT/sample.parquet"
 [ -f "$OUT/frr/model.safetensors" ] || cerevla-models train-frr "$OUT/sample.parquet" --out "$OUT/frr" --steps 400
 for stage in "source 1000 10" "thresholds 2000 6"; do
   set -- $stage
-  [ -f "$OUT/$1/meta/cerevla.json" ] || cerevla-data collect --mode frr_mod --residual "frr:$OUT/frr" --perception "$P" \
+  [ -f "$OUT/$1/meta/cerevla.json" ] || cerevla-data collect --mode frr_mod --residual.type=frr --residual.path="$OUT/frr" --perception.source "$P" \
       --episodes "$3" --seed "$2" --out "$OUT/$1"
   [ -f "$OUT/$1_labels.parquet" ] || cerevla-data label "$OUT/$1" --out "$OUT/$1_labels.parquet" --audit 5
 done
 cerevla-models fit-h5 "$OUT/source_labels.parquet" --out "$OUT/h5" --folds 3
 cerevla-models choose-thresholds "$OUT/thresholds_labels.parquet" --h5 "$OUT/h5/h5.json" --min_br 0.9 \
     --out "$OUT/thresholds.json"
-cerevla-deploy run --robot.type=sim --robot.seed=3 --robot.perception="$P" --mode=cerevla --residual.type=frr \
+cerevla-deploy run --robot.type=sim --seed=3 --perception.source="$P" --mode=cerevla --residual.type=frr \
     --residual.path="$OUT/frr" --h5="$OUT/h5/h5.json" --governor.thresholds="$OUT/thresholds.json" --realtime=false \
     --log.dir="$OUT/runs"
-cerevla-eval --modes base,frr_mod,h5_only,cerevla --residual "frr:$OUT/frr" --perception "$P" --episodes 12 --seed 100 \
-    --h5 "$OUT/h5/h5.json" --thresholds "$OUT/thresholds.json" --workers 2 --out "$OUT/eval"
+cerevla-eval --modes base,frr_mod,h5_only,cerevla --residual.type=frr --residual.path="$OUT/frr" --perception.source "$P" --episodes 12 --seed 100 \
+    --h5 "$OUT/h5/h5.json" --governor.thresholds "$OUT/thresholds.json" --workers 2 --out "$OUT/eval"
 echo "demo outputs in $OUT: error_model.json, frr/, *_labels.parquet, h5/h5.json, thresholds.json, runs/*.mcap +" \
      "summaries, eval/ (report.md, plots)"

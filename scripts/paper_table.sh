@@ -52,8 +52,8 @@ for kv in "${defaults[@]}"; do
   name=${kv%%=*}
   [ -n "${!name:-}" ] || declare "$kv"
 done
-# Where the evaluations run (cerevla-eval --executor): local (a process pool of WORKERS) or ray (ADDRESS: a
-# cluster; empty: a local Ray with WORKERS CPUs). The tables are the same either way.
+# Where the episodes run (collect, calibrate-error-model and cerevla-eval --executor): local (a process pool of
+# WORKERS) or ray (ADDRESS: a cluster; empty: a local Ray with WORKERS CPUs). Every output is the same either way.
 EXECUTOR=${EXECUTOR:-local} ADDRESS=${ADDRESS:-}
 RUN_ON=(--workers "$WORKERS" --executor "$EXECUTOR" ${ADDRESS:+--address "$ADDRESS"})
 MODES=${MODES:-base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,base@2,future_rtc@2,base@4,future_rtc@4,rtc@2,h1_only,h5_only,h1_h5,cerevla}
@@ -72,7 +72,8 @@ log "sizes: error model $N_EM, FRR training $N_TRAIN, RSSM $N_RSSM, source $N_SR
 q() { "$@" --json > "$OUT/.last.json" || { log "failed: $*"; exit 1; }; }  # a stage's JSON summary
 
 # 1. the estimator's error model, measured on rendered frames
-[ -f "$OUT/error_model.json" ] || q cerevla-data calibrate-error-model --episodes "$N_EM" --seed "$S_EM" --out "$OUT/error_model.json"
+[ -f "$OUT/error_model.json" ] || q cerevla-data calibrate-error-model --episodes "$N_EM" --seed "$S_EM" \
+  --out "$OUT/error_model.json" "${RUN_ON[@]}"
 PERCEPTION="error_model:$OUT/error_model.json"
 log "perception: $PERCEPTION (a calibrated stand-in for the rendered estimator; see benchmarks/bench_error_model.py)"
 
@@ -80,11 +81,12 @@ collect() {  # NAME MODE SEED N [extra]
   local name=$1 mode=$2 seed=$3 n=$4; shift 4
   [ -f "$OUT/$name/meta/cerevla.json" ] && [ -f "$OUT/$name.parquet" ] && return
   rm -rf "$OUT/$name"
-  q cerevla-data collect --mode "$mode" --episodes "$n" --seed "$seed" --perception "$PERCEPTION" --out "$OUT/$name" "$@"
+  q cerevla-data collect --mode "$mode" --episodes "$n" --seed "$seed" --perception.source "$PERCEPTION" --out "$OUT/$name" \
+    "${RUN_ON[@]}" "$@"
   q cerevla-data convert "$OUT/$name" --out "$OUT/$name.parquet"
 }
 label() {  # FRAMES OUT H1
-  [ -f "$OUT/$2.parquet" ] || q cerevla-data label "$OUT/$1.parquet" --out "$OUT/$2.parquet" --h1 "$3"
+  [ -f "$OUT/$2.parquet" ] || q cerevla-data label "$OUT/$1.parquet" --out "$OUT/$2.parquet" --governor.h1 "$3"
 }
 fit() { [ -f "$OUT/$2/h5.json" ] || q cerevla-models fit-h5 "$OUT/$1.parquet" --out "$OUT/$2" --folds "$FOLDS"; }  # FOLDS=0: no CV report
 
@@ -92,13 +94,13 @@ fit() { [ -f "$OUT/$2/h5.json" ] || q cerevla-models fit-h5 "$OUT/$1.parquet" --
 collect train base "$S_TRAIN" "$N_TRAIN"
 [ -f "$OUT/frr/model.safetensors" ] || q cerevla-models train-frr "$OUT/train.parquet" --out "$OUT/frr" --steps "$FRR_STEPS"
 q cerevla-models export "$OUT/frr"
-FRR="frr:$OUT/frr"
+FRR=(--residual.type=frr --residual.path="$OUT/frr")
 # the peers' learned pieces, on the same nominal episodes
 [ -f "$OUT/dynamics/model.safetensors" ] || q cerevla-models train-dynamics "$OUT/train.parquet" --out "$OUT/dynamics" --steps "$PEER_STEPS"
 [ -f "$OUT/handoff/model.safetensors" ] || q cerevla-models train-handoff "$OUT/train.parquet" --out "$OUT/handoff" --steps "$PEER_STEPS"
 
 # 3. the learned H1 on its own seeds: the RSSM learns the consequences of corrected actions
-collect rssm_train frr_mod "$S_RSSM" "$N_RSSM" --residual "$FRR"
+collect rssm_train frr_mod "$S_RSSM" "$N_RSSM" "${FRR[@]}"
 [ -f "$OUT/rssm/model.safetensors" ] || q cerevla-models train-rssm "$OUT/rssm_train.parquet" --out "$OUT/rssm" --steps "$RSSM_STEPS"
 q cerevla-models export "$OUT/rssm"
 RSSM="rssm:$OUT/rssm"
@@ -106,8 +108,8 @@ log "H1: $RSSM (learned); the geometric H1 runs as its own Table II row"
 
 # 4-5. the label loop: round 0 under frr_mod, round r under cerevla governed by round r - 1
 tune() {  # THRESHOLDS_IN OUT_DIR SEED H5 H1 ROWS
-  [ -f "$OUT/$2/thresholds.json" ] || q cerevla-eval tune --thresholds "$OUT/$1" --out "$OUT/$2" --seed "$3" \
-      --episodes "$N_TUNE" --h5 "$OUT/$4" --h1 "$5" --modes "$6" --residual "$FRR" --perception "$PERCEPTION" \
+  [ -f "$OUT/$2/thresholds.json" ] || q cerevla-eval tune --governor.thresholds "$OUT/$1" --out "$OUT/$2" --seed "$3" \
+      --episodes "$N_TUNE" --h5 "$OUT/$4" --governor.h1 "$5" --modes "$6" "${FRR[@]}" --perception.source "$PERCEPTION" \
       "${RUN_ON[@]}" --resume
 }
 ROWS=h1_only,h5_only,h1_h5,cerevla
@@ -116,10 +118,10 @@ THRESHOLDS=()
 for r in $(seq 0 "$ROUNDS"); do
   off=$(( 1000 * r ))
   if [ "$r" = 0 ]; then mode=frr_mod; else mode=cerevla; fi
-  collect "source_r$r" "$mode" $(( S_SRC + off )) "$N_SRC" --residual "$FRR" "${GOVERN[@]}"
+  collect "source_r$r" "$mode" $(( S_SRC + off )) "$N_SRC" "${FRR[@]}" "${GOVERN[@]}"
   label "source_r$r" "source_r${r}_labels" "$RSSM"
   fit "source_r${r}_labels" "h5_r$r"
-  collect "thresholds_r$r" "$mode" $(( S_THR + off )) "$N_THR" --residual "$FRR" "${GOVERN[@]}"
+  collect "thresholds_r$r" "$mode" $(( S_THR + off )) "$N_THR" "${FRR[@]}" "${GOVERN[@]}"
   label "thresholds_r$r" "thresholds_r${r}_labels" "$RSSM"
   [ -f "$OUT/thresholds_r$r.json" ] || q cerevla-models choose-thresholds "$OUT/thresholds_r${r}_labels.parquet" \
       --h5 "$OUT/h5_r$r/h5.json" --min_br 0.9 --rows "$ROWS" --out "$OUT/thresholds_r$r.json"
@@ -129,7 +131,7 @@ for r in $(seq 0 "$ROUNDS"); do
     thr="tune_r$r/thresholds.json"
   fi
   log "round $r ($mode): H5 $OUT/h5_r$r, thresholds $OUT/$thr"
-  GOVERN=(--h5 "$OUT/h5_r$r" --thresholds "$OUT/$thr")
+  GOVERN=(--h5 "$OUT/h5_r$r" --governor.thresholds "$OUT/$thr")
   THRESHOLDS[$r]="$OUT/$thr"
   last=$r
 done
@@ -144,24 +146,24 @@ label "thresholds_r$last" "thresholds_geometric_labels" geometric
 tune thresholds_geometric.json tune_geometric $(( S_TUNE + 1000 * last )) h5_geometric/h5.json geometric h1_only
 
 # 7. local metrics on other episodes of the policy as it is evaluated: cerevla with the last round's H5
-collect local cerevla "$S_LOCAL" "$N_LOCAL" --residual "$FRR" "${GOVERN[@]}"
+collect local cerevla "$S_LOCAL" "$N_LOCAL" "${FRR[@]}" "${GOVERN[@]}"
 label local local_labels "$RSSM"
 label local local_geometric_labels geometric
 
 # 8. the paired evaluation, the H1-geometric row beside it, 9. the stand-in ablation on the same seeds
-EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception "$PERCEPTION" "${RUN_ON[@]}" --resume)  # a rerun continues
-cerevla-eval --modes h1_only --residual "$FRR" --h5 "$OUT/h5_geometric/h5.json" --h1 geometric \
-  --thresholds "$OUT/tune_geometric/thresholds.json" --labels "$OUT/local_geometric_labels.parquet" \
+EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception.source "$PERCEPTION" "${RUN_ON[@]}" --resume)  # a rerun continues
+cerevla-eval --modes h1_only "${FRR[@]}" --h5 "$OUT/h5_geometric/h5.json" --governor.h1 geometric \
+  --governor.thresholds "$OUT/tune_geometric/thresholds.json" --labels "$OUT/local_geometric_labels.parquet" \
   "${EVAL[@]}" --out "$OUT/report_h1_geometric" --json > "$OUT/summary_h1_geometric.json" || { log "failed: H1 geometric"; exit 1; }
 for r in $(seq 0 $(( last - 1 ))); do  # what each round changed, in closed loop: the earlier rounds' governor
-  q cerevla-eval --modes cerevla --residual "$FRR" --h5 "$OUT/h5_r$r/h5.json" --thresholds "${THRESHOLDS[$r]}" \
+  q cerevla-eval --modes cerevla "${FRR[@]}" --h5 "$OUT/h5_r$r/h5.json" --governor.thresholds "${THRESHOLDS[$r]}" \
     "${EVAL[@]}" --out "$OUT/report_r$r"
 done
 if [ "$STANDIN" = 1 ]; then
-  q cerevla-eval --modes base,frr,cerevla --residual noisy_expert --h5 "$H5" --thresholds "$THR" "${EVAL[@]}" \
+  q cerevla-eval --modes base,frr,cerevla --residual.type=noisy_expert --h5 "$H5" --governor.thresholds "$THR" "${EVAL[@]}" \
     --out "$OUT/report_standin"
 fi
-cerevla-eval --modes "$MODES" --residual "$FRR" --h5 "$H5" --thresholds "$THR" --labels "$OUT/local_labels.parquet" \
+cerevla-eval --modes "$MODES" "${FRR[@]}" --h5 "$H5" --governor.thresholds "$THR" --labels "$OUT/local_labels.parquet" \
   --vla_corrector.dynamics "$OUT/dynamics" --future_rtc.handoff "$OUT/handoff" \
   "${EVAL[@]}" --out "$OUT/report" --json > "$OUT/summary_main.json" || { log "failed: evaluation"; exit 1; }
 log "report: $OUT/report/report.md (H1 geometric: $OUT/report_h1_geometric/report.md)"

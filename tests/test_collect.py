@@ -33,7 +33,7 @@ SEED, EPISODES, MODE = 1, 2, "frr"
 
 
 def _collect(out: Path, *extra: str, episodes: int = EPISODES) -> dict:
-    argv = ["collect", "--mode", MODE, "--residual", "noisy_expert", "--perception", "truth", "--episodes", str(episodes), "--seed", str(SEED),
+    argv = ["collect", "--mode", MODE, "--residual.type=noisy_expert", "--perception.source", "truth", "--episodes", str(episodes), "--seed", str(SEED),
             "--out", str(out), "--json"]
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
@@ -173,11 +173,11 @@ def test_resume_cleans_up_after_a_kill(collected, tmp_path):
 @pytest.mark.parametrize("argv, problem", [
     (["--mode", "teleop"], "unknown --mode 'teleop'"),
     (["--mode", "frr", "--task", "libero_10"], "unknown --task 'libero_10'"),
-    (["--mode", "frr", "--residual", "noisy_expert", "--episodes", "0"], "must be >= 1"),
-    (["--mode", "frr"], "needs --residual"),  # the stand-in only ever runs by name
+    (["--mode", "frr", "--residual.type=noisy_expert", "--episodes", "0"], "must be >= 1"),
+    (["--mode", "frr"], "needs a residual"),  # the stand-in only ever runs by name
     (["--mode", "vla_corrector"], "unknown --mode 'vla_corrector'"),  # the peers' runs are evaluations
-    (["--mode", "cerevla", "--residual", "noisy_expert"], "needs --h5"),  # a governed collection needs its H5
-    (["--mode", "frr", "--residual", "frr:/nonexistent"], "no such FRR checkpoint folder"),
+    (["--mode", "cerevla", "--residual.type=noisy_expert"], "needs --h5"),  # a governed collection needs its H5
+    (["--mode", "frr", "--residual.type=frr", "--residual.path=/nonexistent"], "no such FRR checkpoint folder"),
 ])
 def test_bad_arguments_are_one_line(argv, problem, tmp_path, capsys):
     rc, _, stderr = run_cli(["collect", "--episodes", "1", "--out", str(tmp_path / "ds"), *argv], capsys)

@@ -44,7 +44,7 @@ def h5_path(tmp_path_factory) -> Path:
 
 
 def test_run_cerevla_on_the_twin_end_to_end(tmp_path, h5_path, capsys):
-    argv = ["run", "--robot.type=sim", "--robot.seed=2", "--mode=cerevla", "--residual.type=noisy_expert",
+    argv = ["run", "--robot.type=sim", "--seed=2", "--mode=cerevla", "--residual.type=noisy_expert",
             f"--h5={h5_path}", "--realtime=false",
             "--max_ticks=90", f"--log.dir={tmp_path}", "--log.name=twin", "--json"]
     assert main(argv) == 0
@@ -88,8 +88,8 @@ def test_base_and_frr_reproduce_the_rollout_runner(tmp_path, capsys):
     runner = Runner(Twin(), "noisy_expert")
     for mode, seed in (("base", 1), ("frr", 2)):
         ref = runner.run(seed, mode)
-        argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--mode={mode}", "--realtime=false",
-                "--robot.perception=truth",
+        argv = ["run", "--robot.type=sim", f"--seed={seed}", f"--mode={mode}", "--realtime=false",
+                "--perception.source=truth",
                 "--residual.type=noisy_expert",
                 "--max_ticks=600", f"--log.dir={tmp_path}", "--json"]
         assert main(argv) == 0
@@ -193,7 +193,7 @@ def test_pacing_monotonic_deadlines_and_overruns():
 
 
 def test_realtime_on_the_twin_is_never_faster_than_fps(tmp_path, capsys):
-    argv = ["run", "--robot.type=sim", "--robot.perception=truth", "--mode=base", "--fps=60", "--max_ticks=30",
+    argv = ["run", "--robot.type=sim", "--perception.source=truth", "--mode=base", "--fps=60", "--max_ticks=30",
             f"--log.dir={tmp_path}", "--json"]
     assert main(argv) == 0
     s = _last_json(capsys)
@@ -293,18 +293,17 @@ def test_frr_residual_checkpoint_on_the_twin(tmp_path, h5_path, frr_checkpoint, 
 
 
 def test_governor_thresholds_file_and_explicit_flags(tmp_path):
-    from cerevla_deploy.control.cli import governor_config
-    from cerevla_deploy.control.configuration_deploy import GovernorSection
+    from cerevla_data.config.sections import GovernorSection
+    from cerevla_data.errors import InputError
+    from cerevla_models.consequence.thresholds import governor_config
 
     f = tmp_path / "thresholds.json"
     f.write_text(json.dumps({"governor": {"tau1": 0.5, "tauK": -0.2, "delta": 0.003, "d_min": 0.1}}))
-    cfg = governor_config(GovernorSection(tau1=9.0, thresholds=str(f)), explicit={"governor.tau1"})
+    cfg = governor_config(GovernorSection(tau1=9.0, thresholds=str(f)))
     assert (cfg.tau1, cfg.tauK, cfg.delta, cfg.d_min) == (9.0, -0.2, 0.003, 0.1)
     f.write_text("[1, 2]")
-    from cerevla_data.errors import InputError
-
     with pytest.raises(InputError):
-        governor_config(GovernorSection(thresholds=str(f)), explicit=set())
+        governor_config(GovernorSection(thresholds=str(f)))
 
 
 def test_sigint_on_a_real_time_run_stops_safely(tmp_path):
@@ -315,7 +314,7 @@ def test_sigint_on_a_real_time_run_stops_safely(tmp_path):
     import sys
     import time
 
-    cmd = [sys.executable, "-m", "cerevla_deploy.control.cli", "run", "--robot.type=sim", "--robot.perception=truth", "--mode=base",
+    cmd = [sys.executable, "-m", "cerevla_deploy.control.cli", "run", "--robot.type=sim", "--perception.source=truth", "--mode=base",
            "--max_ticks=100000",
            "--robot.stop_on_success=false", f"--log.dir={tmp_path}", "--log.name=sig", "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -12,16 +12,17 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from cerevla_deploy.evaluation.evaluate import build, handle
+from cerevla_data.config.parse import parse
+from cerevla_deploy.evaluation.evaluate import EvaluateConfig, handle
 
 pytestmark = pytest.mark.slow
 TIMING = ("overhead_ms", "overhead_p50_ms")  # measured wall time: the only columns that may differ
 
 
 def _eval(out: Path, *extra: str) -> tuple[dict, pl.DataFrame]:
-    argv = ["--modes", "base,frr", "--residual", "noisy_expert", "--perception", "truth", "--episodes", "3",
+    argv = ["--modes", "base,frr", "--residual.type=noisy_expert", "--perception.source", "truth", "--episodes", "3",
             "--seed", "20", "--out", str(out), "--json", *extra]
-    summary = handle(build().parse_args(argv))
+    summary = handle(parse(EvaluateConfig, argv, "cerevla-eval"))
     return summary, pl.read_parquet(out / "episodes.parquet").drop(TIMING)
 
 
@@ -72,7 +73,7 @@ def test_ray_gives_the_pools_table_and_survives_a_killed_worker(tmp_path, ray_lo
 def test_address_without_ray_is_one_line(tmp_path, capsys):
     from cerevla_deploy.evaluation.cli import main
 
-    assert main(["--modes", "base", "--episodes", "1", "--perception", "truth", "--address", "ray://x:10001",
+    assert main(["--modes", "base", "--episodes", "1", "--perception.source", "truth", "--address", "ray://x:10001",
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert "--address names a Ray cluster: it needs --executor ray" in err and "\n" not in err

@@ -8,10 +8,11 @@ import polars as pl
 import pytest
 
 from cerevla_data.cli import main as data_main
+from cerevla_data.config.parse import parse
 from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.sim.twin import Twin
 from cerevla_deploy.evaluation.cli import main
-from cerevla_deploy.evaluation.evaluate import build, handle
+from cerevla_deploy.evaluation.evaluate import EvaluateConfig, handle
 from cerevla_models.cli import main as models_main
 
 pytestmark = pytest.mark.slow
@@ -36,9 +37,9 @@ def artifacts(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def run(artifacts) -> dict:
     out = artifacts["root"] / "out"
-    argv = ["--modes", ",".join(MODES), "--residual", "noisy_expert", "--perception", "truth", "--episodes", "3", "--seed", "0", "--out", str(out),
+    argv = ["--modes", ",".join(MODES), "--residual.type=noisy_expert", "--perception.source", "truth", "--episodes", "3", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--labels", str(artifacts["labels"]), "--governor.delta", "1e-3", "--json"]
-    summary = handle(build().parse_args(argv))  # the handler's summary is what --json prints
+    summary = handle(parse(EvaluateConfig, argv, "cerevla-eval"))  # the handler's summary is what --json prints
     return {"out": out, "summary": summary, "episodes": pl.read_parquet(out / "episodes.parquet")}
 
 
@@ -93,7 +94,7 @@ def test_report_tables(run):
 
 def test_two_workers_give_the_one_worker_episodes_table(artifacts, run, tmp_path, capsys):
     out = tmp_path / "w2"
-    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--perception", "truth", "--episodes", "2", "--seed", "0", "--out", str(out),
+    argv = ["--modes", "base,cerevla", "--residual.type=noisy_expert", "--perception.source", "truth", "--episodes", "2", "--seed", "0", "--out", str(out),
             "--h5", str(artifacts["h5"]), "--governor.delta", "1e-3", "--workers", "2", "--json"]
     assert main(argv) == 0
     timing = ["overhead_ms", "overhead_p50_ms"]
@@ -109,7 +110,7 @@ def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch, caps
     from cerevla_deploy.evaluation import evaluate as ev
 
     def argv(out, modes="base,frr"):
-        return ["--modes", modes, "--residual", "noisy_expert", "--perception", "truth", "--episodes", "3",
+        return ["--modes", modes, "--residual.type=noisy_expert", "--perception.source", "truth", "--episodes", "3",
                 "--seed", "0", "--out", str(out), "--json"]
 
     assert main(argv(tmp_path / "whole")) == 0
@@ -140,15 +141,15 @@ def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch, caps
 
 
 @pytest.mark.parametrize("argv, problem", [
-    (["--modes", "base,cerevla", "--residual", "noisy_expert"], "needs --h5"),
-    (["--modes", "base,frr"], "need --residual"),
+    (["--modes", "base,cerevla", "--residual.type=noisy_expert"], "needs --h5"),
+    (["--modes", "base,frr"], "need a residual"),
     (["--modes", "base,nope"], "unknown mode"),
     (["--modes", "base,base"], "repeated"),
     (["--modes", "base", "--episodes", "0"], "must be >= 1"),
     (["--modes", "base", "--task", "nope"], "unknown task"),
     (["--modes", "base", "--labels", "x.parquet"], "add cerevla"),
-    (["--modes", "base,frr", "--residual", "frr:/no/such/ckpt"], "no such FRR checkpoint folder"),
-    (["--modes", "base,frr", "--residual", "magic"], "noisy_expert, frr:DIR"),
+    (["--modes", "base,frr", "--residual.type=frr", "--residual.path=/no/such/ckpt"], "no such FRR checkpoint folder"),
+    (["--modes", "base,frr", "--residual.type=magic"], "choose from 'none', 'frr', 'noisy_expert'"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
@@ -158,13 +159,13 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
 
 def test_local_metrics_refuse_in_sample_anchors(artifacts, tmp_path, capsys):
     """BR / HR / veto precision on the anchors that fitted H5 (or chose the thresholds) are refused."""
-    argv = ["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
+    argv = ["--modes", "cerevla", "--residual.type=noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
             "--out", str(tmp_path / "o")]
     assert main([*argv, "--labels", str(artifacts["fit_labels"])]) == 2
     assert "fitted the H5 artifact" in capsys.readouterr().err
     thr = tmp_path / "thr.json"
     assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr)]) == 0
-    assert main([*argv, "--thresholds", str(thr), "--labels", str(artifacts["labels"])]) == 2
+    assert main([*argv, "--governor.thresholds", str(thr), "--labels", str(artifacts["labels"])]) == 2
     assert "chose the thresholds" in capsys.readouterr().err
 
 
@@ -173,11 +174,11 @@ def test_h5_contract_sets_the_h1_default_and_refuses_another(artifacts, tmp_path
 
     contract = json.loads(artifacts["h5"].read_text())["contract"]
     assert contract["h1"] == "geometric" and contract["k"] == 5 and contract["time_limit"] == 600
-    argv = ["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
+    argv = ["--modes", "cerevla", "--residual.type=noisy_expert", "--episodes", "1", "--h5", str(artifacts["h5"]),
             "--out", str(tmp_path / "o")]
     bad = tmp_path / "rssm_h5.json"
     bad.write_text(json.dumps({**json.loads(artifacts["h5"].read_text()), "contract": {**contract, "h1": "rssm:/x"}}))
-    assert main([*argv[:-4], "--h5", str(bad), "--h1", "geometric", "--out", str(tmp_path / "o")]) == 2
+    assert main([*argv[:-4], "--h5", str(bad), "--governor.h1", "geometric", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "h1='rssm:/x'" in err and "h1='geometric'" in err and len(err.strip().splitlines()) == 1
     assert main([*argv[:-4], "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2  # the default is the artifact's
@@ -187,7 +188,7 @@ def test_h5_contract_sets_the_h1_default_and_refuses_another(artifacts, tmp_path
 def test_bad_h5_exits_2(tmp_path, capsys):
     bad = tmp_path / "h5.json"
     bad.write_text("{not json")
-    assert main(["--modes", "cerevla", "--residual", "noisy_expert", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert main(["--modes", "cerevla", "--residual.type=noisy_expert", "--h5", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "not a readable H5 artifact" in capsys.readouterr().err
 
 
@@ -228,8 +229,8 @@ def test_report_command_reads_run_logs(tmp_path, capsys):
 
     runs = tmp_path / "runs"
     for seed in (1, 2):
-        assert deploy_main(["run", "--robot.type=sim", f"--robot.seed={seed}", "--mode=base", "--realtime=false",
-                            "--robot.perception=truth",
+        assert deploy_main(["run", "--robot.type=sim", f"--seed={seed}", "--mode=base", "--realtime=false",
+                            "--perception.source=truth",
                             f"--log.dir={runs}", f"--log.name=trial{seed}"]) == 0
     assert main(["report", str(runs), "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -263,7 +264,7 @@ def test_seeds_are_recorded_and_overlaps_refused(artifacts, tmp_path, capsys):
     assert models_main(["choose-thresholds", str(labels), "--h5", str(artifacts["h5"]), "--out", str(tmp_path / "t.json")]) == 2
     err = capsys.readouterr().err
     assert "share 1 episode seed(s)" in err and "(502)" in err and len(err.strip().splitlines()) == 1
-    argv = ["--modes", "base,cerevla", "--residual", "noisy_expert", "--episodes", "3", "--h5", str(artifacts["h5"]),
+    argv = ["--modes", "base,cerevla", "--residual.type=noisy_expert", "--episodes", "3", "--h5", str(artifacts["h5"]),
             "--out", str(tmp_path / "o")]
     assert main([*argv, "--seed", "501"]) == 2  # 501..503 overlaps the H5's 500..502
     err = capsys.readouterr().err
@@ -290,9 +291,9 @@ def test_per_row_thresholds_reach_their_modes(artifacts, tmp_path):
     for row in doc["rows"].values():
         assert row["candidates"][0]["governor"] == row["governor"]
     out = tmp_path / "o"
-    argv = ["--modes", "h5_only,cerevla", "--residual", "noisy_expert", "--perception", "truth", "--episodes", "1",
-            "--seed", "0", "--h5", str(artifacts["h5"]), "--thresholds", str(thr), "--out", str(out), "--json"]
-    summary = handle(build().parse_args(argv))
+    argv = ["--modes", "h5_only,cerevla", "--residual.type=noisy_expert", "--perception.source", "truth", "--episodes", "1",
+            "--seed", "0", "--h5", str(artifacts["h5"]), "--governor.thresholds", str(thr), "--out", str(out), "--json"]
+    summary = handle(parse(EvaluateConfig, argv, "cerevla-eval"))
     assert summary["governors"]["h5_only"] == doc["rows"]["h5_only"]["governor"]
     assert summary["governors"]["cerevla"] == doc["rows"]["cerevla"]["governor"]
     f = read_thresholds(thr)
@@ -310,7 +311,7 @@ def test_tune_chooses_each_rows_candidate_in_closed_loop(artifacts, tmp_path, ca
     assert models_main(["choose-thresholds", str(artifacts["labels"]), "--h5", str(artifacts["h5"]), "--out", str(thr),
                         "--rows", "h5_only,cerevla"]) == 0
     out = tmp_path / "tune"
-    argv = ["tune", "--thresholds", str(thr), "--modes", "h5_only,cerevla", "--residual", "noisy_expert", "--perception",
+    argv = ["tune", "--governor.thresholds", str(thr), "--modes", "h5_only,cerevla", "--residual.type=noisy_expert", "--perception.source",
             "truth", "--episodes", "2", "--seed", "40", "--h5", str(artifacts["h5"]), "--out", str(out)]
     assert main(argv) == 0
     doc = json.loads((out / "thresholds.json").read_text())
@@ -324,8 +325,8 @@ def test_tune_chooses_each_rows_candidate_in_closed_loop(artifacts, tmp_path, ca
         assert set(episodes.filter(pl.col("mode").str.starts_with(f"{row}#"))["mode"]) == {f"{row}#{i}" for i in range(len(cands))}
     assert doc["governor"] == doc["rows"]["cerevla"]["governor"]
     capsys.readouterr()
-    assert main(["--modes", "cerevla", "--residual", "noisy_expert", "--episodes", "1", "--seed", "41", "--h5",
-                 str(artifacts["h5"]), "--thresholds", str(out / "thresholds.json"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["--modes", "cerevla", "--residual.type=noisy_expert", "--episodes", "1", "--seed", "41", "--h5",
+                 str(artifacts["h5"]), "--governor.thresholds", str(out / "thresholds.json"), "--out", str(tmp_path / "o")]) == 2
     assert "closed-loop run that chose the thresholds share 1" in capsys.readouterr().err
 
 
@@ -335,7 +336,7 @@ def test_governed_collection_is_the_next_round_of_labels(artifacts, tmp_path):
     from cerevla_models.h5.contract import collection, contract_from_labels
 
     ds = tmp_path / "gov"
-    assert data_main(["collect", "--mode", "cerevla", "--residual", "noisy_expert", "--perception", "truth", "--h5",
+    assert data_main(["collect", "--mode", "cerevla", "--residual.type=noisy_expert", "--perception.source", "truth", "--h5",
                       str(artifacts["h5"]), "--episodes", "1", "--seed", "900", "--out", str(ds)]) == 0
     labels = tmp_path / "gov_labels.parquet"
     assert data_main(["label", str(ds), "--out", str(labels), "--workers", "1", "--per_episode", "10"]) == 0
@@ -344,7 +345,7 @@ def test_governed_collection_is_the_next_round_of_labels(artifacts, tmp_path):
     assert contract["seeds"] == [[900, 900]]
     assert collection({"cerevla.mode": "frr"}) == {"mode": "frr", "alpha": 1.0, "round": 0}
     assert collection({"cerevla.mode": "base"})["alpha"] is None and collection({}) is None
-    assert data_main(["collect", "--mode", "cerevla", "--residual", "noisy_expert", "--episodes", "1",
+    assert data_main(["collect", "--mode", "cerevla", "--residual.type=noisy_expert", "--episodes", "1",
                       "--out", str(tmp_path / "x")]) == 2  # a governed collection needs its H5
 
 
@@ -356,8 +357,7 @@ def test_error_model_calibrated_on_the_governed_mode_it_stands_in_for(artifacts,
     from cerevla_data.perception.error_model import read_error_model
 
     out = tmp_path / "em.json"
-    assert data_main(["calibrate-error-model", "--episodes", "1", "--seed", "7", "--modes", "cerevla", "--residual",
-                      "noisy_expert", "--h5", str(artifacts["h5"]), "--out", str(out), "--json"]) == 0
+    assert data_main(["calibrate-error-model", "--episodes", "1", "--seed", "7", "--modes", "cerevla", "--residual.type=noisy_expert", "--h5", str(artifacts["h5"]), "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     calibration = read_error_model(out).calibration
     assert calibration["modes"] == ["cerevla"] and calibration["residual"] == "noisy_expert"

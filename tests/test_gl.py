@@ -64,9 +64,9 @@ def test_without_gl_rendering_is_one_line_and_state_only_work_goes_on(monkeypatc
         raise mujoco.FatalError("gladLoadGL error")
 
     monkeypatch.setattr(mujoco, "Renderer", no_gl)
-    assert main(["collect", "--mode", "base", "--episodes", "1", "--perception", "truth", "--cameras", "front",
+    assert main(["collect", "--mode", "base", "--episodes", "1", "--perception.source", "truth", "--cameras", "front",
                  "--out", str(tmp_path / "cams")]) == 2
     err = capsys.readouterr().err.strip()
     assert "offscreen rendering is unavailable" in err and "\n" not in err
-    assert main(["collect", "--mode", "base", "--episodes", "1", "--perception", "truth", "--out",
+    assert main(["collect", "--mode", "base", "--episodes", "1", "--perception.source", "truth", "--out",
                  str(tmp_path / "state")]) == 0

@@ -95,16 +95,16 @@ def test_bad_input_is_one_line_and_writes_nothing(dataset, tmp_path, capsys, cas
     if case == "missing_camera":
         cfg = read_config(_twin_config(tmp_path))
         cfg = cfg.with_camera(replace(cfg.cameras["front"], name="top"))
-        argv = ["--perception", str(write_config(cfg, tmp_path / "p.json"))]
+        argv = ["--perception.config", str(write_config(cfg, tmp_path / "p.json"))]
         expect = "no video feature 'observation.images.top'"
     elif case == "wrong_resolution":
-        argv = ["--perception", str(_twin_config(tmp_path, size=(640, 480)))]
+        argv = ["--perception.config", str(_twin_config(tmp_path, size=(640, 480)))]
         expect = "observation.images.front is 320x240, its calibration 640x480"
     elif case == "corrupt_config":
         (tmp_path / "bad.json").write_text("{")
-        argv, expect = ["--perception", str(tmp_path / "bad.json")], "bad.json: not a readable JSON"
+        argv, expect = ["--perception.config", str(tmp_path / "bad.json")], "bad.json: not a readable JSON"
     elif case == "missing_config":
-        argv, expect = ["--perception", str(tmp_path / "none.json")], "none.json: perception config not found"
+        argv, expect = ["--perception.config", str(tmp_path / "none.json")], "none.json: perception config not found"
     else:
         root = tmp_path / "copy"
         shutil.copytree(dataset, root)

@@ -196,9 +196,9 @@ def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, peer_models
     worker = _Worker(EvalConfig("so101_orange_basket", "noisy_expert", str(h5_path) if governed else None,
                                 "geometric", gov, perception, planning=planning))
     ref = worker.episode(mode, seed, max_ticks=150)
-    argv = ["run", "--robot.type=sim", f"--robot.seed={seed}", f"--mode={mode}", "--residual.type=noisy_expert",
+    argv = ["run", "--robot.type=sim", f"--seed={seed}", f"--mode={mode}", "--residual.type=noisy_expert",
             "--realtime=false", "--max_ticks=150", f"--log.dir={tmp_path}", "--log.name=run", "--governor.delta=1e-3",
-            f"--robot.perception={perception}",
+            f"--perception.source={perception}",
             f"--vla_corrector.dynamics={peer_models['dynamics']}", f"--future_rtc.handoff={peer_models['handoff']}",
             "--safety.policy_deadline_s=60"]  # a loaded CI box must not turn this equality test into a stall
     if governed:

@@ -1,78 +1,71 @@
-"""`cerevla-data collect`: run the SO-101 twin under an execution mode and record a LeRobot v3.0 dataset."""
+"""`cerevla-data collect`: run the twin (or a LIBERO task) under an execution mode and record a
+LeRobot v3.0 dataset, state-only or with camera videos.
+
+Seeded episodes (episode i uses seed S+i) run under one execution mode and are recorded with
+LeRobot's own writer; frr / frr_mod run the residual named by `--residual.*` (recorded in
+meta/cerevla.json), the governed modes (a round of the label loop) the consequence layer of
+`--h5` with `--governor.thresholds`. Needs the `deploy` extra.
+"""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cerevla_data.cli.runner import add_common
-from cerevla_data.rollout.pool import add_executor_flags
-from cerevla_data.runtime.modes import COLLECT_MODES
-from cerevla_data.sim.backends import describe_tasks
+from cerevla_data.config.parse import CommandConfig
+from cerevla_data.config.sections import LEGACY, Executor, GovernorSection, PerceptionSection, ResidualConfig
+from cerevla_data.errors import InputError
 from cerevla_data.sim.layout import RECORD_IMAGE_SIZE
 from cerevla_data.sim.tasks import DEFAULT_TASK
-from cerevla_data.sim.view import PERCEPTION_DEFAULT
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "collect",
-        help="run the twin and record a LeRobot v3.0 dataset (state-only, or with camera videos)",
-        description="Run seeded twin episodes (episode i uses seed S+i) under one execution mode and record "
-        "them with LeRobot's own writer; frr/frr_mod run the residual named by --residual (recorded in "
-        "meta/cerevla.json). Needs the `deploy` extra.",
-    )
-    # Task and mode are checked by the handler, not argparse choices, so a bad value is one line.
-    p.add_argument("--task", default=DEFAULT_TASK, help=f"task: {describe_tasks()}")
-    p.add_argument("--mode", required=True, help=f"execution mode ({', '.join(COLLECT_MODES)}; the governed ones "
-                                                 "need --h5)")
-    p.add_argument("--residual", metavar="SPEC",
-                   help="residual of the frr modes: frr:DIR (a `cerevla-models train-frr` checkpoint: native FRR "
-                        "execution) or noisy_expert (the privileged stand-in, named in the metadata)")
-    p.add_argument("--h5", metavar="FILE", help="a governed collection (--mode cerevla ...): h5.json (or its folder) "
-                                                "of the round before; the dataset records the round")
-    p.add_argument("--thresholds", metavar="FILE", help="the governed mode's thresholds (`choose-thresholds` or "
-                                                        "`cerevla-eval tune`); default GovernorConfig's")
-    p.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes the dataset should hold")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0 (default 0)")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset root to write")
-    p.add_argument("--resume", action="store_true",
-                   help="continue a dataset collected with the same task, mode and seed up to N episodes")
-    p.add_argument("--commit_every", type=int, default=50, metavar="K",
-                   help="finalize and commit the dataset every K episodes (what a killed run keeps; default 50)")
-    p.add_argument("--perception", default=PERCEPTION_DEFAULT, metavar="SOURCE",
-                   help="the robot's view of the orange, which the nominal, FRR and the recorded "
-                        "observation.environment_state / observation.perception read: estimator (the twin's rendered "
-                        "cameras, default), truth (the simulator's, a named stand-in) or error_model:FILE")
-    p.add_argument("--cameras", type=_names, default=(), metavar="NAMES",
-                   help="record these cameras as videos: the twin's front,wrist (rendered at --image_size); "
-                        "LIBERO's agentview,eye_in_hand (default: none, state-only)")
-    p.add_argument("--image_size", type=_size, default=RECORD_IMAGE_SIZE, metavar="WxH",
-                   help="the twin's camera image size (default 640x480)")
-    add_executor_flags(p)
-    add_common(p)
-    p.set_defaults(func=handle)
+def image_size_flags(flag: str):
+    """An old `--image_size WxH` as today's `--image_size=[W,H]`."""
+    def translate(value: str) -> list[str]:
+        w, _, h = value.lower().partition("x")
+        return [f"--{flag}=[{w},{h}]"]
+    return translate
 
 
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(n.strip() for n in text.split(",") if n.strip())
+@dataclass(kw_only=True)
+class CollectConfig(Executor, CommandConfig):
+    mode: str  # execution mode (base, frequent, frr, frr_mod, expert; the governed ones need --h5)
+    episodes: int  # episodes the dataset should hold
+    out: Path  # dataset root to write
+    task: str = DEFAULT_TASK  # the twin's task, or libero_goal/<task> | libero_10/<task>
+    seed: int = 0  # seed of episode 0
+    residual: ResidualConfig = field(default_factory=ResidualConfig.get_choice_class("none"))
+    # the robot's view of the orange, which the nominal, FRR and the recorded observation.* read
+    perception: PerceptionSection = field(default_factory=PerceptionSection)
+    h5: str | None = None  # a governed collection: h5.json (or its folder) of the round before
+    governor: GovernorSection = field(default_factory=GovernorSection)  # its thresholds file and H1
+    resume: bool = False  # continue a dataset collected with the same task, mode and seed up to N episodes
+    commit_every: int = 50  # finalize and commit the dataset every K episodes (what a killed run keeps)
+    # record these cameras as videos: the twin's front,wrist (rendered at image_size); LIBERO's agentview,eye_in_hand
+    cameras: tuple[str, ...] = ()
+    image_size: list[int] = field(default_factory=lambda: list(RECORD_IMAGE_SIZE))  # the twin's camera [width, height]
+
+    LEGACY = {**LEGACY["residual"], **LEGACY["perception"], **LEGACY["governor"],
+              "image_size": image_size_flags("image_size")}
+
+    def validate(self) -> "CollectConfig":
+        self.check_executor()
+        self.perception.check()
+        if len(self.image_size) != 2 or min(self.image_size) < 16:
+            raise InputError(None, f"--image_size must be [width, height] of at least 16, got {self.image_size}")
+        return self
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
-    return w, h
+CONFIG = CollectConfig
 
 
-def handle(args: argparse.Namespace) -> dict[str, Any]:
+def handle(args: CollectConfig) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
-    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every, args.residual,
-                args.cameras, args.image_size, args.perception, args.h5, args.thresholds, args.workers, args.executor,
-                args.address)
+    s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every,
+                args.residual.spec, args.cameras, tuple(args.image_size), args.perception.source, args.h5,
+                args.governor.thresholds, args.workers, args.executor, args.address)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

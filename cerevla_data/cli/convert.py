@@ -1,34 +1,31 @@
-"""`cerevla-data convert DIR --out frames.parquet`: a local LeRobot dataset -> the frames table."""
+"""`cerevla-data convert DIR --out frames.parquet`: a local LeRobot dataset (codebase v2.1 or v3.0, e.g.
+from lerobot-record) -> the frames table, streaming. Videos are not decoded; a dataset without its
+video files converts."""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.lerobot_io import convert, parse_overrides
-from cerevla_data.tables import FEATURE_CANDIDATES
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "convert",
-        help="LeRobot dataset (v2.1 / v3.0, local dir) -> frames.parquet",
-        description="Convert a local LeRobot dataset (codebase v2.1 or v3.0, e.g. from lerobot-record) into "
-        "the frames table, streaming. Videos are not decoded; a dataset without its video files converts.",
-    )
-    p.add_argument("dataset", metavar="DIR", type=Path, help="dataset root (holds meta/info.json)")
-    p.add_argument("--out", required=True, type=Path, help="frames Parquet file to write (atomically)")
-    p.add_argument("--map", action="append", default=[], metavar="COLUMN=FEATURE",
-                   help=f"take COLUMN from a LeRobot FEATURE (repeatable); columns: {', '.join(FEATURE_CANDIDATES)}")
-    p.add_argument("--drop_nonfinite", action="store_true",
-                   help="drop episodes with NaN/inf in state or action instead of failing")
-    add_common(p)
-    p.set_defaults(func=handle)
+@dataclass(kw_only=True)
+class ConvertConfig(CommandConfig):
+    dataset: Path  # dataset root (holds meta/info.json); videos are not decoded, so one without its videos converts
+    out: Path  # frames Parquet file to write (atomically)
+    map: list[str] = field(default_factory=list)  # take COLUMN from a LeRobot FEATURE: COLUMN=FEATURE (repeatable)
+    drop_nonfinite: bool = False  # drop episodes with NaN/inf in state or action instead of failing
+
+    POSITIONAL = ("dataset",)
 
 
-def handle(args: argparse.Namespace) -> dict[str, Any]:
+CONFIG = ConvertConfig
+
+
+def handle(args: ConvertConfig) -> dict[str, Any]:
     summary = convert(args.dataset, args.out, parse_overrides(args.map), args.drop_nonfinite)
     if not args.json:
         for line in _report(summary):

@@ -1,27 +1,29 @@
-"""`cerevla-data info DIR`: what a LeRobot dataset holds, read from its metadata only."""
+"""`cerevla-data info DIR`: what a local LeRobot dataset (v2.1 / v3.0) holds, read from its metadata
+only: version, robot, fps, episodes, frames, features, tasks and videos, and how `convert` would map
+its features."""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.lerobot_io import DatasetMeta, detect, parse_overrides, read_meta
 from cerevla_data.lerobot_io.mapping import REQUIRED_FEATURES
 
 SHOWN_TASKS = 10
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("info", help="summarize a local LeRobot dataset (v2.1 / v3.0)",
-                       description="Version, robot, fps, episodes, frames, features, tasks and videos of a "
-                       "local LeRobot dataset, and how `convert` would map its features.")
-    p.add_argument("dataset", metavar="DIR", type=Path, help="dataset root (holds meta/info.json)")
-    p.add_argument("--map", action="append", default=[], metavar="COLUMN=FEATURE",
-                   help="preview a convert --map override (repeatable)")
-    add_common(p)
-    p.set_defaults(func=handle)
+@dataclass(kw_only=True)
+class InfoConfig(CommandConfig):
+    dataset: Path  # dataset root (holds meta/info.json)
+    map: list[str] = field(default_factory=list)  # preview a convert --map override COLUMN=FEATURE (repeatable)
+
+    POSITIONAL = ("dataset",)
+
+
+CONFIG = InfoConfig
 
 
 def summarize(meta: DatasetMeta, overrides: dict[str, str] | None = None) -> dict[str, Any]:
@@ -43,7 +45,7 @@ def summarize(meta: DatasetMeta, overrides: dict[str, str] | None = None) -> dic
     }
 
 
-def handle(args: argparse.Namespace) -> dict[str, Any]:
+def handle(args: InfoConfig) -> dict[str, Any]:
     summary = summarize(read_meta(args.dataset), parse_overrides(args.map))
     if not args.json:
         for line in _report(summary):

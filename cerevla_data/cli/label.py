@@ -1,54 +1,61 @@
-"""`cerevla-data label DIR|frames.parquet --out labels.parquet`: the product's main job."""
+"""`cerevla-data label DIR|frames.parquet --out labels.parquet`: anchors -> state-restore replays ->
+signed H5 labels + the 21-d features, the product's main job.
+
+Labels anchors by replaying the recorded native and nominal K-prefixes from the restored sim state
+(eq:h5_oracle) and joins the 21-d features; `--governor.h1` is the H1 provider the features carry
+(geometric, or rssm:DIR).
+"""
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from cerevla_data.cli.anchors import add_anchor_flags, anchor_config
-from cerevla_data.cli.runner import add_common
+from cerevla_data.cli.anchors import AnchorFlags
+from cerevla_data.config.parse import CommandConfig
+from cerevla_data.config.sections import LEGACY, Executor, GovernorSection
 from cerevla_data.errors import InputError
 from cerevla_data.labels.job import JobConfig, run as run_job
 from cerevla_data.labels.replay import LabelConfig
 
+_L = LabelConfig()
 
-def register(sub) -> None:
-    p = sub.add_parser(
-        "label", help="anchors -> state-restore replays -> signed H5 labels + 21-d features",
-        description="Label anchors by replaying the recorded native and nominal K-prefixes from the restored "
-        "sim state (eq:h5_oracle) and join the 21-d features.",
-    )
-    p.add_argument("source", type=Path, metavar="DIR|frames.parquet", help="a LeRobot dataset dir or a frames table")
-    p.add_argument("--out", type=Path, required=True, help="labels.parquet (written atomically)")
-    add_anchor_flags(p)
-    p.add_argument("--eps", type=float, default=LabelConfig().eps, help="dead band on delta_u, metres (default 1 mm)")
-    p.add_argument("--task", default=LabelConfig().task, help="twin task the snapshots come from")
-    p.add_argument("--h1", default="geometric", help="H1 provider: geometric | rssm:DIR")
-    p.add_argument("--threads", type=int, default=None,
-                   help="replay threads per process (default: the cores available to this process / workers)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="processes (or Ray tasks in flight); threads already use one machine's cores")
-    p.add_argument("--executor", choices=("local", "ray"), default="local")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--resume", action="store_true", help="keep finished shards of an interrupted run")
-    p.add_argument("--audit", type=int, default=0, metavar="N",
-                   help="also replay N random anchors from their episode start and check X_t bit-exactly")
-    p.add_argument("--features_only", action="store_true",
-                   help="no replays: write the 21-d features for every frame (e.g. a real-robot recording)")
-    add_common(p)
-    p.set_defaults(func=run)
+
+@dataclass(kw_only=True)
+class LabelCommandConfig(AnchorFlags, Executor, CommandConfig):
+    source: Path  # a LeRobot dataset dir or a frames table
+    out: Path  # labels.parquet (written atomically)
+    eps: float = _L.eps  # dead band on delta_u, metres (default 1 mm)
+    task: str = _L.task  # task the snapshots come from
+    governor: GovernorSection = field(default_factory=lambda: GovernorSection(h1="geometric"))  # only its h1 is read
+    threads: int | None = None  # replay threads per process (default: the cores available to this process / workers)
+    resume: bool = False  # keep finished shards of an interrupted run
+    audit: int = 0  # also replay N random anchors from their episode start and check X_t bit-exactly
+    features_only: bool = False  # no replays: the 21-d features for every frame (e.g. a real-robot recording)
+
+    POSITIONAL = ("source",)
+    LEGACY = LEGACY["governor"]
+
+    def validate(self) -> "LabelCommandConfig":
+        self.check_executor()
+        if self.threads is not None and self.threads < 1:
+            raise InputError(None, f"--threads must be >= 1, got {self.threads}")
+        return self
+
+
+CONFIG = LabelCommandConfig
 
 
 def available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def run(args) -> dict:
-    if args.workers < 1 or (args.threads is not None and args.threads < 1):
-        raise InputError(None, f"--workers and --threads must be >= 1, got --workers {args.workers} --threads {args.threads}")
+def handle(args: LabelCommandConfig) -> dict:
     threads = args.threads or max(1, available_cores() // args.workers)
     cfg = JobConfig(
-        label=LabelConfig(k=args.k, eps=args.eps, task=args.task), anchors=anchor_config(args), h1=args.h1,
+        label=LabelConfig(k=args.k, eps=args.eps, task=args.task), anchors=args.anchor_config(args.task),
+        h1=args.governor.h1 or "geometric",
         workers=args.workers, threads=threads, executor=args.executor, address=args.address, resume=args.resume,
         audit=args.audit, features_only=args.features_only,
     )

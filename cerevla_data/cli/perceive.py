@@ -1,35 +1,39 @@
-"""`cerevla-data perceive DATASET --out frames.parquet`: the orange perceived from a dataset's videos."""
+"""`cerevla-data perceive DATASET --out frames.parquet`: the orange perceived from a dataset's videos.
+
+Decodes a LeRobot v3.0 dataset's camera videos (LeRobot's decoder), runs the orange estimator on
+every frame and writes the frames table with env_state, eef_pos, stage and perception from the
+images and joints alone. Needs the `deploy` and `perception` extras.
+"""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
+from cerevla_data.config.sections import PerceptionSection
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "perceive",
-        help="LeRobot dataset with camera videos -> frames.parquet with the perceived orange",
-        description="Decode a LeRobot v3.0 dataset's camera videos (LeRobot's decoder), run the orange estimator "
-        "on every frame and write the frames table with env_state, eef_pos, stage and perception from the "
-        "images and joints alone. Needs the `deploy` and `perception` extras.",
-    )
-    p.add_argument("dataset", metavar="DIR", type=Path, help="dataset root (holds meta/info.json)")
-    p.add_argument("--out", required=True, type=Path, help="frames Parquet file to write (atomically)")
-    p.add_argument("--perception", type=Path, metavar="CONFIG.json",
-                   help="camera calibrations + scene (from `cerevla-deploy calibrate-camera`); "
-                   "default for a twin dataset: the twin's own cameras")
-    add_common(p)
-    p.set_defaults(func=handle)
+@dataclass(kw_only=True)
+class PerceiveConfig(CommandConfig):
+    dataset: Path  # dataset root with camera videos (holds meta/info.json)
+    out: Path  # frames Parquet file to write (atomically)
+    # perception.config: camera calibrations + scene (`cerevla-deploy calibrate-camera`); default for a
+    # twin dataset: the twin's own cameras
+    perception: PerceptionSection = field(default_factory=PerceptionSection)
+
+    POSITIONAL = ("dataset",)
+    LEGACY = {"perception": lambda v: [f"--perception.config={v}"]}
 
 
-def handle(args: argparse.Namespace) -> dict[str, Any]:
+CONFIG = PerceiveConfig
+
+
+def handle(args: PerceiveConfig) -> dict[str, Any]:
     from cerevla_data.perception.job import perceive
 
-    s = perceive(args.dataset, args.out, args.perception)
+    s = perceive(args.dataset, args.out, args.perception.config)
     if not args.json:
         line = (f"wrote {s['out']}: {s['episodes']} episodes, {s['frames']} frames, orange seen on "
                 f"{s['seen_rate']:.0%} ({', '.join(s['cameras'])}; {s['frames_per_s']:.0f} frames/s)")

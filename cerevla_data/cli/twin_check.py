@@ -3,27 +3,35 @@ twin, or a LIBERO task)."""
 
 from __future__ import annotations
 
-from cerevla_data.cli.runner import add_common
+from dataclasses import dataclass
+
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import HORIZON
 from cerevla_data.runtime.modes import SOURCE_MODES
-from cerevla_data.sim.backends import check_task, describe_tasks
+from cerevla_data.sim.backends import check_task
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.tasks import DEFAULT_TASK
 
 
-def register(sub) -> None:
-    p = sub.add_parser("twin-check", help="check exact save/restore of a simulation backend and measure its speed")
-    p.add_argument("--task", default=DEFAULT_TASK, help=f"task: {describe_tasks()}")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--anchors", type=int, default=None, help="random anchors to check (twin 8, LIBERO 4)")
-    p.add_argument("--k", type=int, default=HORIZON, help="ticks replayed from each anchor")
-    p.add_argument("--mode", default="frr", choices=SOURCE_MODES)
-    add_common(p)
-    p.set_defaults(func=run)
+@dataclass(kw_only=True)
+class TwinCheckConfig(CommandConfig):
+    task: str = DEFAULT_TASK  # the twin's task, or libero_goal/<task> | libero_10/<task>
+    seed: int = 0
+    anchors: int | None = None  # random anchors to check (twin 8, LIBERO 4)
+    k: int = HORIZON  # ticks replayed from each anchor
+    mode: str = "frr"  # the mode whose recorded episode is replayed
+
+    def validate(self) -> "TwinCheckConfig":
+        if self.mode not in SOURCE_MODES:
+            raise InputError(None, f"--mode must be one of {', '.join(SOURCE_MODES)}, got {self.mode!r}")
+        return self
 
 
-def run(args) -> dict:
+CONFIG = TwinCheckConfig
+
+
+def handle(args: TwinCheckConfig) -> dict:
     check_task(args.task)
     if is_libero_name(args.task):
         from cerevla_data.rollout.libero_check import libero_check

@@ -113,7 +113,8 @@ def _check_args(task: str, mode: str, episodes: int, seed: int, commit_every: in
         raise InputError(None, f"--mode {mode} needs --h5 (a governed collection)" if MODES[mode].governed
                          else f"--h5 governs a governed mode ({', '.join(GOVERNED_MODES)}), not --mode {mode}")
     if MODES[mode].residual and not residual:
-        raise InputError(None, f"--mode {mode} needs --residual: frr:DIR (a trained FRR) or noisy_expert (the stand-in)")
+        raise InputError(None, f"--mode {mode} needs a residual: --residual.type=frr --residual.path=DIR (a trained FRR) "
+                               "or --residual.type=noisy_expert (the stand-in)")
     if episodes < 1 or seed < 0 or commit_every < 1:
         raise InputError(None, "--episodes and --commit_every must be >= 1 and --seed >= 0")
 

@@ -16,15 +16,11 @@ cameras and scene). Flags are draccus (LeRobot style).
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import draccus
-
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.perception.board import BoardConfig, calibrate, detect, read_image
 from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
@@ -54,8 +50,8 @@ class CaptureConfig:
     save_dir: str = "calibration_views"  # captured frames: views/NN.png and pose.png
 
 
-@dataclass
-class CalibrateConfig:
+@dataclass(kw_only=True)
+class CalibrateConfig(CommandConfig):
     images: str = ""  # folder of board views for the intrinsics
     pose_image: str = ""  # the board flat on the table at board.origin
     board: BoardConfig = field(default_factory=BoardConfig)
@@ -64,7 +60,6 @@ class CalibrateConfig:
     base: str | None = None  # existing perception config to update
     scene: SceneSection = field(default_factory=SceneSection)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
-    json: bool = False
 
 
 def _images(folder: Path) -> list[Path]:
@@ -161,30 +156,14 @@ def run(cfg: CalibrateConfig, camera=None) -> dict[str, Any]:
             "fy": round(float(calib.K[1, 1]), 3), "skipped": skipped, "board": asdict(board), **errors}
 
 
-def parse(argv: list[str]) -> CalibrateConfig:
-    """draccus parse; argparse-style errors become one `InputError` line (exit 2)."""
-    argv = ["--json=true" if a == "--json" else a for a in argv]
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            return draccus.parse(CalibrateConfig, args=argv)
-    except SystemExit as exc:
-        if exc.code in (0, None):
-            raise
-        lines = [ln for ln in err.getvalue().strip().splitlines() if ln.strip()]
-        raise InputError(None, (lines[-1] if lines else "invalid arguments").split("error: ", 1)[-1]) from None
-    except Exception as exc:  # draccus DecodingError / ParsingError
-        raise InputError(None, " ".join(str(exc).split())) from None
+CONFIG = CalibrateConfig
 
 
-def main(argv: list[str]) -> int:
-    cfg = parse(argv)
+def handle(cfg: CalibrateConfig) -> dict:
     summary = run(cfg)
-    if cfg.json:
-        print(json.dumps(summary, sort_keys=True))
-    else:
+    if not cfg.json:
         print(f"wrote {summary['out']}: camera {summary['camera']} {summary['width']}x{summary['height']}, "
               f"{summary['views']} views ({len(summary['skipped'])} without the board), reprojection "
               f"{summary['intrinsics_rms_px']:.2f} px (intrinsics) / {summary['pose_rms_px']:.2f} px (pose), "
               f"camera at {summary['position']} m")
-    return 0
+    return summary

@@ -21,63 +21,23 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import draccus
+
+from cerevla_data.config.command import Command, Tool
 from cerevla_data.errors import InputError
+from cerevla_data.runtime.safety import SafetyLayer
+from cerevla_data.runtime.sources import describe
+from cerevla_data.runtime.tick import TickStep
+from cerevla_deploy.control.configuration_deploy import DeployConfig
+from cerevla_deploy.control.loop import ControlLoop
+from cerevla_deploy.control.policies import make_nominal, make_residual
+from cerevla_deploy.control.robots import make_robot
+from cerevla_deploy.control.runlog import RunLog
+from cerevla_models.consequence.evaluator import GovernedEvaluator
+from cerevla_models.consequence.thresholds import governor_config
 
 PROG = "cerevla-deploy"
-USAGE = f"""usage: {PROG} run [--robot.type=sim|so101_follower ...] [--mode=MODE (base, frr, cerevla, vla_corrector, future_rtc@D, ...)] [--json]
-       {PROG} calibrate-camera --images=DIR --pose_image=FILE --board.origin=[x,y] [--board.* ...] --out=FILE
-
-The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run logs.
-`{PROG} run --help` lists every flag."""
-
-_BARE_BOOLS = ("--json", "--realtime")
-# `--SECTION.path=...` without `--SECTION.type` picks the choice that has a path.
-_PATH_TYPES = {"policy": "lerobot", "residual": "frr"}
-# Old spellings, kept for one release (a deprecation line each): whole flags, and flag names.
-_RENAMED = {"--residual.type=stand_in": "--residual.type=noisy_expert"}
-_RENAMED_KEYS = {"--governor.tauK": "--governor.tau_k"}
-# GovernorConfig fields by their flag names (the flag is spelled like cerevla-eval's).
-_GOVERNOR_FIELDS = {"tau1": "tau1", "tau_k": "tauK", "delta": "delta", "d_min": "d_min"}
-
-
-def _normalize(argv: list[str]) -> list[str]:
-    """Bare boolean switches (`--json`) become `--json=true` for draccus; a `--policy.path` or
-    `--residual.path` without a type implies the type that takes a path; renamed values map onto
-    their new spelling with a deprecation line."""
-    out = []
-    for a in argv:
-        key, eq, value = a.partition("=")
-        if key in _RENAMED_KEYS:
-            print(f"{PROG}: warning: {key} is deprecated; use {_RENAMED_KEYS[key]}", file=sys.stderr)
-            a = _RENAMED_KEYS[key] + eq + value
-        if a in _RENAMED:
-            print(f"{PROG}: warning: {a} is deprecated; use {_RENAMED[a]}", file=sys.stderr)
-            a = _RENAMED[a]
-        out.append(f"{a}=true" if a in _BARE_BOOLS else a)
-    keys = {a.split("=", 1)[0] for a in out}
-    for section, kind in _PATH_TYPES.items():
-        if f"--{section}.path" in keys and f"--{section}.type" not in keys:
-            out.insert(0, f"--{section}.type={kind}")
-    return out
-
-
-def _explicit(argv: list[str]) -> set[str]:
-    return {a[2:].split("=", 1)[0] for a in argv if a.startswith("--")}
-
-
-def governor_config(section, explicit: set[str], mode: str = "cerevla"):
-    """GovernorConfig from the flags; `--governor.thresholds=FILE` (the mode's own row where the
-    file has one) fills what no flag gave."""
-    from cerevla_models.consequence.governor import GovernorConfig
-    from cerevla_models.consequence.thresholds import read_thresholds
-
-    values = {field: getattr(section, flag) for flag, field in _GOVERNOR_FIELDS.items()}
-    flag_of = {field: flag for flag, field in _GOVERNOR_FIELDS.items()}
-    if section.thresholds:
-        for k, v in read_thresholds(section.thresholds).for_mode(mode).items():
-            if f"governor.{flag_of.get(k, k)}" not in explicit:
-                values[k] = v
-    return GovernorConfig(**values)
+_HARD_EXIT = False  # the console script may leave with os._exit after a policy stall (`main`)
 
 
 def _governor_dict(gov) -> dict[str, float]:
@@ -91,18 +51,13 @@ def _run_name(cfg) -> str:
     return f"{cfg.robot.type}-{cfg.mode}-{stamp}"
 
 
-def build_step(cfg, robot, explicit: set[str] = frozenset()):
+def build_step(cfg, robot):
     """The tick step of a validated `DeployConfig` on a robot: its mode, sources, evaluator, safety."""
-    from cerevla_data.runtime.safety import SafetyLayer
-    from cerevla_data.runtime.tick import TickStep
-    from cerevla_deploy.control.policies import make_nominal, make_residual
 
     evaluator = None
     if cfg.uses_evaluator:
-        from cerevla_models.consequence.evaluator import GovernedEvaluator
-
-        perception = cfg.robot.perception if cfg.is_sim else ("estimator" if cfg.robot.perception else "none")
-        config = governor_config(cfg.governor, explicit, cfg.execution_mode.name)
+        perception = cfg.perception.source if cfg.is_sim else ("estimator" if cfg.perception.config else "none")
+        config = governor_config(cfg.governor, cfg.execution_mode.name)
         evaluator = GovernedEvaluator.load(cfg.h5, h1=cfg.governor.h1, config=config,
                                            perception=perception, gates=cfg.execution_mode.gates)
     nominal = make_nominal(cfg, robot)
@@ -111,18 +66,12 @@ def build_step(cfg, robot, explicit: set[str] = frozenset()):
     return TickStep(cfg.execution_mode, nominal, residual, evaluator, safety, cfg.policy.replan_every)
 
 
-def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
+def build_loop(cfg, progress=None):
     """Every part of a run from a validated `DeployConfig` (InputError for bad inputs)."""
-    import draccus
 
-    from cerevla_data.runtime.sources import describe
-    from cerevla_deploy.control.loop import ControlLoop
-    from cerevla_deploy.control.robots import make_robot
-    from cerevla_deploy.control.runlog import RunLog
-
-    gov = governor_config(cfg.governor, explicit, cfg.execution_mode.name)
-    robot = make_robot(cfg.robot)
-    step = build_step(cfg, robot, explicit)
+    gov = governor_config(cfg.governor, cfg.execution_mode.name)
+    robot = make_robot(cfg)
+    step = build_step(cfg, robot)
     log = summary_path = None
     name = _run_name(cfg)
     if cfg.log.enabled:
@@ -149,7 +98,7 @@ def build_loop(cfg, explicit: set[str] = frozenset(), progress=None):
              "residual_source": describe(step.residual),
              "governor": _governor_dict(gov) if step.evaluator is not None else None}
     if cfg.is_sim:
-        extra["seed"] = cfg.robot.seed
+        extra["seed"] = cfg.seed
     return ControlLoop(robot, step, log, cfg, summary_path=summary_path, extra_summary=extra, progress=progress)
 
 
@@ -209,11 +158,11 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
-def run_command(argv: list[str], hard_exit: bool = False) -> int:
-    from cerevla_deploy.control.configuration_deploy import parse_config
+CONFIG = DeployConfig
 
-    argv = _normalize(argv)
-    cfg = parse_config(argv)
+
+def handle(cfg: DeployConfig) -> dict:
+    """One run of the loop; the summary's `exit_code` is the process's (0, 1 fault stop, 130)."""
     bar = None
     if not cfg.json:
         from tqdm import tqdm
@@ -221,7 +170,7 @@ def run_command(argv: list[str], hard_exit: bool = False) -> int:
         bar = tqdm(total=cfg.max_ticks, desc=f"{PROG} {cfg.mode}", unit="tick", disable=None, leave=False)
     try:
         with _threads(cfg.threads), _sigterm_as_interrupt():
-            loop = build_loop(cfg, _explicit(argv), progress=None if bar is None else bar.update)
+            loop = build_loop(cfg, progress=None if bar is None else bar.update)
             previous = _torch_threads(cfg.threads)
             try:
                 summary = loop.run()
@@ -231,45 +180,33 @@ def run_command(argv: list[str], hard_exit: bool = False) -> int:
     finally:
         if bar is not None:
             bar.close()
-    if cfg.json:
-        print(json.dumps(summary, sort_keys=True, default=str))
-    else:
+    if not cfg.json:
         for line in _report(summary):
             print(line)
     if summary["exit_code"]:
         print(f"{PROG}: stopped: {summary['stop_reason']}" + (f": {summary['stop_detail']}" if summary.get("stop_detail") else ""),
               file=sys.stderr)
-    if hard_exit and summary["shutdown"].get("worker_abandoned"):
+    if _HARD_EXIT and summary["shutdown"].get("worker_abandoned"):
         # A stalled model call still runs on a daemon thread; interpreter shutdown under it can
         # abort (torch: "terminate called ...", exit 134). Robot and log are closed: leave now.
+        if cfg.json:
+            print(json.dumps(summary, sort_keys=True, default=str))
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(summary["exit_code"])
-    return summary["exit_code"]
+    return summary
+
+
+TOOL = Tool(PROG, "The governed control loop on the SO-101 (LeRobot) or the MuJoCo twin; MCAP run logs.", (
+    Command("run", "cerevla_deploy.control.cli"),
+    Command("calibrate-camera", "cerevla_deploy.control.calibrate"),
+))
 
 
 def main(argv: list[str] | None = None) -> int:
-    console = argv is None  # the console script: may leave with os._exit after a policy stall
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE)
-        return 0 if argv else 2
-    command, rest = argv[0], argv[1:]
-    if command not in ("run", "calibrate-camera"):
-        print(f"{PROG}: error: unknown command {command!r} (expected: run, calibrate-camera)", file=sys.stderr)
-        return 2
-    try:
-        if command == "calibrate-camera":
-            from cerevla_deploy.control.calibrate import main as calibrate_main
-
-            return calibrate_main(rest)
-        return run_command(rest, hard_exit=console)
-    except InputError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    global _HARD_EXIT
+    _HARD_EXIT = argv is None  # the console script, not a caller in this process
+    return TOOL.main(argv)
 
 
 if __name__ == "__main__":

@@ -19,35 +19,27 @@ from pathlib import Path
 
 import draccus
 
+from cerevla_data.config.parse import CommandConfig, parse
+from cerevla_data.config.sections import (LEGACY, Choice, GovernorSection, NoResidualConfig, PerceptionSection, Planning,
+                                          ResidualConfig)
 from cerevla_data.errors import InputError
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
-from cerevla_data.runtime.future_rtc import FutureRTCConfig
 from cerevla_data.runtime.modes import MODES, ExecutionMode, get_mode
-from cerevla_data.runtime.planners import PlanningConfig, check_models
-from cerevla_data.runtime.rtc import RTCConfig
+from cerevla_data.runtime.planners import check_models
 from cerevla_data.runtime.safety import GRIPPER_MAX_STEP, MAX_STEP
-from cerevla_data.runtime.vla_corrector import VLACorrectorConfig
-from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.scene import SceneConfig
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.units import ROBOT_TYPE
-from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, PERCEPTION_DEFAULT, check_source
-from cerevla_models.consequence.governor import GovernorConfig
+from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE
 
 
 # ----------------------------------------------------------------------------------------- robot
 @dataclass
-class RobotConfig(draccus.ChoiceRegistry):
+class RobotConfig(Choice, draccus.ChoiceRegistry):
     """`--robot.type=sim | so101_follower`."""
 
-    @property
-    def type(self) -> str:
-        return self.get_choice_name(self.__class__)
-
-    @classmethod
-    def default_choice_name(cls) -> str:
-        return "sim"
+    DEFAULT = "sim"
 
 
 @RobotConfig.register_subclass("sim")
@@ -55,12 +47,7 @@ class RobotConfig(draccus.ChoiceRegistry):
 class SimRobotConfig(RobotConfig):
     """The MuJoCo SO-101 twin (`cerevla_data.sim.twin.Twin`): one seeded episode per run."""
 
-    task: str = DEFAULT_TASK
-    seed: int = 0  # episode seed (initial orange position, nominal and residual noise)
     stop_on_success: bool = True
-    # Where the robot's view of the orange comes from: `estimator` (the twin's rendered cameras,
-    # what the arm has), `truth` (the simulator's, a named stand-in) or `error_model:FILE`.
-    perception: str = PERCEPTION_DEFAULT
     image_size: list[int] = field(default_factory=lambda: list(DEFAULT_IMAGE_SIZE))  # width, height
 
 
@@ -82,24 +69,16 @@ class SO101RobotConfig(RobotConfig):
     forward_kinematics: bool = True
     # LeRobot camera configs, e.g. '{front: {type: opencv, index_or_path: 0, width: 640, height: 480, fps: 30}}'
     cameras: dict = field(default_factory=dict)
-    # The estimator's config (`cerevla-deploy calibrate-camera --out`): the orange from the cameras
-    perception: str | None = None
 
 
 # ---------------------------------------------------------------------------------------- models
 @dataclass
-class PolicyConfig(draccus.ChoiceRegistry):
+class PolicyConfig(Choice, draccus.ChoiceRegistry):
     """The nominal chunk source: `--policy.type=scripted | expert | lerobot` (implied by --policy.path)."""
 
+    DEFAULT = "scripted"
+
     replan_every: int = NominalConfig.replan_every  # R: ticks between chunk requests
-
-    @property
-    def type(self) -> str:
-        return self.get_choice_name(self.__class__)
-
-    @classmethod
-    def default_choice_name(cls) -> str:
-        return "scripted"
 
 
 @PolicyConfig.register_subclass("scripted")
@@ -127,60 +106,6 @@ class LeRobotPolicyConfig(PolicyConfig):
     use_amp: bool = False
 
 
-@dataclass
-class ResidualConfig(draccus.ChoiceRegistry):
-    """The residual proposal: `--residual.type=none | frr | noisy_expert` (the twin's named stand-in)."""
-
-    @property
-    def type(self) -> str:
-        return self.get_choice_name(self.__class__)
-
-    @classmethod
-    def default_choice_name(cls) -> str:
-        return "none"
-
-
-@ResidualConfig.register_subclass("none")
-@dataclass
-class NoResidualConfig(ResidualConfig):
-    """No residual: only `--mode=base` (and its variants) run without one."""
-
-
-@ResidualConfig.register_subclass("frr")
-@dataclass
-class FRRResidualConfig(ResidualConfig):
-    """A trained FRR (`cerevla-models train-frr`)."""
-
-    path: str | None = None
-    device: str = "cpu"
-
-
-@ResidualConfig.register_subclass("noisy_expert")
-@dataclass
-class NoisyExpertResidualConfig(ResidualConfig):
-    """The twin's stand-in: the privileged expert's correction plus noise (`cerevla_data.sim.policies.noisy_expert`)."""
-
-    bias_std: float = NoisyExpertConfig.bias_std
-    noise_std: float = NoisyExpertConfig.noise_std
-    max_delta: float = NoisyExpertConfig.max_delta
-    alpha: float = NoisyExpertConfig.alpha
-
-
-_GOVERNOR = GovernorConfig()  # the defaults (a slotted dataclass has no class-level values)
-
-
-@dataclass
-class GovernorSection:
-    """`eq:veto` thresholds; `--governor.thresholds=FILE` reads a `choose-thresholds --out` file."""
-
-    tau1: float = _GOVERNOR.tau1
-    tau_k: float = _GOVERNOR.tauK  # tauK of eq:veto
-    delta: float = _GOVERNOR.delta
-    d_min: float = _GOVERNOR.d_min
-    thresholds: str | None = None  # JSON with a "governor" section; explicit flags still win
-    h1: str | None = None  # H1 provider: geometric | rssm:DIR (default: the one the H5 artifact was fitted with)
-
-
 # ---------------------------------------------------------------------------------------- safety
 @dataclass
 class SafetyConfig:
@@ -204,33 +129,40 @@ class LogConfig:
     enabled: bool = True
 
 
-@dataclass
-class DeployConfig:
+def _robot_perception(value: str) -> list[str]:
+    """An old `--robot.perception`: a source on the twin, a perception config file on the arm."""
+    kind = value.partition(":")[0]
+    return [f"--perception.source={value}" if value in ("truth", "estimator") or kind == "error_model"
+            else f"--perception.config={value}"]
+
+
+@dataclass(kw_only=True)
+class DeployConfig(Planning, CommandConfig):
     robot: RobotConfig = field(default_factory=SimRobotConfig)
+    task: str = DEFAULT_TASK  # the twin's task (and a VLA's default instruction)
+    seed: int = 0  # the twin's episode seed (initial orange position, nominal and residual noise)
+    # the robot's view of the orange: on the twin `--perception.source` (estimator: its rendered cameras,
+    # truth: the simulator's, a named stand-in, error_model:FILE); on the arm `--perception.config`
+    # (`cerevla-deploy calibrate-camera --out`: the estimator on its cameras)
+    perception: PerceptionSection = field(default_factory=PerceptionSection)
     policy: PolicyConfig = field(default_factory=ScriptedPolicyConfig)
     residual: ResidualConfig = field(default_factory=NoResidualConfig)
     governor: GovernorSection = field(default_factory=GovernorSection)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     log: LogConfig = field(default_factory=LogConfig)
     mode: str = "base"  # an execution mode of cerevla_data.runtime.modes (base, frr, cerevla, vla_corrector, future_rtc@4, ...)
-    # Planning parameters of the comparison modes (defaults in their dataclasses; see cerevla_data.runtime.planners)
-    delay: int = PlanningConfig.delay  # simulated inference delay of future_rtc / rtc, ticks (1..R)
-    vla_corrector: VLACorrectorConfig = field(default_factory=VLACorrectorConfig)
-    future_rtc: FutureRTCConfig = field(default_factory=FutureRTCConfig)
-    rtc: RTCConfig = field(default_factory=RTCConfig)
     h5: str | None = None  # H5 artifact (`cerevla-models fit-h5` -> DIR/h5.json)
     fps: float = SceneConfig.control_hz
     max_ticks: int = TIME_LIMIT_TICKS
     realtime: bool = True  # pace to fps with monotonic deadlines; false: as fast as possible (twin)
-    json: bool = False  # print a one-line JSON summary last
     # CPU threads of numpy's BLAS (threadpoolctl) and torch's intra-op pool for the run. 1 keeps
     # small per-tick models from oversubscribing the cores (measured on a loaded 2-core box: FRR
     # calls 2-9 ms with 1 thread, up to 500 ms with 2). Raise it for a big policy on CPU; 0: leave.
     threads: int = 1
 
-    @property
-    def planning(self) -> PlanningConfig:
-        return PlanningConfig(self.delay, self.vla_corrector, self.future_rtc, self.rtc)
+    LEGACY = {**LEGACY["governor"], "robot.perception": _robot_perception, "robot.task": lambda v: [f"--task={v}"],
+              "robot.seed": lambda v: [f"--seed={v}"],
+              "residual.type": lambda v: ["--residual.type=noisy_expert"] if v == "stand_in" else None}
 
     @property
     def execution_mode(self) -> ExecutionMode:
@@ -255,6 +187,9 @@ class DeployConfig:
             raise InputError(None, f"--max_ticks must be at least 1, got {self.max_ticks}")
         m = self.execution_mode
         if m.policy is not None and self.policy.type != m.policy:
+            # a mode that names its policy (expert) runs it; only the default nominal gives way to it
+            if self.policy.type != PolicyConfig.default_choice_name():
+                raise InputError(None, f"--mode={self.mode} runs the {m.policy} policy; drop --policy.type={self.policy.type}")
             self.policy = ExpertPolicyConfig(replan_every=self.policy.replan_every)
         self._validate_policy()
         self._validate_residual()
@@ -265,11 +200,11 @@ class DeployConfig:
             raise InputError(self.h5, "no such file")
         self._validate_safety()
         if self.is_sim:
-            check_source(self.robot.perception)
+            self.perception.check()
             if len(self.robot.image_size) != 2 or min(self.robot.image_size) < 16:
                 raise InputError(None, f"--robot.image_size must be [width, height] of at least 16, got {self.robot.image_size}")
-        elif self.robot.perception is not None and not Path(self.robot.perception).is_file():
-            raise InputError(self.robot.perception, "no such perception config (write one with `cerevla-deploy calibrate-camera`)")
+        elif self.perception.config is not None and not Path(self.perception.config).is_file():
+            raise InputError(self.perception.config, "no such perception config (write one with `cerevla-deploy calibrate-camera`)")
         if self.threads < 0:
             raise InputError(None, f"--threads must be 0 (leave) or positive, got {self.threads}")
         if self.log.queue_size < 1:
@@ -325,20 +260,5 @@ class DeployConfig:
 
 
 def parse_config(args: list[str]) -> DeployConfig:
-    """draccus parse; argparse-style errors become one `InputError` line (exit 2)."""
-    import contextlib
-    import io
-
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            cfg = draccus.parse(DeployConfig, args=args)
-    except SystemExit as exc:
-        if exc.code in (0, None):  # --help
-            raise
-        lines = [ln for ln in err.getvalue().strip().splitlines() if ln.strip()]
-        msg = lines[-1] if lines else "invalid arguments"
-        raise InputError(None, msg.split("error: ", 1)[-1]) from None
-    except Exception as exc:  # draccus DecodingError / ParsingError
-        raise InputError(None, " ".join(str(exc).split())) from None
-    return cfg.validate()
+    """`cerevla-deploy run`'s flags -> a validated DeployConfig (InputError: one line, exit 2)."""
+    return parse(DeployConfig, args, "cerevla-deploy", "cerevla-deploy run")

@@ -127,14 +127,14 @@ class ControlLoop:
     """Owns nothing it did not get: build it with `cerevla_deploy.control.cli.build_loop` or from parts.
 
     `cfg` is the run's `DeployConfig` (fps, max_ticks, realtime, the safety deadlines and
-    warm-up); the seed and stop-on-success come from a twin's robot config.
+    warm-up) and stop-on-success a twin's robot config; the episode seed is the robot's own (the twin's).
     """
 
     def __init__(self, robot, step: TickStep, log, cfg, sleep: Callable[[float], None] = time.sleep,
                  clock: Callable[[], float] = time.monotonic, summary_path=None,
                  extra_summary: dict[str, Any] | None = None, progress: Callable[[int], Any] | None = None):
         self.robot, self.step, self.log, self.cfg = robot, step, log, cfg
-        self.seed = getattr(cfg.robot, "seed", 0)
+        self.seed = getattr(robot, "seed", 0)
         self.stop_on_success = getattr(cfg.robot, "stop_on_success", False)
         self.sleep, self.clock = sleep, clock
         self.summary_path = summary_path

@@ -93,7 +93,7 @@ class LeRobotFollower(Robot):
     calibration file is an error (run `lerobot-calibrate` first). `disconnect()` is LeRobot's,
     which disables torque when `disable_torque_on_disconnect` (the default) is set.
 
-    With an `OrangeEstimator` (`--robot.perception=CONFIG.json`), every observation runs it on the
+    With an `OrangeEstimator` (`--perception.config=CONFIG.json`), every observation runs it on the
     robot's camera frames (LeRobot returns them under the camera names): the perceived orange and
     the configured basket goal fill `env_state`, the perceived stage and grasp `stage` and `held`,
     and the estimate's features `perception`. Without it those stay None and the governor's
@@ -112,12 +112,12 @@ class LeRobotFollower(Robot):
         if forward_kinematics and not self.use_degrees:
             self._fk = _TwinKinematics()
         if estimator is not None and self.use_degrees:
-            raise InputError(None, "--robot.perception needs --robot.use_degrees=false (the twin's calibration ranges)")
+            raise InputError(None, "--perception.config needs --robot.use_degrees=false (the twin's calibration ranges)")
         self.estimator = estimator
 
     @classmethod
-    def from_config(cls, cfg) -> "LeRobotFollower":
-        """From a `SO101RobotConfig`; builds LeRobot's own config and robot."""
+    def from_config(cls, cfg, perception: str | None = None) -> "LeRobotFollower":
+        """From a `SO101RobotConfig` and a perception config file; builds LeRobot's own config and robot."""
         from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
 
         cameras = {}
@@ -146,7 +146,7 @@ class LeRobotFollower(Robot):
             from pathlib import Path
 
             kwargs["calibration_dir"] = Path(cfg.calibration_dir)
-        estimator = _estimator(cfg.perception, cameras) if cfg.perception else None
+        estimator = _estimator(perception, cameras) if perception else None
         return cls(SO101Follower(SO101FollowerConfig(**kwargs)), forward_kinematics=cfg.forward_kinematics,
                    estimator=estimator)
 
@@ -214,13 +214,15 @@ class _TwinKinematics:
 
 
 def make_robot(cfg) -> Robot:
+    """The robot of a `DeployConfig`: its `robot` section, task, seed and perception."""
     from cerevla_deploy.control.configuration_deploy import SimRobotConfig, SO101RobotConfig
 
-    if isinstance(cfg, SimRobotConfig):
+    if isinstance(cfg.robot, SimRobotConfig):
         try:
-            return SimRobot(seed=cfg.seed, task=cfg.task, perception=cfg.perception, image_size=tuple(cfg.image_size))
+            return SimRobot(seed=cfg.seed, task=cfg.task, perception=cfg.perception.source,
+                            image_size=tuple(cfg.robot.image_size))
         except (KeyError, ValueError) as err:
-            raise InputError(None, f"--robot.task: {err}") from None
-    if isinstance(cfg, SO101RobotConfig):
-        return LeRobotFollower.from_config(cfg)
-    raise InputError(None, f"unknown robot config {type(cfg).__name__}")
+            raise InputError(None, f"--task: {err}") from None
+    if isinstance(cfg.robot, SO101RobotConfig):
+        return LeRobotFollower.from_config(cfg.robot, cfg.perception.config)
+    raise InputError(None, f"unknown robot config {type(cfg.robot).__name__}")

@@ -14,14 +14,13 @@ recovery_harm.png. A long run keeps its finished episodes in --out/episodes.part
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
 import sys
 import time
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +30,12 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from cerevla_data.atomic import write_parquet
-from cerevla_data.cli.runner import add_common, build_parser, summary_of
+from cerevla_data.config.parse import CommandConfig
+from cerevla_data.config.sections import (LEGACY, Executor, GovernorSection, PerceptionSection, Planning, PolicySection,
+                                          ResidualConfig)
 from cerevla_data.errors import InputError
 from cerevla_data.labels.features import CF_LOG_EPS
-from cerevla_data.rollout.pool import Retries, add_executor_flags, run_episodes
+from cerevla_data.rollout.pool import Retries, run_episodes
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.runtime.modes import GATES, MODES, get_mode
 from cerevla_data.runtime.planners import PlanningConfig, check_models, make_planner
@@ -47,11 +48,10 @@ from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_deploy.evaluation.planning_flags import add_planning_flags, planning_config
 from cerevla_deploy.evaluation.report import GOVERNED, write_report
 from cerevla_models.consequence.evaluator import GovernedEvaluator
 from cerevla_models.consequence.governor import GovernorConfig, veto_mask
-from cerevla_models.consequence.thresholds import ThresholdsFile, read_thresholds
+from cerevla_models.consequence.thresholds import ThresholdsFile, governor_config, read_thresholds
 from cerevla_models.h5.artifact import H5Scorer
 from cerevla_models.h5.contract import contract_from_labels, disjoint
 from cerevla_models.metrics import (LocalMetrics, acceleration_rms, action_d3_rms, command_jerk_proxy, eef_jerk_rms,
@@ -226,7 +226,7 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
     """BR / HR / veto precision of eq:veto (its terms `gates`) on labelled anchors (d = 1 there:
     native != nominal), with episode-clustered intervals, refused when the anchors come from the
     frames that fitted H5 or chose the thresholds."""
-    from cerevla_models.cli.fit_h5 import read_labels  # validates the table; pulls in sklearn only here
+    from cerevla_models.h5.labels import read_labels  # validates the table
 
     labels = read_labels(labels_path)
     scorer = H5Scorer.load(h5)
@@ -275,13 +275,6 @@ def _h5_sources(contract: dict) -> str:
     return f"; fitted on labels collected with {', '.join(parts)}" if parts else ""
 
 
-def _governor_config(args: argparse.Namespace, thresholds: ThresholdsFile | None, mode: str = GOVERNED) -> GovernorConfig:
-    """Defaults, then the thresholds file (the mode's own row where it has one), then explicit flags."""
-    values = thresholds.for_mode(mode) if thresholds else {}
-    flags = {"tau1": args.tau1, "tauK": args.tau_k, "delta": args.delta, "d_min": args.d_min}
-    return replace(GovernorConfig(**values), **{k: v for k, v in flags.items() if v is not None})
-
-
 def _modes(text: str) -> list[str]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in modes if m.partition("@")[0] not in MODES]
@@ -321,32 +314,34 @@ class Prepared:
     strategies: dict[str, dict]
 
 
-def prepare(args: argparse.Namespace, modes: list[str]) -> Prepared:
+def prepare(args: EvaluateConfig, modes: list[str]) -> Prepared:
     """Every check that can fail on the flags and artifacts, in one line each, before a worker starts."""
     check_task(args.task)
-    if args.episodes < 1 or args.workers < 1:
-        raise InputError(None, f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
+    if args.episodes < 1:
+        raise InputError(None, f"--episodes must be >= 1, got {args.episodes}")
     residual = None
     if any(get_mode(m).residual for m in modes):
-        if not args.residual:
-            raise InputError(None, f"--modes {','.join(modes)} need --residual: frr:DIR (a trained FRR) or {STAND_IN} (the stand-in)")
-        residual = describe(make_residual(args.residual, parts(make_env(args.task)).expert))  # one line here, not in a worker
+        if args.residual.spec is None:
+            raise InputError(None, f"--modes {','.join(modes)} need a residual: --residual.type=frr --residual.path=DIR "
+                                   f"(a trained FRR) or --residual.type={STAND_IN} (the stand-in)")
+        residual = describe(make_residual(args.residual.spec, parts(make_env(args.task)).expert))  # one line here, not in a worker
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     governed = [m for m in modes if MODES[m.partition("@")[0]].governed]
     if governed and h5 is None:
         raise InputError(None, f"mode {governed[0]} needs --h5 DIR/h5.json (fit one with `cerevla-models fit-h5`)")
-    planning = planning_config(args)
+    planning = args.planning
     strategies = _planning(modes, planning, args.task)
-    thresholds = read_thresholds(args.thresholds) if args.thresholds else None
-    config = _governor_config(args, thresholds)
-    rows = {m: _governor_config(args, thresholds, m) for m in governed}
+    thresholds = read_thresholds(args.governor.thresholds) if args.governor.thresholds else None
+    config = governor_config(args.governor, GOVERNED, thresholds)
+    rows = {m: governor_config(args.governor, m, thresholds) for m in governed}
     if any(math.isnan(v) for c in (config, *rows.values()) for v in asdict(c).values()):
         raise InputError(None, f"governor thresholds must not be NaN: {config}")
-    if args.policy_path is not None and not (args.policy_path / "config.json").is_file():
-        raise InputError(args.policy_path, "--policy.path: not a LeRobot policy folder (no config.json)")
-    perception = "truth" if is_libero_name(args.task) else check_source(args.perception)
-    cfg = EvalConfig(args.task, args.residual, str(h5) if governed else None, args.h1, config, perception,
-                     None if args.policy_path is None else str(args.policy_path), args.policy_device, planning,
+    policy = None if args.policy.path is None else Path(args.policy.path)
+    if policy is not None and not (policy / "config.json").is_file():
+        raise InputError(policy, "--policy.path: not a LeRobot policy folder (no config.json)")
+    perception = "truth" if is_libero_name(args.task) else check_source(args.perception.source)
+    cfg = EvalConfig(args.task, args.residual.spec, str(h5) if governed else None, args.governor.h1, config, perception,
+                     None if policy is None else str(policy), args.policy.device, planning,
                      {m: c for m, c in rows.items() if c != config} or None)
     contract = None
     if cfg.h5:  # bad artifact, H1 spec or contract: one line here, not in a worker
@@ -355,27 +350,10 @@ def prepare(args: argparse.Namespace, modes: list[str]) -> Prepared:
     return Prepared(cfg, modes, governed, residual, contract, thresholds, strategies)
 
 
-def handle(args: argparse.Namespace) -> dict:
-    modes = _modes(args.modes)
-    if args.labels is not None and not any(MODES[m.partition("@")[0]].governed for m in modes):
-        raise InputError(args.labels, "--labels scores the governed modes' veto rules; add cerevla to --modes")
-    prep = prepare(args, modes)
-    cfg, governed, residual, contract, thresholds, strategies = (prep.cfg, prep.governed, prep.residual, prep.contract,
-                                                                 prep.thresholds, prep.strategies)
+def _setup(args: EvaluateConfig, cfg: EvalConfig, seeds: range, residual: dict | None, contract: dict | None,
+           governed: list[str], strategies: dict, retries: Retries) -> list[str]:
+    """The report's description of the run: task, seeds, nominal, perception, residual, governor, peers."""
     config = cfg.governor
-    local_by_mode = {m: anchor_metrics(args.labels, cfg.h5, cfg.governor_for(m), thresholds, MODES[m].gates)
-                     for m in governed} if args.labels is not None else {}
-    local = local_by_mode.get(GOVERNED)
-
-    seeds = range(args.seed, args.seed + args.episodes)
-    _refuse_trained_on(seeds, cfg, contract, thresholds, args.labels)
-    partial = args.out / PARTIAL
-    done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
-    args.out.mkdir(parents=True, exist_ok=True)
-    retries = Retries()
-    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done, args.executor, args.address, retries)
-    write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
-    partial.unlink(missing_ok=True)
     setup = [
         f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
         f"nominal: LeRobot policy `{cfg.policy}`" if cfg.policy else
@@ -397,6 +375,31 @@ def handle(args: argparse.Namespace) -> dict:
     if retries.jobs:
         setup.append(f"Ray: {len(retries.jobs)} episode(s) resubmitted after their worker died: "
                      + ", ".join(f"{m} seed {s}" for m, s in retries.jobs))
+    return setup
+
+
+def handle(args: EvaluateConfig) -> dict:
+    modes = _modes(args.modes)
+    if args.labels is not None and not any(MODES[m.partition("@")[0]].governed for m in modes):
+        raise InputError(args.labels, "--labels scores the governed modes' veto rules; add cerevla to --modes")
+    prep = prepare(args, modes)
+    cfg, governed, residual, contract, thresholds, strategies = (prep.cfg, prep.governed, prep.residual, prep.contract,
+                                                                 prep.thresholds, prep.strategies)
+    config = cfg.governor
+    local_by_mode = {m: anchor_metrics(args.labels, cfg.h5, cfg.governor_for(m), thresholds, MODES[m].gates)
+                     for m in governed} if args.labels is not None else {}
+    local = local_by_mode.get(GOVERNED)
+
+    seeds = range(args.seed, args.seed + args.episodes)
+    _refuse_trained_on(seeds, cfg, contract, thresholds, args.labels)
+    partial = args.out / PARTIAL
+    done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
+    args.out.mkdir(parents=True, exist_ok=True)
+    retries = Retries()
+    episodes = evaluate(cfg, modes, seeds, args.workers, partial, done, args.executor, args.address, retries)
+    write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
+    partial.unlink(missing_ok=True)
+    setup = _setup(args, cfg, seeds, residual, contract, governed, strategies, retries)
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5",
                            local_by_mode=local_by_mode)
     rates = episodes.group_by("mode").agg(pl.col("success").mean()).sort("mode")
@@ -414,37 +417,27 @@ def handle(args: argparse.Namespace) -> dict:
     return summary
 
 
-def build(epilog: str | None = None) -> argparse.ArgumentParser:
-    p = build_parser("cerevla-eval", summary_of(__doc__), epilog)
-    p.add_argument("--task", default=DEFAULT_TASK)
-    p.add_argument("--modes", default="base,frequent,frr,frr_mod,cerevla",
-                   help=f"comma-separated from {', '.join(MODES)}; NAME@D runs a delayable mode at a delay of D ticks")
-    p.add_argument("--episodes", type=int, default=20, help="paired episodes per mode")
-    p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seeds S..S+N-1")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--h5", type=Path, help="h5.json (or its folder) from `cerevla-models fit-h5`; needed by cerevla")
-    p.add_argument("--h1", help="H1 provider spec: geometric | rssm:DIR (default: the H5 artifact's)")
-    p.add_argument("--perception", default=PERCEPTION_DEFAULT,
-                   help="the robot's view of the orange: estimator (rendered cameras), truth (the simulator's, a "
-                        "named stand-in) or error_model:FILE (a calibrated stand-in for the estimator)")
-    p.add_argument("--residual", help=f"residual of the frr modes and cerevla: frr:DIR (a trained FRR) or {STAND_IN} "
-                                      "(the privileged stand-in, named in the report)")
-    p.add_argument("--policy.path", dest="policy_path", type=Path,
-                   help="a LeRobot policy folder as the nominal VLA (e.g. SmolVLA or pi0.5 trained on LIBERO); "
-                        "default: the scripted stand-in")
-    p.add_argument("--policy.device", dest="policy_device", default="cpu", help="torch device of --policy.path")
-    p.add_argument("--thresholds", type=Path, help="JSON from `cerevla-models choose-thresholds --out`; flags override it")
-    d = GovernorConfig()
-    p.add_argument("--governor.tau1", dest="tau1", type=float, help=f"H1 threshold (default {d.tau1})")
-    p.add_argument("--governor.tau_k", dest="tau_k", type=float, help=f"H5 margin threshold (default {d.tauK})")
-    p.add_argument("--governor.delta", dest="delta", type=float, help=f"min ||dr_CF|| for a veto, m (default {d.delta})")
-    p.add_argument("--governor.d_min", dest="d_min", type=float, help=f"min ||a_S - a_N|| that counts as a difference (default {d.d_min})")
-    p.add_argument("--labels", type=Path, help="labels.parquet (held out from H5 fitting) for BR / HR / veto precision")
-    add_executor_flags(p)
-    p.add_argument("--resume", action="store_true",
-                   help=f"keep the finished episodes of an interrupted run with the same flags (--out/{PARTIAL}; "
-                        "any executor)")
-    add_planning_flags(p)
-    add_common(p)
-    p.set_defaults(func=handle)
-    return p
+@dataclass(kw_only=True)
+class EvaluateConfig(Planning, Executor, CommandConfig):
+    out: Path  # output folder: episodes.parquet, report.md, success.png, recovery_harm.png
+    task: str = DEFAULT_TASK  # the twin's task, or libero_goal/<task> | libero_10/<task>
+    # comma-separated execution modes; NAME@D runs a delayable mode at a delay of D ticks
+    modes: str = "base,frequent,frr,frr_mod,cerevla"
+    episodes: int = 20  # paired episodes per mode
+    seed: int = 0  # first seed; episodes use seeds S..S+N-1
+    h5: Path | None = None  # h5.json (or its folder) from `cerevla-models fit-h5`; needed by the governed modes
+    residual: ResidualConfig = field(default_factory=ResidualConfig.get_choice_class("none"))  # frr modes and cerevla
+    perception: PerceptionSection = field(default_factory=PerceptionSection)  # the twin's view (LIBERO's is the truth)
+    policy: PolicySection = field(default_factory=PolicySection)  # a LeRobot policy folder as the nominal
+    governor: GovernorSection = field(default_factory=GovernorSection)
+    labels: Path | None = None  # labels.parquet (held out from H5 fitting) for BR / HR / veto precision
+    resume: bool = False  # keep the finished episodes of an interrupted run with the same flags (any executor)
+
+    LEGACY = {**LEGACY["residual"], **LEGACY["perception"], **LEGACY["governor"]}
+
+    def validate(self) -> "EvaluateConfig":
+        self.check_executor()
+        return self
+
+
+CONFIG = EvaluateConfig

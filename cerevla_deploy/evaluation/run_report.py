@@ -11,8 +11,8 @@ mode; like the paper's real-robot runs they are not paired.
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 import math
 from pathlib import Path
 
@@ -20,6 +20,7 @@ import numpy as np
 import polars as pl
 
 from cerevla_data.atomic import atomic_path, write_parquet
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_deploy.evaluation.report import motion_table, motion_units, table3_markdown
 from cerevla_models.metrics import acceleration_rms, command_jerk_proxy, execution_span
@@ -76,7 +77,7 @@ def trial_row(log: Path, outcomes: dict[str, bool]) -> dict:
     }
 
 
-def handle(args: argparse.Namespace) -> dict:
+def handle(args: ReportConfig) -> dict:
     logs = sorted(args.run_dir.glob("*.mcap")) if args.run_dir.is_dir() else []
     if not logs:
         raise InputError(args.run_dir, "no finished run logs (*.mcap) in this folder")
@@ -97,8 +98,13 @@ def handle(args: argparse.Namespace) -> dict:
             "motion": {r.pop("mode"): r for r in table.to_dicts()}}
 
 
-def register(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=Path, help="folder of `cerevla-deploy run` logs (NAME.mcap + NAME.summary.json)")
-    parser.add_argument("--outcomes", type=Path, help="CSV run,success for real-robot runs (the twin knows its own)")
-    parser.add_argument("--out", type=Path, help="output folder (default: RUN_DIR)")
-    parser.set_defaults(func=handle)
+@dataclass(kw_only=True)
+class ReportConfig(CommandConfig):
+    run_dir: Path  # folder of `cerevla-deploy run` logs (NAME.mcap + NAME.summary.json)
+    outcomes: Path | None = None  # CSV run,success for real-robot runs (the twin knows its own)
+    out: Path | None = None  # output folder (default: RUN_DIR)
+
+    POSITIONAL = ("run_dir",)
+
+
+CONFIG = ReportConfig

@@ -12,18 +12,17 @@ evaluation refuses to overlap.
 
 from __future__ import annotations
 
-import argparse
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import polars as pl
 
 from cerevla_data.atomic import write_json, write_parquet
-from cerevla_data.cli.runner import summary_of
 from cerevla_data.errors import InputError
 from cerevla_data.seeds import ranges
-from cerevla_deploy.evaluation.evaluate import PARTIAL, _modes, _refuse_trained_on, evaluate, finished_episodes, prepare, run_key
-from cerevla_deploy.evaluation.evaluate import build as build_eval
+from cerevla_deploy.evaluation.evaluate import (PARTIAL, EvaluateConfig, _modes, _refuse_trained_on, evaluate,
+                                                finished_episodes, prepare, run_key)
 from cerevla_deploy.evaluation.report import GOVERNOR_REFERENCE
 from cerevla_models.consequence.governor import GovernorConfig
 from cerevla_models.consequence.thresholds import GOVERNED_ROWS
@@ -42,17 +41,19 @@ def candidates(doc: dict, rows: list[str], path) -> dict[str, list[dict]]:
     return {r: found[r]["candidates"] for r in rows}
 
 
-def handle(args: argparse.Namespace) -> dict:
-    if args.thresholds is None:
-        raise InputError(None, "tune chooses among the candidates of --thresholds FILE (`cerevla-models choose-thresholds`)")
+def handle(args: TuneConfig) -> dict:
+    if args.governor.thresholds is None:
+        raise InputError(None, "tune chooses among the candidates of --governor.thresholds FILE (`cerevla-models "
+                               "choose-thresholds`)")
+    thresholds = Path(args.governor.thresholds)
     rows = _modes(args.modes)
     if any(r not in GOVERNED_ROWS for r in rows):
         raise InputError(None, f"--modes: tune takes governed rows only ({', '.join(GOVERNED_ROWS)}), got {args.modes}")
     try:
-        doc = json.loads(args.thresholds.read_text())
+        doc = json.loads(thresholds.read_text())
     except (OSError, ValueError) as err:
-        raise InputError(args.thresholds, f"not a readable thresholds file ({type(err).__name__})") from None
-    cands = candidates(doc, rows, args.thresholds)
+        raise InputError(thresholds, f"not a readable thresholds file ({type(err).__name__})") from None
+    cands = candidates(doc, rows, thresholds)
     prep = prepare(args, [GOVERNOR_REFERENCE, *rows])
     variants = {f"{r}{CANDIDATE}{i}": GovernorConfig(**c["governor"]) for r in rows for i, c in enumerate(cands[r])}
     cfg = replace(prep.cfg, rows=variants)
@@ -99,9 +100,9 @@ def handle(args: argparse.Namespace) -> dict:
     return summary
 
 
-def build() -> argparse.ArgumentParser:
-    p = build_eval()
-    p.prog = "cerevla-eval tune"
-    p.description = summary_of(__doc__)
-    p.set_defaults(func=handle, modes=",".join(GOVERNED_ROWS), episodes=20)
-    return p
+@dataclass(kw_only=True)
+class TuneConfig(EvaluateConfig):
+    modes: str = ",".join(GOVERNED_ROWS)  # the governed rows to tune (frr_mod runs beside them)
+
+
+CONFIG = TuneConfig

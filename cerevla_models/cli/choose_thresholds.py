@@ -10,22 +10,37 @@ file); the "governor" section is the full governor's (else the first row's), wha
 
 from __future__ import annotations
 
-import argparse
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from cerevla_data.atomic import write_json
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.runtime.modes import MODES
 from cerevla_data.tables import FEATURE_NAMES
-from cerevla_models.cli.fit_h5 import read_labels, require_both_classes
 from cerevla_models.consequence.thresholds import GOVERNED_ROWS, choose_thresholds
 from cerevla_models.h5.artifact import H5Scorer
 from cerevla_models.h5.contract import contract_from_labels, disjoint
+from cerevla_models.h5.labels import read_labels, require_both_classes
 
 
-def handle(args: argparse.Namespace) -> dict:
+@dataclass(kw_only=True)
+class ChooseThresholdsConfig(CommandConfig):
+    labels: Path  # held-out labels.parquet
+    h5: Path  # h5.json written by `cerevla-models fit-h5`
+    min_br: float = 0.9  # keep at least this fraction of beneficial anchors
+    grid: int = 21  # quantile grid points per threshold
+    d_min: float = 0.0  # d_t threshold on ||a_S - a_N||_2, passed through
+    rows: str = ",".join(GOVERNED_ROWS)  # the governed modes to choose thresholds for, each over its own eq:veto terms
+    out: Path | None = None  # write the choice as JSON (its 'governor' section is a GovernorConfig)
+
+    POSITIONAL = ("labels",)
+
+
+CONFIG = ChooseThresholdsConfig
+
+
+def handle(args) -> dict:
     if not 0.0 <= args.min_br <= 1.0:
         raise InputError(None, f"--min_br must lie in [0, 1], got {args.min_br}")
     if args.grid < 2:
@@ -68,17 +83,3 @@ def handle(args: argparse.Namespace) -> dict:
         print(f"thresholds {summary['governor']} -> BR {m['br']}, HR {m['hr']}, veto precision {m['veto_precision']}")
     return summary
 
-
-def register(sub: argparse._SubParsersAction) -> None:
-    help_ = "choose governor thresholds on held-out labelled anchors"
-    p = sub.add_parser("choose-thresholds", help=help_, description=__doc__)
-    p.add_argument("labels", type=Path, help="held-out labels.parquet")
-    p.add_argument("--h5", type=Path, required=True, help="h5.json written by `cerevla-models fit-h5`")
-    p.add_argument("--min_br", type=float, default=0.9, help="keep at least this fraction of beneficial anchors")
-    p.add_argument("--grid", type=int, default=21, help="quantile grid points per threshold")
-    p.add_argument("--d_min", type=float, default=0.0, help="d_t threshold on ||a_S - a_N||_2, passed through")
-    p.add_argument("--rows", default=",".join(GOVERNED_ROWS),
-                   help="the governed modes to choose thresholds for, each over its own eq:veto terms")
-    p.add_argument("--out", type=Path, help="write the choice as JSON (its 'governor' section is a GovernorConfig)")
-    add_common(p)
-    p.set_defaults(func=handle)

@@ -8,11 +8,11 @@ CPU thread (backend "auto"); a graph older than its checkpoint is not used.
 
 from __future__ import annotations
 
-import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_models.pretrained import CONFIG_NAME, STATS_NAME, WEIGHTS_NAME, kind_of
 
@@ -32,7 +32,17 @@ def checkpoint_kind(path: Path) -> str:
     return kind
 
 
-def handle(args: argparse.Namespace) -> dict:
+@dataclass(kw_only=True)
+class ExportConfig(CommandConfig):
+    checkpoint: Path  # a train-frr or train-rssm output folder
+
+    POSITIONAL = ("checkpoint",)
+
+
+CONFIG = ExportConfig
+
+
+def handle(args) -> dict:
     try:
         import onnx  # noqa: F401
         import onnxruntime  # noqa: F401
@@ -54,11 +64,3 @@ def handle(args: argparse.Namespace) -> dict:
     if not args.json:
         print(f"exported {kind.upper()} -> {', '.join(graphs)} in {summary['seconds']} s")
     return summary
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="export an FRR or RSSM checkpoint to ONNX for low-latency CPU inference",
-                       description=__doc__)
-    p.add_argument("checkpoint", type=Path, help="a train-frr or train-rssm output folder")
-    add_common(p)
-    p.set_defaults(func=handle)

@@ -7,17 +7,43 @@ visual context z_vis. Seeded: the same table, seed, device and threads give iden
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.seeds import frames_seeds
 from cerevla_models.frr.configuration_frr import FRRTrainConfig
 
+_T = FRRTrainConfig()  # the defaults, read once (the configuration module needs no torch)
 
-def handle(args: argparse.Namespace) -> dict:
+
+@dataclass(kw_only=True)
+class TrainFRRConfig(CommandConfig):
+    frames: Path  # frames.parquet from `cerevla-data convert` (with chunk columns)
+    out: Path  # output folder: model.safetensors, config.json, training.json
+    steps: int = _T.steps  # optimizer steps
+    batch_size: int = _T.batch_size  # ticks per batch
+    lr: float = _T.lr  # peak AdamW learning rate
+    seed: int = _T.seed  # weight init, batch order and flow noise
+    device: str = _T.device  # torch device (cpu, cuda, cuda:1)
+    threads: int = _T.threads  # torch threads; bit-exact reruns need the same number
+    # channels per flow token (default FRRConfig.flow_width = 64; 128 was a little closer to the expert
+    # at 1.6x the latency on one core)
+    flow_width: int | None = None
+    # frames column read as the visual context z_vis: auto (`perception` if the table has it), none, or a name
+    visual_column: str = "auto"
+    quiet: bool = False  # no progress bar or closing line
+
+    POSITIONAL = ("frames",)
+    LEGACY = {"batch": lambda v: [f"--batch_size={v}"]}
+
+
+CONFIG = TrainFRRConfig
+
+
+def handle(args) -> dict:
     # torch loads here, not at import, so the other cerevla-models commands start fast
     import torch
 
@@ -25,7 +51,7 @@ def handle(args: argparse.Namespace) -> dict:
     from cerevla_models.frr import FRRTrainConfig, PAPER_PARAMS, config_for_frames, frames_to_data, train
     from cerevla_data.tables_io import read_table
 
-    for name in ("steps", "batch", "threads"):
+    for name in ("steps", "batch_size", "threads"):
         if getattr(args, name) < 1:
             raise InputError(None, f"--{name} must be at least 1, got {getattr(args, name)}")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -37,7 +63,7 @@ def handle(args: argparse.Namespace) -> dict:
     width = {"flow_width": args.flow_width} if args.flow_width else {}
     cfg = config_for_frames(frames, args.frames, visual_column=visual, **width)
     data = frames_to_data(frames, cfg, args.frames)
-    tcfg = FRRTrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
+    tcfg = FRRTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                           device=args.device, threads=args.threads)
     result = train(data, cfg, tcfg, progress=not args.quiet)
     result.model.save_pretrained(args.out)
@@ -64,23 +90,3 @@ def handle(args: argparse.Namespace) -> dict:
 
 _T = FRRTrainConfig()  # the defaults, read once (the configuration module needs no torch)
 
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train-frr", help="train the FRR residual model on a frames table", description=__doc__)
-    p.add_argument("frames", type=Path, help="frames.parquet from `cerevla-data convert` (with chunk columns)")
-    p.add_argument("--out", type=Path, required=True, help="output folder: model.safetensors, config.json, training.json")
-    p.add_argument("--steps", type=int, default=_T.steps, help="optimizer steps")
-    p.add_argument("--batch", type=int, default=_T.batch_size, help="ticks per batch")
-    p.add_argument("--lr", type=float, default=_T.lr, help="peak AdamW learning rate")
-    p.add_argument("--seed", type=int, default=_T.seed, help="weight init, batch order and flow noise")
-    p.add_argument("--device", default=_T.device, help="torch device (cpu, cuda, cuda:1)")
-    p.add_argument("--threads", type=int, default=_T.threads, help="torch threads; bit-exact reruns need the same number")
-    p.add_argument("--flow_width", type=int, default=None,
-                   help="channels per flow token (default: FRRConfig.flow_width = 64; 128 was a little closer to "
-                        "the expert at 1.6x the latency on one core)")
-    p.add_argument("--visual_column", default="auto",
-                   help="frames column read as the visual context z_vis: auto (`perception` if the table has it), "
-                        "none, or a column name")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or closing line")
-    add_common(p)
-    p.set_defaults(func=handle)

@@ -11,11 +11,11 @@ reloads with `ACTPolicy.from_pretrained(DIR)` and drives the twin through
 
 from __future__ import annotations
 
-import argparse
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_models.nominal.training import NominalTrainConfig, load_metadata
 
@@ -26,26 +26,51 @@ def _parse_episodes(text: str | None) -> list[int] | None:
     try:
         eps = sorted({int(x) for x in text.split(",") if x.strip()})
     except ValueError:
-        raise InputError(None, f"--episodes must be comma-separated integers, got {text!r}") from None
+        raise InputError(None, f"--episode_indices must be comma-separated integers, got {text!r}") from None
     if not eps or eps[0] < 0:
-        raise InputError(None, f"--episodes must list episode indices >= 0, got {text!r}")
+        raise InputError(None, f"--episode_indices must list episode indices >= 0, got {text!r}")
     return eps
 
 
-def handle(args: argparse.Namespace) -> dict:
-    for name in ("steps", "batch", "chunk", "dim_model"):
+_N = NominalTrainConfig()
+
+
+@dataclass(kw_only=True)
+class TrainNominalConfig(CommandConfig):
+    dataset: Path  # local LeRobot v3.0 dataset folder
+    out: Path  # policy folder (LeRobot save_pretrained layout)
+    steps: int = _N.steps  # optimizer steps
+    seed: int = _N.seed
+    chunk: int = _N.chunk_size  # ACT chunk_size = n_action_steps
+    batch_size: int = _N.batch_size  # frames per step
+    lr: float = _N.lr
+    dim_model: int = _N.dim_model
+    dim_feedforward: int = _N.dim_feedforward
+    kl_weight: float = _N.kl_weight
+    episode_indices: str | None = None  # train on these episode indices only, e.g. 0,1,2 (default all)
+    threads: int = _N.threads  # torch CPU threads (0 = torch default)
+
+    POSITIONAL = ("dataset",)
+    LEGACY = {"batch": lambda v: [f"--batch_size={v}"], "episodes": lambda v: [f"--episode_indices={v}"]}
+
+
+CONFIG = TrainNominalConfig
+
+
+def handle(args) -> dict:
+    for name in ("steps", "batch_size", "chunk", "dim_model"):
         if getattr(args, name) < 1:
             raise InputError(None, f"--{name} must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(None, f"--lr must be > 0, got {args.lr}")
     tcfg = NominalTrainConfig(
-        steps=args.steps, batch_size=args.batch, chunk_size=args.chunk, n_action_steps=args.chunk, lr=args.lr,
+        steps=args.steps, batch_size=args.batch_size, chunk_size=args.chunk, n_action_steps=args.chunk, lr=args.lr,
         seed=args.seed, dim_model=args.dim_model, dim_feedforward=args.dim_feedforward, kl_weight=args.kl_weight,
-        threads=args.threads, episodes=_parse_episodes(args.episodes),
+        threads=args.threads, episodes=_parse_episodes(args.episode_indices),
     )
     meta = load_metadata(args.dataset)  # fail fast, before the heavy imports below
     if tcfg.episodes is not None and tcfg.episodes[-1] >= meta.total_episodes:
-        raise InputError(args.dataset, f"--episodes lists {tcfg.episodes[-1]} but the dataset has {meta.total_episodes}")
+        raise InputError(args.dataset, f"--episode_indices lists {tcfg.episodes[-1]} but the dataset has {meta.total_episodes}")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from cerevla_models.nominal.training import save, train
 
@@ -64,23 +89,3 @@ def handle(args: argparse.Namespace) -> dict:
         print(f"wrote {args.out}: ACT {result.params} parameters, loss {initial:.3f} -> {final:.3f} over "
               f"{tcfg.steps} steps on {result.frames} frames ({result.episodes} episodes), {result.seconds:.0f} s")
     return summary
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    d = NominalTrainConfig()
-    p = sub.add_parser("train-nominal", help="train LeRobot ACT (state-only) as the twin's nominal chunk policy",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("dataset", type=Path, help="local LeRobot v3.0 dataset folder")
-    p.add_argument("--out", type=Path, required=True, help="policy folder (LeRobot save_pretrained layout)")
-    p.add_argument("--steps", type=int, default=d.steps, help=f"optimizer steps (default {d.steps})")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--chunk", type=int, default=d.chunk_size, help="ACT chunk_size = n_action_steps (default 50)")
-    p.add_argument("--batch", type=int, default=d.batch_size, help=f"frames per step (default {d.batch_size})")
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--dim_model", type=int, default=d.dim_model)
-    p.add_argument("--dim_feedforward", type=int, default=d.dim_feedforward)
-    p.add_argument("--kl_weight", type=float, default=d.kl_weight)
-    p.add_argument("--episodes", default=None, help="train on these episode indices only, e.g. 0,1,2 (default all)")
-    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0 = torch default)")
-    add_common(p)
-    p.set_defaults(func=handle)

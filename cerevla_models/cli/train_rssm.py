@@ -1,20 +1,19 @@
 """`cerevla-models train-rssm frames.parquet --out DIR`: train the RSSM behind H1 (eq:belief).
 
 Writes DIR/model.safetensors, DIR/config.json and DIR/normalization.json (no pickle); the
-folder is then an H1 provider: `cerevla-data label ... --h1 rssm:DIR`. A `perception` column
+folder is then an H1 provider: `cerevla-data label ... --governor.h1 rssm:DIR`. A `perception` column
 (the orange estimator's 9 values per tick) becomes the RSSM's visual input; the recorded
 `env_state` and `stage` are training targets only. Same input and seed -> identical weights.
 """
 
 from __future__ import annotations
 
-import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-
 from cerevla_data.atomic import write_json
-from cerevla_data.cli.runner import add_common
+from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.seeds import frames_seeds
 from cerevla_data.tables_io import read_table
@@ -22,7 +21,28 @@ from cerevla_models.rssm.configuration_rssm import RSSMConfig, RSSMTrainConfig
 from cerevla_models.rssm.training import count_params, prepare, train, visual_config
 
 
-def handle(args: argparse.Namespace) -> dict:
+_R, _T = RSSMConfig(), RSSMTrainConfig()
+
+
+@dataclass(kw_only=True)
+class TrainRSSMConfig(CommandConfig):
+    frames: Path  # frames.parquet (state, eef_pos, env_state, action, action_nominal, stage, ...)
+    out: Path  # checkpoint folder (model.safetensors, config.json, normalization.json)
+    steps: int = _T.steps
+    seed: int = _T.seed
+    batch_size: int = _T.batch_size  # windows per step
+    window: int = _T.window  # ticks per training window
+    lr: float = _T.lr
+    hidden_dim: int = _R.hidden_dim
+    latent_dim: int = _R.latent_dim
+
+    POSITIONAL = ("frames",)
+
+
+CONFIG = TrainRSSMConfig
+
+
+def handle(args) -> dict:
     for name in ("steps", "batch_size", "window"):
         if getattr(args, name) < 1:
             raise InputError(None, f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -48,18 +68,3 @@ def handle(args: argparse.Namespace) -> dict:
         print(f"wrote {args.out}: {summary['params']} parameters, loss {summary['initial_loss']:.3f} -> "
               f"{summary['final_loss']:.3f} over {tcfg.steps} steps on {len(data)} ticks")
     return summary
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train-rssm", help="train the RSSM H1 provider on a frames table", description=__doc__)
-    p.add_argument("frames", type=Path, help="frames.parquet (state, eef_pos, env_state, action, action_nominal, stage, ...)")
-    p.add_argument("--out", type=Path, required=True, help="checkpoint folder (model.safetensors, config.json, normalization.json)")
-    p.add_argument("--steps", type=int, default=RSSMTrainConfig.steps)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch_size", type=int, default=RSSMTrainConfig.batch_size, help="windows per step")
-    p.add_argument("--window", type=int, default=RSSMTrainConfig.window, help="ticks per training window")
-    p.add_argument("--lr", type=float, default=RSSMTrainConfig.lr)
-    p.add_argument("--hidden_dim", type=int, default=RSSMConfig.hidden_dim)
-    p.add_argument("--latent_dim", type=int, default=RSSMConfig.latent_dim)
-    add_common(p)
-    p.set_defaults(func=handle)

@@ -157,3 +157,13 @@ def read_thresholds(path: str | Path) -> ThresholdsFile:
     anchors = doc.get("anchors") if "governor" in doc else None
     tune = doc.get("tune") if isinstance(doc.get("tune"), dict) else {}
     return ThresholdsFile(values, anchors if isinstance(anchors, dict) else None, rows, tune.get("seeds"))
+
+
+def governor_config(section, mode: str = "cerevla", thresholds: ThresholdsFile | None = None) -> GovernorConfig:
+    """A mode's GovernorConfig from a `GovernorSection` (`--governor.*`), the one precedence rule of
+    every tool: the defaults, then the thresholds file (the mode's own row where it has one), then
+    the thresholds given as flags."""
+    if thresholds is None and section.thresholds:
+        thresholds = read_thresholds(section.thresholds)
+    values = thresholds.for_mode(mode) if thresholds else {}
+    return GovernorConfig(**{**values, **section.explicit()})

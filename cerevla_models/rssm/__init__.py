@@ -1,6 +1,6 @@
 """The RSSM behind H1 (paper, eq:belief / eq:h1_score): model, training, and the H1 provider.
 
-`register()` makes `make_h1("rssm:DIR")` (and `cerevla-data label --h1 rssm:DIR`) build an
+`register()` makes `make_h1("rssm:DIR")` (and `cerevla-data label --governor.h1 rssm:DIR`) build an
 `RSSMH1` from a checkpoint folder written by `cerevla-models train-rssm`. Importing this
 package registers it.
 """

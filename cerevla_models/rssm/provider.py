@@ -64,7 +64,7 @@ class RSSMH1:
         export DIR`) on `threads` onnxruntime threads, "torch" the checkpoint, "auto" the graphs when the folder has ones that match
         its checkpoint, else the checkpoint."""
         if not str(path):
-            raise InputError(None, "H1 provider 'rssm' needs a checkpoint folder: --h1 rssm:DIR")
+            raise InputError(None, "H1 provider 'rssm' needs a checkpoint folder: --governor.h1 rssm:DIR")
         if backend not in cls.BACKENDS:
             raise InputError(None, f"unknown RSSM backend {backend!r}; known: {', '.join(cls.BACKENDS)}")
         path = Path(path)
