@@ -31,7 +31,7 @@ CONFIG = PerceiveConfig
 
 
 def handle(args: PerceiveConfig) -> dict[str, Any]:
-    from cerevla_data.perception.job import perceive
+    from cerevla_data.perception.job import perceive  # LeRobot's video decoder (the deploy extra): only here
 
     s = perceive(args.dataset, args.out, args.perception.config)
     if not args.json:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import HORIZON
+from cerevla_data.rollout.twin_check import twin_check
 from cerevla_data.runtime.modes import SOURCE_MODES
 from cerevla_data.sim.backends import check_task
 from cerevla_data.sim.libero.suites import is_libero_name
@@ -34,7 +35,7 @@ CONFIG = TwinCheckConfig
 def handle(args: TwinCheckConfig) -> dict:
     check_task(args.task)
     if is_libero_name(args.task):
-        from cerevla_data.rollout.libero_check import libero_check
+        from cerevla_data.rollout.libero_check import libero_check  # robosuite (the libero extra): only here
 
         out = libero_check(args.task, seed=args.seed, anchors=args.anchors or 4, k=args.k, mode=args.mode)
         if not args.json:
@@ -45,8 +46,6 @@ def handle(args: TwinCheckConfig) -> dict:
             print(f"{out['env_steps_per_s']:,} env steps/s (robosuite's env.step: {out['robosuite_steps_per_s']:,}, "
                   f"x{out['speedup_vs_robosuite']}); restore {out['restore_us']} us")
     else:
-        from cerevla_data.rollout.twin_check import twin_check
-
         out = twin_check(seed=args.seed, anchors=args.anchors or 8, k=args.k, mode=args.mode, task=args.task)
         if not args.json:
             verdict = "exact" if out["exact"] else "NOT EXACT"

@@ -16,9 +16,11 @@ import numpy as np
 
 from cerevla_data.atomic import write_json
 from cerevla_data.errors import InputError
+from cerevla_data.gl import gl_problem
 from cerevla_data.perception.orange import PERCEPTION_NAMES
 from cerevla_data.rollout.runner import EpisodeResult
-from cerevla_data.sim.layout import XYZ, Layout
+from cerevla_data.sim.layout import Layout, XYZ
+from cerevla_data.sim.render import CAMERAS, TwinCameras
 from cerevla_data.tables import image_key
 
 
@@ -110,14 +112,12 @@ def twin_cameras(cameras: Sequence[str], image_size: tuple[int, int]):
     """The twin's cameras to render, or None for a state-only dataset."""
     if not cameras:
         return None
-    from cerevla_data.sim.render import CAMERAS, TwinCameras
 
     unknown = [c for c in cameras if c not in CAMERAS]
     if unknown or len(set(cameras)) != len(cameras):
         raise InputError(None, f"--cameras {','.join(cameras)}: the twin's cameras are {', '.join(CAMERAS)} (each once)")
     if min(image_size) < 16 or max(image_size) > 4096:
         raise InputError(None, f"--image_size {image_size[0]}x{image_size[1]} is out of range (16-4096 pixels)")
-    from cerevla_data.gl import gl_problem
 
     problem = gl_problem()
     if problem:

@@ -17,8 +17,9 @@ import numpy as np
 import polars as pl
 
 from cerevla_data.errors import InputError
+from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.scene import ARM_JOINTS, build_model
-from cerevla_data.sim.tasks.base import PLACE, REL_CLOSURE, REL_OBJ_EEF, REL_OBJ_GOAL, RELATION_DIM, utility
+from cerevla_data.sim.tasks.base import PLACE, RELATION_DIM, REL_CLOSURE, REL_OBJ_EEF, REL_OBJ_GOAL, utility
 from cerevla_data.sim.units import JointUnits, clip_units
 from cerevla_data.tables import STAGES
 from cerevla_data.tables_io import column_matrix
@@ -236,10 +237,9 @@ def register_h1(kind: str, factory: Callable[[str], H1Provider]) -> None:
 def _geometric(arg: str, task: str | None = None) -> H1Provider:
     if arg:
         raise InputError(None, f"H1 provider 'geometric' takes no argument, got 'geometric:{arg}'")
-    from cerevla_data.sim.libero.suites import is_libero_name
 
     if task is not None and is_libero_name(task):  # OSC deltas: the kinematics of that action space
-        from cerevla_data.labels.libero_h1 import LiberoGeometricH1
+        from cerevla_data.labels.libero_h1 import LiberoGeometricH1  # the LIBERO backend's modules: only here
 
         return LiberoGeometricH1()
     return GeometricH1()

@@ -29,8 +29,12 @@ from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
 from cerevla_data.labels.anchors import AnchorConfig, select_anchors
 from cerevla_data.labels.executors import cached_replayer, run_local, run_ray
+from cerevla_data.labels.features import compute_features
+from cerevla_data.labels.h1 import make_h1
 from cerevla_data.labels.replay import LabelConfig, Replayer, anchor_inputs
+from cerevla_data.lerobot_io import convert
 from cerevla_data.seeds import frames_seeds
+from cerevla_data.sim.backends import check_task, delta_actions, time_limit_of
 from cerevla_data.tables import FEATURE_NAMES, LABEL_KEYS
 from cerevla_data.tables_io import read_table
 
@@ -59,8 +63,6 @@ class JobConfig:
 def load_frames(source: Path, work: Path) -> tuple[pl.DataFrame, Path]:
     """A frames.parquet as is, or a LeRobot dataset directory converted into the work dir."""
     if source.is_dir():
-        from cerevla_data.lerobot_io import convert
-
         frames_path = work / "frames.parquet"
         if not frames_path.exists():
             convert(source, frames_path)
@@ -170,10 +172,7 @@ def run(source: Path, out: Path, cfg: JobConfig) -> dict:
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     frames, frames_path = load_frames(source, work)
-    from cerevla_data.labels.features import compute_features
-    from cerevla_data.labels.h1 import make_h1
 
-    from cerevla_data.sim.backends import check_task, delta_actions, time_limit_of
 
     check_task(cfg.label.task)
     h1 = make_h1(cfg.h1, task=cfg.label.task)

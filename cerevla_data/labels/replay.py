@@ -23,6 +23,8 @@ import mujoco.rollout
 import numpy as np
 
 from cerevla_data.labels.anchors import HORIZON
+from cerevla_data.sim.backends import make_env
+from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.physics import STATE_SPEC
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.tasks.base import RELATION_DIM, utility
@@ -174,8 +176,6 @@ class EnvReplayer(Replayer):
     controllers run in Python (LIBERO's OSC): the kernel interface of `Replayer`."""
 
     def __init__(self, task: str, threads: int = 1):
-        from cerevla_data.sim.backends import make_env
-
         self.env = make_env(task)
         self.state_size = self.env.physics.state_size
         self.threads = 1
@@ -204,8 +204,6 @@ KERNELS: dict[str, type[Replayer]] = {DEFAULT_TASK: RolloutReplayer}
 
 
 def make_replayer(task: str, threads: int = 1) -> Replayer:
-    from cerevla_data.sim.libero.suites import is_libero_name
-
     kernel = EnvReplayer if is_libero_name(task) else KERNELS.get(task, Replayer)
     if issubclass(kernel, RolloutReplayer) and not hasattr(mujoco.rollout, "Rollout"):
         kernel = Replayer  # MuJoCo before the threaded rollout API

@@ -24,10 +24,15 @@ from tqdm import tqdm
 
 from cerevla_data.atomic import write_parquet
 from cerevla_data.errors import InputError
+from cerevla_data.labels.h1 import GraspPointFK
 from cerevla_data.lerobot_io.convert import convert
 from cerevla_data.lerobot_io.meta import one_line, read_meta
 from cerevla_data.perception.config import PerceptionConfig, read_config
-from cerevla_data.perception.orange import PERCEPTION_NAMES, OrangeEstimator
+from cerevla_data.perception.orange import OrangeEstimator, PERCEPTION_NAMES
+from cerevla_data.perception.twin import twin_perception_config
+from cerevla_data.sim.render import TwinCameras
+from cerevla_data.sim.scene import build_model
+from cerevla_data.sim.units import JointUnits
 from cerevla_data.tables import image_key
 
 PERCEPTION_SOURCE = "estimator"  # vs "truth" (the twin's recorded env_state)
@@ -46,8 +51,6 @@ def _twin_config(root: Path) -> PerceptionConfig | None:
         return None
     if not cams:
         return None
-    from cerevla_data.perception.twin import twin_perception_config
-    from cerevla_data.sim.render import TwinCameras
 
     return twin_perception_config(TwinCameras(tuple(cams["names"]), cams["width"], cams["height"]))
 
@@ -162,10 +165,6 @@ def _truth_errors(frames: pl.DataFrame, env: np.ndarray) -> dict[str, Any]:
 
 
 def _with_perception(frames: pl.DataFrame, env: np.ndarray, stages: np.ndarray, feats: np.ndarray) -> pl.DataFrame:
-    from cerevla_data.labels.h1 import GraspPointFK
-    from cerevla_data.sim.scene import build_model
-    from cerevla_data.sim.units import JointUnits
-
     model = build_model()
     joints = np.stack(frames["state"].to_numpy()).astype(np.float64)
     eef = GraspPointFK(model)(JointUnits.from_model(model).to_radians(joints))

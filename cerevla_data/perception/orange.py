@@ -29,7 +29,10 @@ import numpy as np
 from cerevla_data.errors import InputError
 from cerevla_data.perception.calibration import CameraCalibration, Pose, sphere_image_centre
 from cerevla_data.perception.config import PerceptionConfig
+from cerevla_data.sim.kinematics import Kinematics
+from cerevla_data.sim.scene import build_model
 from cerevla_data.sim.tasks.base import APPROACH, PLACE
+from cerevla_data.sim.units import JointUnits
 from cerevla_data.tables import IMAGE_PREFIX
 
 # FRR's visual context z_vis, the RSSM's visual input and the frames column `perception`.
@@ -108,10 +111,6 @@ class OrangeEstimator:
 
     @cached_property
     def _arm(self):
-        from cerevla_data.sim.kinematics import Kinematics
-        from cerevla_data.sim.scene import build_model
-        from cerevla_data.sim.units import JointUnits
-
         model = build_model()
         # The held orange's centre in the gripper body's frame: the grasp site plus the offset.
         site = model.site("grasp")

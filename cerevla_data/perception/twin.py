@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 
 from cerevla_data.perception.config import PerceptionConfig
+from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.scene import SceneConfig, build_model
 
 
@@ -24,8 +25,6 @@ def basket_goal(scene: SceneConfig = SceneConfig()) -> np.ndarray:
 def twin_perception_config(cameras=None, scene: SceneConfig = SceneConfig()) -> PerceptionConfig:
     """From a `TwinCameras` (default: front and wrist at 640x480)."""
     if cameras is None:
-        from cerevla_data.sim.render import TwinCameras
-
         cameras = TwinCameras(scene=scene)
     return PerceptionConfig(cameras=dict(cameras.calibrations()), basket_goal=tuple(basket_goal(scene).tolist()),
                             basket_inner_half=scene.basket_inner_half, orange_radius=scene.orange_radius)

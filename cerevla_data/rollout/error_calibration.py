@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
-from cerevla_data.perception.error_model import ANY, MIN_EVENTS, PLACES, ErrorModel, write_error_model
+from cerevla_data.perception.error_model import ANY, ErrorModel, MIN_EVENTS, PLACES, write_error_model
 from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.rollout.pool import Retries, run_episodes
@@ -39,6 +39,7 @@ from cerevla_data.runtime.modes import MODES
 from cerevla_data.runtime.observation import RobotObs, perceived
 from cerevla_data.runtime.sources import governed_evaluator
 from cerevla_data.sim.error_view import Emulation, place
+from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.twin import Observation, Twin
 from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE
@@ -59,8 +60,6 @@ class RecordingView:
     (before they are combined) beside the ray-cast emulation's, on the same rendered state."""
 
     def __init__(self, twin: Twin, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
-        from cerevla_data.sim.render import TwinCameras
-
         w, h = image_size
         self.twin = twin
         self.cameras = TwinCameras(width=w, height=h, scene=twin.task.scene)

@@ -60,7 +60,7 @@ def proxy_state(state: np.ndarray, committed: np.ndarray, delay: np.ndarray, del
     steady-state rate (zero rows, the uncommitted part of the buffer, do not move it)."""
     if not delta_actions:
         return np.where((delay > 0)[:, None], committed[:, -1, :], state)
-    from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE
+    from cerevla_data.sim.libero.physics import POS_RATE, ROT_RATE  # LIBERO's OSC rates: only its delta actions
 
     arm = np.clip(committed[..., :6], -1.0, 1.0)
     out = state.copy()

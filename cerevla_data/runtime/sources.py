@@ -10,6 +10,7 @@ from importlib.metadata import entry_points
 
 from cerevla_data.errors import InputError
 from cerevla_data.runtime.tick import ResidualSource
+from cerevla_data.sim.policies.noisy_expert import NoisyExpertResidual
 
 RESIDUAL_GROUP = "cerevla.residuals"
 EVALUATOR_GROUP = "cerevla.evaluators"  # who builds the consequence layer of a governed mode
@@ -23,7 +24,6 @@ def make_residual(spec: str, expert=None, **options) -> ResidualSource:
     if kind == STAND_IN:
         if arg or expert is None:
             raise InputError(None, f"residual {spec!r}: the stand-in takes no argument and needs the twin's expert")
-        from cerevla_data.sim.policies.noisy_expert import NoisyExpertResidual
 
         return NoisyExpertResidual(expert)
     factories = [ep for ep in entry_points(group=RESIDUAL_GROUP, name=kind)]

@@ -19,6 +19,7 @@ from cerevla_data.perception.error_model import ErrorModel, read_error_model
 from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.perception.raycast import MAX_SAMPLES, RayCaster, View
 from cerevla_data.runtime.observation import RobotObs, perceived
+from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.twin import Observation, Twin
 
 SALT = 0x0E770  # keeps these draws apart from every other stream seeded by the episode seed
@@ -40,8 +41,6 @@ class Emulation:
     """The estimator's camera estimates from ray-cast views on the twin's render model."""
 
     def __init__(self, twin: Twin, estimator: OrangeEstimator, cameras=None, max_samples: int = MAX_SAMPLES):
-        from cerevla_data.sim.render import TwinCameras
-
         cfg = estimator.config
         sizes = {(c.width, c.height) for c in cfg.cameras.values()}
         if len(sizes) != 1:

@@ -16,8 +16,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from cerevla_data.errors import InputError
+from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.runtime.observation import RobotObs, perceived
 from cerevla_data.sim.error_view import ErrorModelView
+from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.twin import Observation, Twin
 
 PERCEPTION_SOURCES = ("truth", "estimator", "error_model:FILE")
@@ -36,8 +40,6 @@ def _unknown(source: str) -> str | None:
 
 def check_source(source: str) -> str:
     """`source` if it names a perception source, else InputError (one line)."""
-    from cerevla_data.errors import InputError
-
     if problem := _unknown(source):
         raise InputError(None, problem)
     return source
@@ -85,10 +87,6 @@ class TwinView:
 
     def _estimated(self, o: Observation) -> RobotObs:
         if self._cameras is None:
-            from cerevla_data.perception.orange import OrangeEstimator
-            from cerevla_data.perception.twin import twin_perception_config
-            from cerevla_data.sim.render import TwinCameras
-
             w, h = self.image_size
             self._cameras = TwinCameras(width=w, height=h, scene=self.twin.task.scene)
             self._estimator = OrangeEstimator(twin_perception_config(self._cameras, self.twin.task.scene))

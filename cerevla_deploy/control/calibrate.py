@@ -24,6 +24,8 @@ from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.perception.board import BoardConfig, calibrate, detect, read_image
 from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
+from cerevla_data.perception.twin import basket_goal
+from cerevla_data.sim.scene import SceneConfig
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
@@ -74,8 +76,6 @@ def _images(folder: Path) -> list[Path]:
 def _scene_config(cfg: CalibrateConfig, calib) -> PerceptionConfig:
     if cfg.base:
         return read_config(cfg.base).with_camera(calib)
-    from cerevla_data.perception.twin import basket_goal
-    from cerevla_data.sim.scene import SceneConfig
 
     twin, s = SceneConfig(), cfg.scene
     goal = s.basket_goal if s.basket_goal is not None else basket_goal(twin).tolist()

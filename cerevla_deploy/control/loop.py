@@ -28,6 +28,7 @@ import numpy as np
 
 from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.runtime.tick import Tick, TickStep
+from cerevla_deploy.control.runlog import write_summary
 
 NORMAL_STOPS = ("max_ticks", "success", "time_limit")
 FAULT_STOPS = ("policy_stall", "policy_error", "bus_lost", "bad_observation", "connect_failed", "internal_error")
@@ -340,8 +341,6 @@ class ControlLoop:
         log_ok = self.log is None or summary["log"]["closed"]
         summary["exit_code"] = exit_code(summary["stop_reason"], log_ok)
         if self.summary_path is not None:
-            from cerevla_deploy.control.runlog import write_summary
-
             write_summary(summary, self.summary_path)
             summary["summary_path"] = str(self.summary_path)
         return summary

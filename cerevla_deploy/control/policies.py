@@ -11,6 +11,9 @@ from __future__ import annotations
 from typing import Any
 
 from cerevla_data.errors import InputError
+from cerevla_data.runtime.sources import make_residual as from_spec
+from cerevla_data.sim.policies import Expert, NominalConfig, ScriptedNominal
+from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig, NoisyExpertResidual
 
 
 def make_nominal(cfg, robot) -> Any:
@@ -19,7 +22,6 @@ def make_nominal(cfg, robot) -> Any:
     if p.type in ("scripted", "expert"):
         if not getattr(robot, "is_sim", False):
             raise InputError(None, f"--policy.type={p.type} drives the twin only; give --policy.path=DIR on a real robot")
-        from cerevla_data.sim.policies import Expert, NominalConfig, ScriptedNominal
 
         if p.type == "expert":
             return Expert(robot.twin)
@@ -35,15 +37,10 @@ def make_nominal(cfg, robot) -> Any:
 def make_residual(cfg, robot, nominal=None) -> Any | None:
     """The residual source of a `DeployConfig` (its `residual` section), or None when the mode has
     none. The stand-in shares the expert when the nominal is one."""
-    from cerevla_data.runtime.sources import make_residual as from_spec
-
     if not cfg.execution_mode.residual:
         return None
     r = cfg.residual
     if r.type == "noisy_expert":
-        from cerevla_data.sim.policies import Expert
-        from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig, NoisyExpertResidual
-
         expert = nominal if isinstance(nominal, Expert) else Expert(robot.twin)
         return NoisyExpertResidual(expert, NoisyExpertConfig(r.bias_std, r.noise_std, r.max_delta, r.alpha))
     return from_spec(f"{r.type}:{r.path}", device=r.device)

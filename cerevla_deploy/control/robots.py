@@ -14,9 +14,16 @@ import abc
 import numpy as np
 
 from cerevla_data.errors import InputError
+from cerevla_data.perception.config import read_config
+from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.runtime.observation import RobotObs
-from cerevla_data.sim.tasks import DEFAULT_TASK
-from cerevla_data.sim.units import ACTION_NAMES
+from cerevla_data.sim.kinematics import Kinematics
+from cerevla_data.sim.scene import build_model
+from cerevla_data.sim.tasks import DEFAULT_TASK, make_task
+from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.units import ACTION_NAMES, JointUnits
+from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, TwinView
+from cerevla_deploy.control.configuration_deploy import SO101RobotConfig, SimRobotConfig
 
 MOTORS = tuple(name.removesuffix(".pos") for name in ACTION_NAMES)
 
@@ -54,9 +61,6 @@ class SimRobot(Robot):
 
     def __init__(self, twin=None, seed: int = 0, task: str = DEFAULT_TASK, perception: str = "truth",
                  image_size: tuple[int, int] | None = None):
-        from cerevla_data.sim.twin import Twin
-        from cerevla_data.sim.view import DEFAULT_IMAGE_SIZE, TwinView
-
         self.twin = twin if twin is not None else Twin(task)
         self.view = TwinView(self.twin, perception, image_size or DEFAULT_IMAGE_SIZE)
         self.seed = seed
@@ -180,9 +184,6 @@ class LeRobotFollower(Robot):
 
 def _estimator(path: str, cameras: dict):
     """The orange estimator of a perception config whose cameras the robot has, at their size."""
-    from cerevla_data.perception.config import read_config
-    from cerevla_data.perception.orange import OrangeEstimator
-
     config = read_config(path)
     for name, calib in config.cameras.items():
         cam = cameras.get(name)
@@ -201,11 +202,6 @@ class _TwinKinematics:
     ranges as LeRobot's `RANGE_M100_100`); ~10 us per call on a scratch MjData."""
 
     def __init__(self, task: str = DEFAULT_TASK):
-        from cerevla_data.sim.kinematics import Kinematics
-        from cerevla_data.sim.scene import build_model
-        from cerevla_data.sim.tasks import make_task
-        from cerevla_data.sim.units import JointUnits
-
         model = build_model(make_task(task).scene)
         self.kin, self.units = Kinematics(model), JointUnits.from_model(model)
 
@@ -215,8 +211,6 @@ class _TwinKinematics:
 
 def make_robot(cfg) -> Robot:
     """The robot of a `DeployConfig`: its `robot` section, task, seed and perception."""
-    from cerevla_deploy.control.configuration_deploy import SimRobotConfig, SO101RobotConfig
-
     if isinstance(cfg.robot, SimRobotConfig):
         try:
             return SimRobot(seed=cfg.seed, task=cfg.task, perception=cfg.perception.source,

@@ -56,6 +56,7 @@ from cerevla_models.h5.artifact import H5Scorer
 from cerevla_models.h5.contract import contract_from_labels, disjoint
 from cerevla_models.metrics import (LocalMetrics, acceleration_rms, action_d3_rms, command_jerk_proxy, eef_jerk_rms,
                                     execution_span, local_decision_metrics)
+from cerevla_models.h5.labels import read_labels
 
 EPISODE_SCHEMA = {
     "mode": pl.String, "seed": pl.Int64, "success": pl.Boolean, "ticks": pl.Int64, "vetoes": pl.Int64,
@@ -143,8 +144,6 @@ class _Worker:
 def policy_env_options(policy: str | None, task: str) -> dict:
     """The cameras (and frame size) a LeRobot policy reads, for a LIBERO env to render: its
     `observation.images.image` / `image2` features are LIBERO's agentview / wrist cameras."""
-    from cerevla_data.sim.libero.suites import is_libero_name
-
     if not policy or not is_libero_name(task):
         return {}
     try:
@@ -226,8 +225,6 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
     """BR / HR / veto precision of eq:veto (its terms `gates`) on labelled anchors (d = 1 there:
     native != nominal), with episode-clustered intervals, refused when the anchors come from the
     frames that fitted H5 or chose the thresholds."""
-    from cerevla_models.h5.labels import read_labels  # validates the table
-
     labels = read_labels(labels_path)
     scorer = H5Scorer.load(h5)
     disjoint(labels.path, ("fitted the H5 artifact", scorer.meta.get("contract")),

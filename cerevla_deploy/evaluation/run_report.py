@@ -22,6 +22,9 @@ import polars as pl
 from cerevla_data.atomic import atomic_path, write_parquet
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
+from cerevla_data.sim.scene import build_model
+from cerevla_data.sim.units import JointUnits
+from cerevla_deploy.control.runlog import read_ticks
 from cerevla_deploy.evaluation.report import motion_table, motion_units, table3_markdown
 from cerevla_models.metrics import acceleration_rms, command_jerk_proxy, execution_span
 
@@ -32,8 +35,6 @@ TRIAL_SCHEMA = {"run": pl.String, "mode": pl.String, "success": pl.Boolean, "tic
 def _to_radians(state: np.ndarray, use_degrees: bool) -> np.ndarray:
     if use_degrees:
         return np.deg2rad(state)
-    from cerevla_data.sim.scene import build_model
-    from cerevla_data.sim.units import JointUnits
 
     return JointUnits.from_model(build_model()).to_radians(state)  # the calibration ranges LeRobot uses
 
@@ -51,8 +52,6 @@ def _outcomes(path: Path | None) -> dict[str, bool]:
 
 
 def trial_row(log: Path, outcomes: dict[str, bool]) -> dict:
-    from cerevla_deploy.control.runlog import read_ticks
-
     name = log.name.removesuffix(".mcap")
     summary_path = log.with_name(f"{name}.summary.json")
     try:

@@ -50,7 +50,7 @@ def handle(args) -> dict:
         raise InputError(None, f"export needs onnx and onnxruntime (pip install -e .[models]): {err}") from None
     kind = checkpoint_kind(args.checkpoint)
     t0 = time.perf_counter()
-    if kind == "frr":
+    if kind == "frr":  # torch and onnx: only the folder's own kind
         from cerevla_models.frr.export import export
         from cerevla_models.frr.modeling_frr import FRRModel as load
     else:

@@ -11,9 +11,11 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+from cerevla_data.atomic import write_json
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.seeds import frames_seeds
+from cerevla_data.tables_io import read_table
 from cerevla_models.frr.configuration_frr import FRRTrainConfig
 
 _T = FRRTrainConfig()  # the defaults, read once (the configuration module needs no torch)
@@ -47,9 +49,7 @@ def handle(args) -> dict:
     # torch loads here, not at import, so the other cerevla-models commands start fast
     import torch
 
-    from cerevla_data.atomic import write_json
     from cerevla_models.frr import FRRTrainConfig, PAPER_PARAMS, config_for_frames, frames_to_data, train
-    from cerevla_data.tables_io import read_table
 
     for name in ("steps", "batch_size", "threads"):
         if getattr(args, name) < 1:

@@ -72,7 +72,7 @@ def handle(args) -> dict:
     if tcfg.episodes is not None and tcfg.episodes[-1] >= meta.total_episodes:
         raise InputError(args.dataset, f"--episode_indices lists {tcfg.episodes[-1]} but the dataset has {meta.total_episodes}")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from cerevla_models.nominal.training import save, train
+    from cerevla_models.nominal.training import save, train  # LeRobot and torch: after the flags are checked
 
     result = train(args.dataset, tcfg, progress=not args.json)
     k = max(1, min(50, len(result.losses) // 10))

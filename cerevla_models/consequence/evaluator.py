@@ -34,12 +34,14 @@ import numpy as np
 
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
 from cerevla_data.labels.h1 import H1Provider, make_h1, relations
-from cerevla_data.runtime.modes import GATES
+from cerevla_data.runtime.modes import GATES, MODES
 from cerevla_data.runtime.tick import TickInput
+from cerevla_data.sim.backends import delta_actions
 from cerevla_data.sim.tasks.base import utility
 from cerevla_data.tables import STAGES
 from cerevla_models.consequence.governor import Governor, GovernorConfig
 from cerevla_models.consequence.online_features import OnlineFeatures
+from cerevla_models.consequence.thresholds import read_thresholds
 from cerevla_models.h5.artifact import H5Scorer
 from cerevla_models.h5.contract import check
 from cerevla_models.perception import PERCEPTION_COLUMN, PERCEPTION_DIM
@@ -100,7 +102,6 @@ class GovernedEvaluator:
         else:
             spec = run["h1"] or "geometric"
             provider = make_h1(spec, task)
-        from cerevla_data.sim.backends import delta_actions
 
         evaluator = cls(h5, provider, config, run["time_limit"] or TIME_LIMIT_TICKS,
                         task is not None and delta_actions(task), gates)
@@ -164,8 +165,6 @@ def for_collection(h5: str, thresholds: str | None, mode: str, perception: str, 
     description records the H5 and thresholds that governed it and the round (the H5's + 1)."""
     from dataclasses import asdict
 
-    from cerevla_data.runtime.modes import MODES
-    from cerevla_models.consequence.thresholds import read_thresholds
 
     h5_path = Path(h5) / "h5.json" if Path(h5).is_dir() else Path(h5)
     values = read_thresholds(thresholds).for_mode(mode) if thresholds else {}

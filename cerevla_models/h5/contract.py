@@ -25,6 +25,7 @@ from cerevla_data.errors import InputError
 from cerevla_data.labels.features import TIME_LIMIT_TICKS
 from cerevla_data.runtime.modes import MODES
 from cerevla_data.seeds import refuse_overlap
+from cerevla_data.sim.backends import time_limit_of
 from cerevla_data.sim.view import perception_kind
 
 CONTRACT_KEYS = ("h1", "k", "eps", "time_limit", "perception", "frames")
@@ -77,8 +78,6 @@ def _json(raw: str | None) -> Any:
 
 def _time_limit(task: str | None) -> int:
     """The episode limit the labels' features used: their task's (the twin's when unnamed or unknown)."""
-    from cerevla_data.sim.backends import time_limit_of
-
     try:
         return time_limit_of(task) if task else TIME_LIMIT_TICKS
     except KeyError:

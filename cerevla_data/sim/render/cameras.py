@@ -15,9 +15,10 @@ import mujoco
 import numpy as np
 
 from cerevla_data.errors import InputError
+from cerevla_data.gl import gl_problem
 from cerevla_data.perception.calibration import CameraCalibration, Pose
 from cerevla_data.sim.physics import STATE_SPEC
-from cerevla_data.sim.render.model import ORANGE_GROUP, RenderModelConfig, build_render_model, quat_mat
+from cerevla_data.sim.render.model import ORANGE_GROUP, RenderModelConfig, build_board_model, build_render_model, quat_mat
 from cerevla_data.sim.scene import SceneConfig, build_model
 from cerevla_data.tables import image_key  # noqa: F401  (re-exported: the dataset key of a camera)
 
@@ -81,8 +82,6 @@ class TwinCameras:
             try:
                 self._renderer = mujoco.Renderer(self.model, self.height, self.width)
             except Exception:
-                from cerevla_data.gl import gl_problem
-
                 # one line and exit 2 from the tools (InputError): rendering cannot run on this machine
                 raise InputError(None, gl_problem() or "cannot create a MuJoCo renderer") from None
             # Freed before interpreter shutdown tears down the EGL bindings it needs.
@@ -169,8 +168,6 @@ class BoardCameras(TwinCameras):
     board: object = None  # a cerevla_data.perception.board.BoardConfig
 
     def _build_model(self) -> mujoco.MjModel:
-        from cerevla_data.sim.render.model import build_board_model
-
         image = self.board.image()
         b = self.board
         return build_board_model(image.tobytes(), image.shape, b.squares_x * b.square_mm / 1000,
@@ -187,8 +184,6 @@ class BoardCameras(TwinCameras):
     def tilted_poses(self, n: int, seed: int = 0, camera: str = "front") -> list:
         """`n` seeded board poses held in front of `camera` at 0.35-0.55 m, tilted up to 35 deg
         about both board axes: the views a person takes for intrinsics."""
-        from cerevla_data.perception.calibration import Pose
-
         rng = np.random.default_rng(seed)
         cam = self.calibration(camera).pose
         b = self.board
