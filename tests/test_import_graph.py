@@ -2,9 +2,9 @@
 
 Every `import` / `from ... import` statement of every module is read with `ast` (function-level
 ones too, which Python would only run later and which would otherwise hide a circle). An edge
-goes to the module named, or to the submodule where `from pkg import name` names one; the
-implicit import of a parent package is not an edge (a package's `__init__` re-exporting its own
-modules is not a circle).
+goes to the module named, or to the submodule where `from pkg import name` names one, and to
+the packages above it whose `__init__` Python runs first, except the importer's own packages (a
+package's `__init__` re-exporting its own modules is not a circle).
 """
 
 from __future__ import annotations
@@ -51,7 +51,16 @@ def import_graph(mods: dict[str, tuple[Path, bool]]) -> dict[str, set[str]]:
                 named = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
             else:
                 continue
-            graph[mod] |= {t for t in map(resolve, named) if t and t != mod}
+            targets = {t for t in map(resolve, named) if t and t != mod}
+            # importing a.b.c runs a/__init__ and a/b/__init__ first: edges too, but not to the
+            # importer's own packages (Python has them under way already)
+            for t in list(targets):
+                parts = t.split(".")
+                for i in range(1, len(parts)):
+                    pkg = ".".join(parts[:i])
+                    if pkg in mods and not (mod == pkg or mod.startswith(pkg + ".")):
+                        targets.add(pkg)
+            graph[mod] |= targets
     return graph
 
 
@@ -125,4 +134,4 @@ def test_the_scan_finds_a_circle_and_a_lazy_one(tmp_path):
     for other in PACKAGES[1:]:
         (tmp_path / other).mkdir()
     found = circles(import_graph(project_modules(tmp_path)))
-    assert found == [["cerevla_data.b", "cerevla_data.sub.a"]]
+    assert found == [["cerevla_data.b", "cerevla_data.sub", "cerevla_data.sub.a"]]  # sub/__init__ runs on the way
