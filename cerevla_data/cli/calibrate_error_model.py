@@ -16,9 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cerevla_data.cli.collect import image_size_flags
 from cerevla_data.config.parse import CommandConfig
-from cerevla_data.config.sections import LEGACY, Executor, GovernorSection, ResidualConfig
+from cerevla_data.config.sections import LEGACY, Executor, GovernorSection, ResidualConfig, image_size_flags
 from cerevla_data.errors import InputError
 from cerevla_data.rollout.error_calibration import DEFAULT_MODES, RESIDUAL, calibrate
 from cerevla_data.runtime.modes import COLLECT_MODES

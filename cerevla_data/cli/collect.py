@@ -14,18 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from cerevla_data.config.parse import CommandConfig
-from cerevla_data.config.sections import LEGACY, Executor, GovernorSection, PerceptionSection, ResidualConfig
+from cerevla_data.config.sections import (LEGACY, Executor, GovernorSection, PerceptionSection, ResidualConfig,
+                                          image_size_flags)
 from cerevla_data.errors import InputError
 from cerevla_data.sim.layout import RECORD_IMAGE_SIZE
 from cerevla_data.sim.tasks import DEFAULT_TASK
-
-
-def image_size_flags(flag: str):
-    """An old `--image_size WxH` as today's `--image_size=[W,H]`."""
-    def translate(value: str) -> list[str]:
-        w, _, h = value.lower().partition("x")
-        return [f"--{flag}=[{w},{h}]"]
-    return translate
 
 
 @dataclass(kw_only=True)

@@ -25,12 +25,10 @@ from cerevla_data.rollout.pool import EXECUTORS
 from cerevla_data.runtime.future_rtc import FutureRTCConfig
 from cerevla_data.runtime.planners import PlanningConfig
 from cerevla_data.runtime.rtc import RTCConfig
+from cerevla_data.runtime.sources import STAND_IN
 from cerevla_data.runtime.vla_corrector import VLACorrectorConfig
 from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, check_source
-
-STAND_IN = "noisy_expert"
-
 
 class Choice:
     """What a choice section adds to `draccus.ChoiceRegistry` (listed beside it: draccus reads a
@@ -175,6 +173,14 @@ class Executor:
             raise InputError(None, f"--workers must be at least 1, got {self.workers}")
         if self.address and self.executor != "ray":
             raise InputError(None, "--address names a Ray cluster: it needs --executor ray")
+
+
+def image_size_flags(flag: str):
+    """An old `--image_size WxH` as today's `--image_size=[W,H]`."""
+    def translate(value: str) -> list[str]:
+        w, _, h = value.lower().partition("x")
+        return [f"--{flag}=[{w},{h}]"]
+    return translate
 
 
 def _one(flag: str):

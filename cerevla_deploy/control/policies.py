@@ -43,4 +43,4 @@ def make_residual(cfg, robot, nominal=None) -> Any | None:
     if r.type == "noisy_expert":
         expert = nominal if isinstance(nominal, Expert) else Expert(robot.twin)
         return NoisyExpertResidual(expert, NoisyExpertConfig(r.bias_std, r.noise_std, r.max_delta, r.alpha))
-    return from_spec(f"{r.type}:{r.path}", device=r.device)
+    return from_spec(r.spec, device=r.device)
