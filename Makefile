@@ -27,9 +27,11 @@ test-libero: $(LIBERO_VENV)/.installed
 demo: $(VENV)/.installed
 	HF_HUB_OFFLINE=1 PATH="$(CURDIR)/$(VENV)/bin:$$PATH" bash scripts/demo.sh
 
-# The test suite (CI runs exactly this).
+# The test suite (CI runs exactly this), on every core up to 4 (pytest-xdist); a file's tests
+# share a worker, so its module fixtures are built once; files are handed out in the order
+# tests/conftest.py puts them (the longest first), not by their number of tests.
 test: $(VENV)/.installed
-	HF_HUB_OFFLINE=1 $(VENV)/bin/python -m pytest -q -rs
+	HF_HUB_OFFLINE=1 $(VENV)/bin/python -m pytest -q -rs -n auto --maxprocesses=4 --dist loadfile --no-loadscope-reorder
 
 # The paper's paired table from nothing (scripts/paper_table.sh): QUICK=1 for the small size.
 OUT ?= out/paper_table

@@ -1,12 +1,11 @@
 #!/usr/bin/env bash
-# The LIBERO backend in its own venv (hf-libero pins mujoco < 3.4): install the `libero` extra
-# from nothing, then the LIBERO tests and the twin's exactness tests on that MuJoCo. A skipped
-# test fails this step: CEREVLA_REQUIRE_LIBERO=1 turns a missing extra into an error, and the
-# summary is checked for skips.
+# The LIBERO backend in its own venv (hf-libero pins mujoco < 3.4): the `libero` extra (installed
+# unless .venv-libero is current; .ci/run builds it from nothing beside the main suite), then the
+# LIBERO tests and the twin's exactness tests on that MuJoCo. A skipped test fails this step:
+# CEREVLA_REQUIRE_LIBERO=1 turns a missing extra into an error, and the summary is checked for skips.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 start=$(date +%s)
-rm -rf .venv-libero
 make libero
 echo "libero install took $(( $(date +%s) - start )) s"
 mkdir -p out

@@ -50,6 +50,14 @@ def _tolerated(reason: str) -> bool:
     return NO_GL in reason and os.environ.get("CEREVLA_CI") != "1"
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The demo's file first, then the other files with a slow test: xdist's loadfile schedule
+    hands files out in this order, and a long file handed out last runs alone at the end (the
+    demo did: ~8 of CI's minutes on one worker while the other idled)."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: (item.path.name != "test_demo.py", item.path not in slow))
+
+
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     if report.skipped and not hasattr(report, "wasxfail") and report.nodeid not in ALLOWED_SKIPS:
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)

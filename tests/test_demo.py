@@ -1,4 +1,5 @@
-"""The README's main job (`make demo` runs scripts/demo.sh) on the shipped sample, end to end."""
+"""The README's main job (`make demo` runs scripts/demo.sh) on the shipped sample, end to end, at
+its QUICK size (every step, about half the episodes and steps: CI's 30 minutes)."""
 
 from __future__ import annotations
 
@@ -14,9 +15,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # the whole learned pipeline: about 8 min on 2 idle cores
+@pytest.mark.timeout(1500)  # the whole learned pipeline at its QUICK size
 def test_demo_script_runs_on_the_shipped_sample(tmp_path):
-    env = {**os.environ, "OUT": str(tmp_path), "HF_HUB_OFFLINE": "1",
+    env = {**os.environ, "OUT": str(tmp_path), "HF_HUB_OFFLINE": "1", "QUICK": "1",
            "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     subprocess.run(["bash", str(ROOT / "scripts" / "demo.sh")], cwd=ROOT, env=env, check=True,
                    stdout=subprocess.DEVNULL, timeout=1200)
