@@ -91,6 +91,10 @@ FEATURE_NAMES: tuple[str, ...] = (
     *(f"stage_onehot_{s}" for s in STAGES),
 )
 assert len(FEATURE_NAMES) == 21
+# The features that read the perceived orange: NaN on an anchor where the robot's view had no orange
+# (the online governor vetoes there, whatever H5 says: non-finite evidence is fail-closed).
+PERCEIVED_FEATURES = ("h1_score", "log_cf_relation_norm", "dist_obj_eef", "dist_obj_goal",
+                      *(f"stage_progress_{w}" for w in WINDOWS))
 
 LABEL_KEYS: dict[str, pa.DataType] = {
     "episode_index": pa.int64(),

@@ -54,6 +54,26 @@ def test_fit_writes_artifact_and_report(tmp_path, labels_path, table, capsys):
     assert scorer.meta["cv"] == cv
 
 
+def test_anchors_without_the_orange_in_view_are_left_out(tmp_path, table, capsys):
+    """Unseen orange at an anchor: its perceived features are NaN / null, the governor vetoes there
+    online, and H5 is fitted on the other anchors (the same fit as on them alone)."""
+    unseen = pl.int_range(pl.len()) % 7 == 3
+    gap = table.with_columns(pl.when(unseen).then(float("nan")).otherwise(pl.col("dist_obj_eef")).name.keep(),
+                             pl.when(unseen).then(None).otherwise(pl.col("h1_score")).name.keep())
+    argv = ["fit-h5", str(write_labels(gap, tmp_path / "gap.parquet")), "--out", str(tmp_path / "gap"), "--folds", "0", "--json"]
+    assert main(argv) == 0
+    n_unseen = int(gap.select(unseen).to_series().sum())
+    assert _last_json(capsys)["no_evidence"] == n_unseen > 0
+    seen = table.filter(~(pl.int_range(pl.len()) % 7 == 3))
+    assert main(["fit-h5", str(write_labels(seen, tmp_path / "seen.parquet")), "--out", str(tmp_path / "seen"), "--folds", "0", "--json"]) == 0
+    capsys.readouterr()
+    coef = [json.loads((tmp_path / d / "h5.json").read_text())["ridge"]["coef"] for d in ("gap", "seen")]
+    np.testing.assert_array_equal(*coef)
+    everywhere = table.with_columns(h1_score=pl.lit(None, dtype=pl.Float64))
+    assert main(["fit-h5", str(write_labels(everywhere, tmp_path / "none.parquet")), "--out", str(tmp_path / "none")]) == 2
+    assert "no anchor has the orange in view" in capsys.readouterr().err
+
+
 def test_folds_capped_by_episodes(tmp_path, capsys):
     path = write_labels(synthetic_labels(n_episodes=3, anchors=(30, 60), seed=2), tmp_path / "small.parquet")
     assert main(["fit-h5", str(path), "--out", str(tmp_path), "--json"]) == 0

@@ -1,4 +1,5 @@
-"""`cerevla-models fit-h5 labels.parquet --out DIR`: grouped CV report, then fit on all rows -> DIR/h5.json."""
+"""`cerevla-models fit-h5 labels.parquet --out DIR`: grouped CV report, then fit on all rows -> DIR/h5.json
+(anchors without the orange in view are left out: the governor vetoes there whatever H5 says)."""
 
 from __future__ import annotations
 
@@ -55,7 +56,10 @@ CONFIG = FitH5Config
 def handle(args) -> dict:
     if args.folds < 0 or args.folds == 1:
         raise InputError(None, f"--folds must be 0 (no CV) or at least 2, got {args.folds}")
-    labels = read_labels(args.labels)
+    every = read_labels(args.labels)
+    labels = every.with_evidence()
+    if not labels.label.size:
+        raise InputError(every.path, "no anchor has the orange in view (the perceived features are null on every row)")
     require_both_classes(labels)
     cv = cross_validate(labels, args.folds, args.alpha, args.tau_k) if args.folds else None
     model = H5Classifier(alpha=args.alpha).fit(labels.features, labels.label, h5_sample_weights(labels.table))
@@ -63,6 +67,7 @@ def handle(args) -> dict:
     training = {
         "source": labels.path.name,
         "rows": int(y.size),
+        "no_evidence": int(every.label.size - y.size),  # anchors without the orange in view: left out
         "fitted_rows": int((y != 0).sum()),
         "episodes": labels.table.filter(pl.col("label") != 0).get_column("episode_index").n_unique(),
         "beneficial": int((y == 1).sum()),
@@ -73,7 +78,9 @@ def handle(args) -> dict:
     out = save_h5(model, Path(args.out) / "h5.json", cv=cv, training=training, contract=contract_from_labels(labels.path))
     if not args.json:
         print(f"wrote {out}: fitted on {training['fitted_rows']} rows ({training['beneficial']} beneficial, "
-              f"{training['harmful']} harmful; {training['neutral']} neutral left out) from {training['episodes']} episodes")
+              f"{training['harmful']} harmful; {training['neutral']} neutral left out) from {training['episodes']} episodes"
+              + (f"; {training['no_evidence']} anchors without the orange in view left out (vetoed online)"
+                 if training["no_evidence"] else ""))
         if cv:
             print(f"grouped {cv['folds']}-fold CV by episode at tau_K = {cv['tau_k']}: BR {cv['br']:.3f}, HR {cv['hr']:.3f}, "
                   f"veto precision {cv['veto_precision']:.3f}, ROC AUC {cv['roc_auc']:.3f}")

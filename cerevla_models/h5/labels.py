@@ -12,7 +12,7 @@ import numpy as np
 import polars as pl
 
 from cerevla_data.errors import InputError
-from cerevla_data.tables import FEATURE_NAMES
+from cerevla_data.tables import FEATURE_NAMES, PERCEIVED_FEATURES
 from cerevla_data.tables_io import read_table
 
 # Name families with several members (stage_onehot_*, alpha_mean_*, ...): a column of such a
@@ -25,8 +25,14 @@ _FEATURE_LIKE = re.compile(rf"^({'|'.join(map(re.escape, _FAMILIES))})_[^_]+$")
 class Labels:
     path: Path
     table: pl.DataFrame
-    features: np.ndarray  # (n, 21) float64, columns in FEATURE_NAMES order
+    features: np.ndarray  # (n, 21) float64, columns in FEATURE_NAMES order; NaN only in PERCEIVED_FEATURES
     label: np.ndarray  # (n,) in {-1, 0, +1}
+
+    def with_evidence(self) -> "Labels":
+        """The anchors H5 can be fitted on, those with the orange in view (every feature finite): an
+        anchor without it is vetoed online whatever H5 says."""
+        keep = np.isfinite(self.features).all(axis=1)
+        return Labels(self.path, self.table.filter(pl.Series(keep)), self.features[keep], self.label[keep])
 
 
 def _check_feature_columns(columns: list[str], path: Path) -> None:
@@ -56,10 +62,13 @@ def read_labels(path: str | Path) -> Labels:
         if not (dtype.is_numeric() or dtype == pl.Boolean):
             raise InputError(path, f"feature column {name!r} has non-numeric type {dtype}")
     feats = table.select(pl.col(FEATURE_NAMES).cast(pl.Float64))
-    bad = feats.select(pl.col(FEATURE_NAMES).is_finite().not_().fill_null(True).sum()).row(0, named=True)
+    # Null or NaN is "no orange in view" in the perceived features, a broken table anywhere else.
+    bad = feats.select(*(pl.col(n).is_infinite().fill_null(False) if n in PERCEIVED_FEATURES
+                         else pl.col(n).is_finite().not_().fill_null(True) for n in FEATURE_NAMES)).sum().row(0, named=True)
     bad = {k: v for k, v in bad.items() if v}
     if bad:
         raise InputError(path, "non-finite or null features: " + ", ".join(f"{k} ({v} rows)" for k, v in bad.items()))
+    feats = feats.fill_null(float("nan"))
     if not table.schema["label"].is_integer():
         raise InputError(path, f"column 'label' must be integer, got {table.schema['label']}")
     if not table.select(pl.col("label").is_in([-1, 0, 1]).fill_null(False).all()).item():
