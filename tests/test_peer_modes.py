@@ -9,6 +9,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.runtime.future_rtc import FutureRTCConfig
 from cerevla_data.runtime.modes import get_mode
@@ -18,6 +19,8 @@ from cerevla_data.runtime.vla_corrector import VLACorrectorConfig, consequence_e
 from cerevla_data.sim.twin import Twin
 from cerevla_data.tables_io import column_matrix
 from cerevla_models.cli import main as models_main
+from cerevla_models.dynamics import DynamicsPredictor
+from cerevla_models.dynamics.training import prepare
 
 pytestmark = pytest.mark.slow
 
@@ -67,22 +70,31 @@ def test_bad_frames_are_one_line(models, tmp_path, capsys, command):
 def test_dynamics_predicts_the_direction_of_unseen_changes(models):
     """On another nominal episode, f's 10-tick predictions point along what happened clearly
     better than the training set's mean change does (E: 0 same direction, 1 orthogonal)."""
-    from cerevla_data.rollout.frames import frames_from_runs
-    from cerevla_models.dynamics import DynamicsPredictor
-    from cerevla_models.dynamics.training import prepare
-
     f = DynamicsPredictor.load(models["dynamics"])
     data = prepare(frames_from_runs(Twin(), [950], "base"), f.model.cfg)
     mean = prepare(pl.read_parquet(models["frames"]), f.model.cfg)["dz"].mean(0)
-    learned = [consequence_error(f.predict(z, a), dz, f.scale) for z, a, dz in zip(data["z"], data["a"], data["dz"])]
+    learned = [consequence_error(f.predict(z, a, c), dz, f.scale) for z, a, c, dz in zip(data["z"], data["a"], data["c"], data["dz"])]
     constant = [consequence_error(mean, dz, f.scale) for dz in data["dz"]]
     assert np.median(learned) < 0.8 * np.median(constant)
+
+
+def test_oggs_step_is_within_the_nominals_own_motion(models):
+    """One guided replan moves the first action by less than the nominal's command moves in one
+    tick (median over joints and ticks of a held-out episode), and not by nothing: the original's
+    step (0.55 eta) on f's standardized increment. A step in standardized absolute goals moved it
+    2.2x the per-tick change (benchmarks/bench_vla_corrector.py)."""
+    f = DynamicsPredictor.load(models["dynamics"])
+    frames = frames_from_runs(Twin(), [950], "base")
+    data = prepare(frames, f.model.cfg)
+    step = VLACorrectorConfig().guidance_effective
+    shift = [f.guide(z, a, c, f.predict(z, a, c) - dz, step) - a for z, a, c, dz in zip(data["z"], data["a"], data["c"], data["dz"])]
+    per_tick = np.abs(np.diff(column_matrix(frames.sort("frame_index"), "action"), axis=0))
+    assert 0 < np.median(np.abs(shift)) < np.median(per_tick)
 
 
 def test_handoff_predictor_beats_the_stale_observation(models):
     """On another nominal episode, the predicted joints and object at the handoff are closer to
     the truth than the stale observation's."""
-    from cerevla_data.rollout.frames import frames_from_runs
     from cerevla_models.handoff import HandoffPredictor
 
     h = HandoffPredictor.load(models["handoff"])

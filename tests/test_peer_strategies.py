@@ -14,6 +14,7 @@ from cerevla_data.runtime.future_rtc import (apply_residual, handoff_inputs, nea
                                               state_residual)
 from cerevla_data.runtime.modes import MODES, get_mode
 from cerevla_data.runtime.observation import RobotObs
+from cerevla_data.runtime.planners import make_planner
 from cerevla_data.runtime.planning import FIRST, SCHEDULE, TRIGGER, SchedulePlanner, advance
 from cerevla_data.runtime.rtc import RTCConfig, RTCPlanner, blend_prefix, prefix_weights
 from cerevla_data.runtime.vla_corrector import (DetectorConfig, ErrorDetector, VLACorrectorConfig,
@@ -174,13 +175,13 @@ class FakeDynamics:
         self.bad_from = bad_from
         self.guided: list = []
 
-    def predict(self, z, a):
+    def predict(self, z, a, command):
         truth = np.r_[0.001 * self.k, np.zeros(6)]
         made_at = round(z[0] / 0.001)
         return -truth if made_at + self.k >= self.bad_from else truth
 
-    def guide(self, z, a, target, eta):
-        self.guided.append(np.asarray(target))
+    def guide(self, z, a, command, target, step):
+        self.guided.append((np.asarray(target), np.asarray(command), step))
         return np.asarray(a) - 7.0
 
 
@@ -207,9 +208,15 @@ def test_the_guided_variant_steps_the_first_action_of_the_replan():
     plans = _drive(VLACorrectorPlanner(Ramp(), 5, VLACorrectorConfig(), model, guided=True), 44)
     chunk_42 = plans[42][0].chunk
     assert plans[42][0].reason == TRIGGER and len(model.guided) == 1
-    np.testing.assert_array_equal(chunk_42[0], chunk_42[1] - 1.0 - 7.0)  # row 0 moved by guide, row 1 not
-    # the target is the predicted change minus the observed one: (-truth) - truth
-    np.testing.assert_allclose(model.guided[0], np.r_[-0.02, np.zeros(6)])
+    # row 0 moved by guide's -7, the later rows with it, fading linearly (the nominal's rows step by 1)
+    n = len(chunk_42)
+    np.testing.assert_allclose(chunk_42 - chunk_42[0], (np.arange(n) * (1.0 + 7.0 / n))[:, None] * np.ones(6))
+    # the target is the predicted change minus the observed one, (-truth) - truth; the command in
+    # force is the action executed at tick 41; the step is what the original's steps sum to at eta = 1
+    target, command, step = model.guided[0]
+    np.testing.assert_allclose(target, np.r_[-0.02, np.zeros(6)])
+    np.testing.assert_array_equal(command, plans[41][1])
+    assert step == pytest.approx(0.55)
 
 
 def test_propose_changes_no_state():
@@ -250,6 +257,27 @@ def test_rtc_plans_on_the_stale_observation_blends_and_runs_from_index_d():
     expected = advance(blend_prefix(new, first[3:], 2, 10), 2)
     np.testing.assert_allclose(plans[5][0].chunk, expected)
     assert [o.state[0] for o in nominal.seen] == [0.0, 3.0] and planner.describe()["inpainting"].startswith("prefix blending")
+
+
+class Step:
+    """A nominal whose plan switches from 0 to 1 once it sees tick 20 or later."""
+
+    name = "step"
+
+    def reset(self, seed):
+        pass
+
+    def chunk(self, obs):
+        return np.full((50, 6), float(obs.state[0] >= 20))
+
+
+@pytest.mark.parametrize("mode, reaches", [("base@2", 25), ("rtc_handoff@2", 28), ("rtc@2", 32)])
+def test_a_plan_change_reaches_the_command_after_the_ramp(mode, reaches):
+    """At R = 5, d = 2, the first query to see the change runs at tick 25. With H = R the ramp ends
+    at the handoff: 90 % after 3 more ticks. With LeRobot's default H = 10 > R every executed row
+    lies on the ramp, a low-pass filter: 7 ticks."""
+    plans = _drive(make_planner(get_mode(mode), Step(), 5), 60)
+    assert next(t for t, (_, a) in enumerate(plans) if a[0] >= 0.9) == reaches
 
 
 # ------------------------------------------------------------------------------ FutureRTC

@@ -11,7 +11,8 @@ The comparison rows of Table I change *when the nominal is queried and on what*,
 planning strategy (`planning`, see `cerevla_data.runtime.planning`): `vla_corrector` (a learned
 consequence check that truncates the chunk and replans on a trigger), `future_rtc` (plans at the
 handoff from a predicted observation under a simulated inference delay) and `rtc` (real-time
-chunking: prefix blending toward the previous chunk under the same delay). A delay can be given
+chunking: prefix blending toward the previous chunk under the same delay, over a horizon H of
+`--rtc.horizon` ticks, or H = R in `rtc_handoff`). A delay can be given
 per row as `NAME@D` (`future_rtc@4`: D ticks); `base@D` is the uncompensated delayed base.
 """
 
@@ -69,7 +70,9 @@ MODES: dict[str, ExecutionMode] = {m.name: m for m in (
     ExecutionMode("future_rtc", "FutureRTC", planning="future_rtc", delayable=True),
     ExecutionMode("future_rtc_oracle", "FutureRTC (oracle object, ceiling)", planning="future_rtc",
                   delayable=True, oracle=True),
-    ExecutionMode("rtc", "RTC", planning="rtc", delayable=True),
+    ExecutionMode("rtc", "RTC prefix blending", planning="rtc", delayable=True),
+    # the horizon LeRobot's examples run at (about one chunk per handoff): the ramp ends at the handoff
+    ExecutionMode("rtc_handoff", "RTC prefix blending (H = R)", planning="rtc_handoff", delayable=True),
     ExecutionMode("h1_only", "H1 only", residual=True, governed=True, gates=(H1, CF)),
     ExecutionMode("h5_only", "H5 only", residual=True, governed=True, gates=(H5,)),
     ExecutionMode("h1_h5", "H1 + H5", residual=True, governed=True, gates=(H1, H5)),

@@ -54,6 +54,8 @@ def make_planner(mode: ExecutionMode, nominal, replan_every: int) -> SchedulePla
         return SchedulePlanner(nominal, replan_every, delay)
     if mode.planning == "rtc":
         return RTCPlanner(nominal, replan_every, delay, cfg.rtc)
+    if mode.planning == "rtc_handoff":
+        return RTCPlanner(nominal, replan_every, delay, RTCConfig(horizon=replan_every))
     if mode.planning in ("vla_corrector", "vla_corrector_ogg"):
         check_models(mode, cfg)
         model = load_model(f"dynamics:{cfg.vla_corrector.dynamics}")

@@ -155,11 +155,14 @@ class ErrorDetector:
 class VLACorrectorConfig:
     dynamics: str | None = None  # folder of `cerevla-models train-dynamics` (f and its k)
     guidance_eta: float = 1.0  # OGG step (the original's published evaluation: --guidance_eta=1)
+    # The step the original's per-denoising-step guidance sums to, per unit eta.
+    guidance_effective: float = 0.55
     detector: DetectorConfig = field(default_factory=DetectorConfig)
 
 
 class _Memo(NamedTuple):
     z: np.ndarray
+    command: np.ndarray  # the command in force at this tick
     pending: list  # [(due tick, dz_hat)]
     detector: ErrorDetector
     error: float
@@ -167,14 +170,18 @@ class _Memo(NamedTuple):
 
 class VLACorrectorPlanner(SchedulePlanner):
     """Detect-and-replan on the nominal schedule. `model` is a dynamics model: `k`, `scale` (7,),
-    `predict(z, a) -> dz`, and for the guided variant `guide(z, a, target, eta) -> a`.
+    `predict(z, a, command) -> dz` (`command`: the one in force before `a`), and for the guided
+    variant `guide(z, a, command, target, step) -> a`.
 
     Guided replan (OGG). The original adds a gradient step on the flow velocity at each denoising
     step so that the predicted consequence of the chunk's first action, f(z_t, a_0), points along
     dz_hat - dz (the change that was expected but did not happen). The scripted nominal has no
-    denoising loop, so the same objective is applied as one gradient step of size `guidance_eta`
-    on the first action of the new chunk, in the model's standardized action units
-    (`model.guide`); the rest of the chunk is the nominal's.
+    denoising loop, so the same objective is applied as one gradient step on the first action of
+    the new chunk, in the units the original's velocity lives in: f's action input, the command's
+    increment standardized by its spread, with the step the original's steps sum to
+    (`guidance_effective` * `guidance_eta`; `model.guide`). The chunk's later rows move with the
+    first, the shift fading linearly to none at the chunk's end, as a denoiser that sees the whole
+    chunk carries a change of its first row into the rows after it.
     """
 
     name = "vla_corrector"
@@ -190,7 +197,9 @@ class VLACorrectorPlanner(SchedulePlanner):
         self.t = 0
         self.history: deque[tuple[int, np.ndarray]] = deque(maxlen=self.k + 1)
         self.pending: list[tuple[int, np.ndarray]] = []
-        self.last: tuple[np.ndarray, np.ndarray] | None = None  # (z, executed action) of the last tick
+        self.last: tuple | None = None  # (z, executed action, command before it) of the last tick
+        self.command: np.ndarray | None = None  # the last executed action (None: the present position)
+        self.command_now: np.ndarray | None = None
         self.detector = ErrorDetector(self.cfg.detector)
         self.z_now: np.ndarray | None = None
         self.errors: list[float] = []  # E per tick it was due (NaN: not scorable)
@@ -217,18 +226,21 @@ class VLACorrectorPlanner(SchedulePlanner):
                 detector = detector.copy()
                 fired = detector.update(error)
                 target = predicted - observed
-        memo = _Memo(z, pending, detector, error)
+        command = np.asarray(obs.state, dtype=np.float64) if self.command is None else self.command
+        memo = _Memo(z, command, pending, detector, error)
         if not (fired or self.due(chunk, age)):
             return Plan(None, memo=memo)
         new = np.array(self.nominal.chunk(obs), dtype=np.float64)
         if fired and self.guided:
-            new[0] = self.model.guide(z, new[0], target, self.cfg.guidance_eta)
+            step = self.cfg.guidance_effective * self.cfg.guidance_eta
+            shift = self.model.guide(z, new[0], command, target, step) - new[0]
+            new += (1.0 - np.arange(len(new)) / len(new))[:, None] * shift
         reason = TRIGGER if fired else (FIRST if chunk is None else SCHEDULE)
         return Plan(new, reason, memo)
 
     def commit(self, plan: Plan, obs: RobotObs) -> None:
         m: _Memo = plan.memo
-        self.pending, self.detector, self.z_now = m.pending, m.detector, m.z
+        self.pending, self.detector, self.z_now, self.command_now = m.pending, m.detector, m.z, m.command
         self.history.append((self.t, m.z))
         if not math.isnan(m.error):
             self.errors.append(m.error)
@@ -236,10 +248,12 @@ class VLACorrectorPlanner(SchedulePlanner):
         self.t += 1
 
     def executed(self, action: np.ndarray) -> None:
-        self.last = (self.z_now, np.asarray(action, dtype=np.float64).copy())
+        action = np.asarray(action, dtype=np.float64).copy()
+        self.last, self.command = (self.z_now, action, self.command_now), action
 
     def describe(self) -> dict:
         return {"strategy": "vla_corrector_ogg" if self.guided else self.name, "replan_every": self.replan_every,
                 "k": self.k, "dynamics": getattr(self.model, "path", None),
                 "guidance_eta": self.cfg.guidance_eta if self.guided else None,
+                "guidance_effective": self.cfg.guidance_effective if self.guided else None,
                 "detector": dataclasses.asdict(self.cfg.detector)}

@@ -50,8 +50,8 @@ def handle(args) -> dict:
         raise InputError(None, f"--k must be >= 1, got {args.k}")
     fit_cfg = args.fit_config()
     cfg = DynamicsConfig(k=args.k, width=args.width, blocks=args.blocks, loss=args.loss)
-    data = prepare(read_table(args.frames), cfg, args.frames)
-    cfg = replace(cfg, action_dim=data["a"].shape[1],
-                  robot_type=table_metadata(args.frames).get("robot_type") or cfg.robot_type)
+    cfg = replace(cfg, robot_type=table_metadata(args.frames).get("robot_type") or cfg.robot_type)
+    data = prepare(read_table(args.frames), cfg, args.frames)  # the robot says what an action is
+    cfg = replace(cfg, action_dim=data["a"].shape[1])
     model, stats, result = train(data, cfg, fit_cfg, progress=not args.json)
     return finish(args, DynamicsPredictor(model, stats), len(data["z"]), fit_cfg, result, t0, f"k = {cfg.k}")

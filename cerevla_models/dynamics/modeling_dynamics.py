@@ -3,8 +3,10 @@ per-token residual MLP (`SiglipResidualMLP`) on a single low-dimensional token: 
 embedded and concatenated to the token, projected, passed through pre-norm residual blocks
 (LayerNorm -> Linear -> SiLU -> Linear, plus the input), normalized and projected out.
 
-Inputs and output are standardized with the training statistics (`normalization.json`): z and a
-by their mean and spread, dz by its spread (`dz_scale`), the units the cosine is taken in.
+The action enters as the command's increment u (`command_increments`), the units a policy's
+normalized action lives in. Inputs and output are standardized with the training statistics
+(`normalization.json`): z and u by their mean and spread, dz by its spread (`dz_scale`), the
+units the cosine is taken in.
 """
 
 from __future__ import annotations
@@ -16,7 +18,13 @@ from torch import nn
 from cerevla_models.dynamics.configuration_dynamics import DynamicsConfig
 from cerevla_models.pretrained import PretrainedModel
 
-STAT_KEYS = ("z_mean", "z_std", "a_mean", "a_std", "dz_scale")
+STAT_KEYS = ("z_mean", "z_std", "u_mean", "u_std", "dz_scale")
+
+
+def command_increments(action: np.ndarray, command: np.ndarray, delta_actions: bool) -> np.ndarray:
+    """f's action input u: the action minus the command in force before it (goal positions), or
+    the action itself where actions are increments already (LIBERO's OSC deltas)."""
+    return np.asarray(action, np.float64) if delta_actions else np.asarray(action, np.float64) - command
 
 
 class _Block(nn.Module):
@@ -47,7 +55,7 @@ class DynamicsModel(PretrainedModel, nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Standardized z (B, z_dim) and a (B, action_dim) -> dz / dz_scale (B, z_dim)."""
+        """Standardized z (B, z_dim) and u (B, action_dim) -> dz / dz_scale (B, z_dim)."""
         x = self.in_proj(torch.cat([z, self.action_proj(a)], dim=-1))
         for block in self.blocks:
             x = block(x)

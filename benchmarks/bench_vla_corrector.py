@@ -1,0 +1,102 @@
+"""VLA-Corrector on its own evidence: how far OGG's guided replan moves the first action beside the
+nominal's own per-tick motion, and how often the detector fires on undisturbed episodes.
+
+    python benchmarks/bench_vla_corrector.py [--train-episodes 6 40] [--steps 2000] [--eta 1.0] [--replan-every 5]
+
+For each training size N, f is `cerevla-models train-dynamics` on N base twin episodes (seeds
+900...; the tests fit it on 6 for 600 steps), the nominal replanning every `--replan-every` ticks
+(5: the twin's; 10: the original's open loop, n_action_steps = k). On held-out base episodes (seeds 950-969, nothing
+disturbs them but the nominal's own imperfection), open loop on the recorded ticks:
+- E = 1 - cos(dz_hat, dz) wherever a 10-tick prediction falls due (median, share above the
+  detector's noise floor 0.25), fed tick by tick to the original's threshold machine
+  (`ErrorDetector`, published defaults): fires per 100 ticks, on the episodes the nominal
+  succeeds in (every fire there is a false trigger) and on those it fails (a drop, a miss: a fire
+  there may be a true one);
+- every checkable tick gets OGG's target (predicted minus observed change) and its first action
+  is guided as `vla_corrector_ogg` does (`DynamicsPredictor.guide`, 0.55 eta on f's standardized
+  increment): per joint median / p90 of |shift|, beside the nominal's per-tick |a_t - a_{t-1}|.
+A JSON line comes last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from cerevla_data.rollout.frames import frames_from_runs
+from cerevla_data.rollout.runner import Runner
+from cerevla_data.runtime.vla_corrector import DetectorConfig, ErrorDetector, VLACorrectorConfig, consequence_error
+from cerevla_data.sim.policies import NominalConfig, ScriptedNominal
+from cerevla_data.sim.twin import Twin
+from cerevla_data.tables_io import column_matrix
+from cerevla_models.cli import main as models_main
+from cerevla_models.dynamics import DynamicsPredictor
+from cerevla_models.dynamics.training import prepare
+
+HELD_OUT = range(950, 970)
+
+
+def stats(x: np.ndarray) -> dict:
+    return {"median": np.round(np.median(x, axis=0), 3).tolist(), "p90": np.round(np.percentile(x, 90, axis=0), 3).tolist()}
+
+
+def evidence(f: DynamicsPredictor, episodes: list, eta: float) -> dict:
+    """Per episode once: f's prediction at every checkable tick, its E fed to the threshold
+    machine, and OGG's guided first action."""
+    step = VLACorrectorConfig().guidance_effective * eta
+    fires, ticks = {True: 0, False: 0}, {True: 0, False: 0}
+    errors, shifts, per_tick = [], [], []
+    for frames in episodes:
+        ok = bool(frames.get_column("success").any())
+        data = prepare(frames, f.model.cfg)
+        detector = ErrorDetector(DetectorConfig())
+        for z, a, c, dz in zip(data["z"], data["a"], data["c"], data["dz"]):
+            predicted = f.predict(z, a, c)
+            e = consequence_error(predicted, dz, f.scale)
+            fires[ok] += detector.update(e)
+            if not math.isnan(e):
+                errors.append(e)
+            shifts.append(f.guide(z, a, c, predicted - dz, step) - a)
+        ticks[ok] += frames.height
+        per_tick.append(np.abs(np.diff(column_matrix(frames.sort("frame_index"), "action"), axis=0)))
+    n = {ok: sum(bool(e.get_column("success").any()) == ok for e in episodes) for ok in (True, False)}
+    rate = {ok: f"{100 * fires[ok] / ticks[ok]:.2f} ({n[ok]} episodes)" if n[ok] else "-" for ok in (True, False)}
+    errors, per_tick, shift = np.array(errors), np.concatenate(per_tick), np.abs(np.array(shifts))
+    return {"E_median": round(float(np.median(errors)), 3),
+            "E_above_floor": round(float(np.mean(errors > DetectorConfig().base_noise_floor)), 3),
+            "fires_per_100_ticks_succeeded": rate[True], "fires_per_100_ticks_failed": rate[False],
+            "nominal_per_tick": stats(per_tick), "ogg_shift": stats(shift),
+            "shift_over_per_tick": round(float(np.median(shift) / np.median(per_tick)), 3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--train-episodes", type=int, nargs="+", default=[6, 40])
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--replan-every", type=int, default=5)
+    ap.add_argument("--eta", type=float, default=1.0)
+    args = ap.parse_args()
+    twin = Twin()
+    runner = Runner(twin, "noisy_expert", nominal=ScriptedNominal(twin, NominalConfig(replan_every=args.replan_every)))
+    held_out = [frames_from_runs(twin, [s], "base", runner=runner) for s in HELD_OUT]
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.train_episodes:
+            frames, folder = Path(tmp) / f"frames{n}.parquet", Path(tmp) / f"dynamics{n}"
+            frames_from_runs(twin, range(900, 900 + n), "base", runner=runner).write_parquet(frames)
+            assert models_main(["train-dynamics", str(frames), "--out", str(folder), "--steps", str(args.steps), "--json"]) == 0
+            out[f"train_{n}"] = row = evidence(DynamicsPredictor.load(folder), held_out, args.eta)
+            print(f"f on {n} episodes: E median {row['E_median']}, {row['E_above_floor']:.0%} above the floor; fires / 100 "
+                  f"ticks: {row['fires_per_100_ticks_succeeded']} succeeded, {row['fires_per_100_ticks_failed']} failed; "
+                  f"OGG shift {row['ogg_shift']['median']} vs per tick {row['nominal_per_tick']['median']}", flush=True)
+    print(json.dumps({"held_out_seeds": [HELD_OUT.start, HELD_OUT.stop - 1], "steps": args.steps, "eta": args.eta,
+                      "replan_every": args.replan_every, **out}))
+
+
+if __name__ == "__main__":
+    main()
