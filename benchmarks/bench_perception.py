@@ -88,9 +88,10 @@ def episode_frames(twin: Twin, episodes: int, stride: int):
 def plain_front(est: OrangeEstimator, image: np.ndarray) -> np.ndarray:
     """The baseline: the front blob's centroid ray onto the table plane z = radius, nothing else."""
     calib = est.config.cameras["front"]
-    blob = est._blob(image)
-    if blob is None:
+    blobs = est._blobs(image, calib)
+    if not blobs:
         return np.full(3, np.nan)
+    blob = blobs[0]
     ray = calib.pose.rotation @ calib.rays(blob.centre)[0]
     c = calib.pose.translation
     return c + (est.config.orange_radius - c[2]) / ray[2] * ray

@@ -47,6 +47,10 @@ def shots(tmp_path_factory, gl):
         cams.place_board(BOARD.pose_in_base().compose(BOARD.pose_in_base()))  # somewhere out of view
         _save(root / "empty.png", cams.render()["front"])
         truth = cams.calibration("front")
+        # The camera bumped 1 cm sideways after calibration, the board back at its place.
+        cams.model.cam_pos[cams.model.camera("front").id] += [0.0, 0.01, 0.0]
+        cams.place_board(BOARD.pose_in_base())
+        _save(root / "bumped.png", cams.render()["front"])
     return root, truth
 
 
@@ -80,6 +84,22 @@ def test_recovers_the_camera_pose(shots, tmp_path, capsys):
             e = est.estimate(cams.render(log["sim_state"][t]), log["state"][t])
             errors.append(np.linalg.norm(e.xyz - log["env_state"][t][:3]))
     assert np.median(errors) < 0.005, errors
+
+
+def test_check_tells_a_bumped_camera_from_one_that_holds(shots, tmp_path, capsys):
+    from cerevla_data.perception.config import write_config
+    from cerevla_data.perception.twin import twin_perception_config
+
+    root, truth = shots
+    config = write_config(twin_perception_config(TwinCameras(("front",), 640, 480)), tmp_path / "perception.json")
+    rc, held, _ = _run([f"--check={config}", f"--pose_image={root / 'flat.png'}", *FLAGS], capsys)
+    assert rc == 0 and "holds" in held
+    rc, stdout, _ = _run([f"--check={config}", f"--pose_image={root / 'bumped.png'}", *FLAGS, "--json"], capsys)
+    bumped = json.loads(stdout.strip().splitlines()[-1])
+    assert rc == 1 and bumped["moved"] and bumped["reprojection_px"] > 5
+    assert 8 < bumped["shift_mm"] < 12 and bumped["turn_deg"] < 0.2
+    rc, _, err = _run([f"--check={config}", f"--pose_image={root / 'empty.png'}", *FLAGS], capsys)
+    assert rc == 2 and "empty.png: the board was not found" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("case", ["no_board", "missing_images", "missing_pose", "bad_flag", "size_mismatch"])

@@ -10,7 +10,6 @@ import pytest
 from twin_cameras import FakeTwinCamera
 
 from cerevla_data.errors import InputError
-from cerevla_data.perception.calibration import sphere_image_centre
 from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
 from cerevla_data.perception.orange import PERCEPTION_NAMES, OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
@@ -23,6 +22,21 @@ from cerevla_data.sim.twin import Twin
 
 pytestmark = pytest.mark.usefixtures("gl")
 W, H = 320, 240
+
+
+def sphere_image_centre(centre_cam: np.ndarray, radius: float) -> np.ndarray:
+    """Normalized image coordinates (2,) of the centre of a sphere's silhouette (an ellipse).
+
+    Off the optical axis the silhouette's centre lies outward of the centre's projection: at
+    (tan(theta + alpha) + tan(theta - alpha)) / 2 along the radial direction, theta the centre's
+    angle off the axis, alpha the sphere's angular radius (pinhole, undistorted coordinates).
+    """
+    p = np.asarray(centre_cam, np.float64)
+    off = np.hypot(p[0], p[1])
+    if off < 1e-12:
+        return np.zeros(2)
+    theta, alpha = np.arctan2(off, p[2]), np.arcsin(min(1.0, radius / np.linalg.norm(p)))
+    return p[:2] / off * (np.tan(theta + alpha) + np.tan(theta - alpha)) / 2
 
 
 @pytest.fixture(scope="module")

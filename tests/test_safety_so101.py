@@ -80,10 +80,11 @@ class WildResidual:
 
 
 # ---------------------------------------------------------------------------- fixtures
-def make_follower(tmp_path: Path, fk: bool = False, **bus_kwargs) -> tuple[LeRobotFollower, FakeFeetechBus]:
+def make_follower(tmp_path: Path, fk: bool = False, start: dict | None = None,
+                  **bus_kwargs) -> tuple[LeRobotFollower, FakeFeetechBus]:
     cfg = SO101FollowerConfig(port="/dev/fake-so101", id="test_arm", calibration_dir=tmp_path / "calib", use_degrees=False)
     robot = SO101Follower(cfg)
-    bus = FakeFeetechBus(robot.bus.motors, start={"shoulder_lift": -95.0, "gripper": 3.0}, **bus_kwargs)
+    bus = FakeFeetechBus(robot.bus.motors, start=start or {"shoulder_lift": -95.0, "gripper": 3.0}, **bus_kwargs)
     robot.bus = bus
     return LeRobotFollower(robot, forward_kinematics=fk), bus
 
@@ -315,10 +316,22 @@ def test_frr_residual_on_the_arm_with_forward_kinematics(tmp_path):
     assert_goals_safe(bus, make_safety())
 
 
-def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_path, h5_artifact, gl):
-    """LeRobot's follower with two cameras that show the twin posed by the bus's own joint readings:
-    the estimator finds the orange, H1/H5 have evidence, and the governor vetoes some corrections
-    and keeps others (without perception it vetoed them all, above)."""
+class HoldNominal:
+    """A nominal that holds the present position."""
+
+    name = "hold"
+
+    def reset(self, seed):
+        pass
+
+    def chunk(self, obs):
+        return np.tile(obs.state, (50, 1))
+
+
+def perceiving_arm(tmp_path: Path, start: dict | None = None, wrist_shift=None):
+    """LeRobot's follower with front and wrist cameras (320x240) that show the twin posed by the
+    bus's own joint readings, and the twin's estimator; `wrist_shift`: the wrist camera bumped
+    (m, along its own axes) after calibration."""
     import mujoco
     from twin_cameras import FakeTwinCamera
 
@@ -326,17 +339,32 @@ def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_pat
     from cerevla_data.perception.twin import twin_perception_config
     from cerevla_data.sim.render import TwinCameras
     from cerevla_data.sim.twin import Twin
+
+    twin = Twin()
+    twin.reset(0)
+    if start == "twin":
+        start = dict(zip(MOTORS, twin.units.from_radians(twin.task.start_q)))
+    robot, bus = make_follower(tmp_path, start=start)
+
+    def posed():  # the twin's arm where the bus says the arm is; the orange where the twin put it
+        q = twin.units.to_radians(np.array([bus.present[m] for m in MOTORS]))
+        twin.physics.data.qpos[twin.physics.qpos_ids] = q
+        mujoco.mj_kinematics(twin.model, twin.physics.data)
+        return twin.physics.data
+
+    robot.robot.cameras = {"front": FakeTwinCamera("front", posed, 320, 240),
+                           "wrist": FakeTwinCamera("wrist", posed, 320, 240, shift=wrist_shift)}
+    with TwinCameras(width=320, height=240) as cams:
+        estimator = OrangeEstimator(twin_perception_config(cams))
+    return LeRobotFollower(robot.robot, forward_kinematics=True, estimator=estimator), bus
+
+
+def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_path, h5_artifact, gl):
+    """LeRobot's follower with two cameras that show the twin posed by the bus's own joint readings:
+    the estimator finds the orange, H1/H5 have evidence, and the governor vetoes some corrections
+    and keeps others (without perception it vetoed them all, above)."""
     from cerevla_models.consequence.evaluator import GovernedEvaluator
     from cerevla_models.consequence.governor import GovernorConfig
-
-    class Nominal:
-        name = "toward"
-
-        def reset(self, seed):
-            pass
-
-        def chunk(self, obs):
-            return np.tile(obs.state, (50, 1))
 
     class Alternating:
         """A shoulder_pan correction that swings the jaws left, then right: toward the orange on
@@ -351,24 +379,12 @@ def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_pat
             self.k += 1
             return np.array([4.0 if self.k % 2 else -4.0, 0, 0, 0, 0, 0]), 1.0
 
-    robot, bus = make_follower(tmp_path)
-    twin = Twin()
-    twin.reset(0)
-
-    def posed():  # the twin's arm where the bus says the arm is; the orange where the twin put it
-        q = twin.units.to_radians(np.array([bus.present[m] for m in MOTORS]))
-        twin.physics.data.qpos[twin.physics.qpos_ids] = q
-        mujoco.mj_kinematics(twin.model, twin.physics.data)
-        return twin.physics.data
-
-    robot.robot.cameras = {name: FakeTwinCamera(name, posed, 320, 240) for name in ("front", "wrist")}
-    with TwinCameras(width=320, height=240) as cams:
-        estimator = OrangeEstimator(twin_perception_config(cams))
-    arm = LeRobotFollower(robot.robot, forward_kinematics=True, estimator=estimator)
+    arm, bus = perceiving_arm(tmp_path)
     ev = GovernedEvaluator.load(h5_artifact, config=GovernorConfig(tau1=0.0, tauK=1e9, delta=0.0))
-    summary = run_loop(tmp_path, arm, Nominal(), Alternating(), mode="cerevla", max_ticks=12, evaluator=ev,
+    summary = run_loop(tmp_path, arm, HoldNominal(), Alternating(), mode="cerevla", max_ticks=12, evaluator=ev,
                        policy_deadline_s=10.0, warmup_deadline_s=30.0)
     assert summary["stop_reason"] == "max_ticks" and summary["evaluator_errors"] == 0
+    assert summary["perception_notice"] is None  # the cameras agree with their calibration
     ticks = read_ticks(tmp_path / "run.mcap")
     assert all(t["q1"] is not None and t["observation"]["env_state"][0] is not None for t in ticks)  # seen
     vetoed = [t["veto"] for t in ticks]
@@ -376,4 +392,37 @@ def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_pat
     for t in ticks:
         np.testing.assert_allclose(t["a_G"], t["a_N"] if t["veto"] else t["a_S"], atol=1e-4)
         assert t["veto"] == (t["q1"] < 0)  # the H1 gate decides here (tauK is open, delta 0)
+    assert_goals_safe(bus, make_safety())
+
+
+def test_a_bumped_camera_is_noticed_and_the_run_falls_back_to_the_nominal(tmp_path, h5_artifact, gl, capsys):
+    """The wrist camera moved 1 cm after calibration: within a few ticks the calibration monitor
+    says so (one line, the summary, the log), and from then on the orange is unknown, so the
+    governor vetoes every correction (fail-closed)."""
+    from cerevla_models.consequence.evaluator import GovernedEvaluator
+    from cerevla_models.consequence.governor import GovernorConfig
+
+    class Nudge:
+        name = "nudge"
+
+        def reset(self, seed):
+            pass
+
+        def propose(self, obs, chunk, age):
+            return np.array([1.0, 0, 0, 0, 0, 0]), 1.0
+
+    arm, bus = perceiving_arm(tmp_path, start="twin", wrist_shift=(0.01, 0.0, 0.0))
+    ev = GovernedEvaluator.load(h5_artifact, config=GovernorConfig(tau1=-1e9, tauK=1e9, delta=0.0))
+    summary = run_loop(tmp_path, arm, HoldNominal(), Nudge(), mode="cerevla", max_ticks=16, evaluator=ev,
+                       policy_deadline_s=10.0, warmup_deadline_s=30.0)
+    notice = summary["perception_notice"]
+    assert summary["stop_reason"] == "max_ticks" and notice is not None and notice["tick"] < 12
+    assert "a camera moved since calibration" in notice["text"]
+    err = capsys.readouterr().err
+    assert err.count("a camera moved since calibration") == 1 and "fail-closed" in err
+    ticks = read_ticks(tmp_path / "run.mcap")
+    before, after = ticks[: notice["tick"]], ticks[notice["tick"]:]
+    assert all(t["observation"]["env_state"][0] is not None and t["notice"] is None for t in before)
+    assert after and all(t["observation"]["env_state"][0] is None and t["veto"] and t["notice"] for t in after)
+    assert not any(t["veto"] for t in before)  # the gates were open while the orange was known
     assert_goals_safe(bus, make_safety())

@@ -12,11 +12,16 @@ from typing import Any, Callable
 import numpy as np
 
 from cerevla_data.sim.render import TwinCameras
+from cerevla_data.sim.render.perturb import PerturbedCameras
 
 
 class FakeTwinCamera:
-    def __init__(self, name: str, state: Callable[[], Any], width: int = 640, height: int = 480, fps: int = 30):
+    """`shift` (m, along the camera's own axes): the camera bumped after its calibration."""
+
+    def __init__(self, name: str, state: Callable[[], Any], width: int = 640, height: int = 480, fps: int = 30,
+                 shift: tuple[float, float, float] | None = None):
         self.name, self.state, self.width, self.height, self.fps = name, state, width, height, fps
+        self.shift = shift
         self._cameras: TwinCameras | None = None
 
     @property
@@ -24,7 +29,11 @@ class FakeTwinCamera:
         return self._cameras is not None
 
     def connect(self, warmup: bool = True) -> None:
-        self._cameras = TwinCameras((self.name,), self.width, self.height)
+        if self.shift is None:
+            self._cameras = TwinCameras((self.name,), self.width, self.height)
+        else:
+            self._cameras = PerturbedCameras((self.name,), self.width, self.height)
+            self._cameras.move_camera(self.name, shift=self.shift)
 
     def read(self) -> np.ndarray:
         if self._cameras is None:

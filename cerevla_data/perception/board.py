@@ -107,6 +107,25 @@ def calibrate(board: BoardConfig, views: list[View], pose_view: View, size: tupl
     return calib, {"intrinsics_rms_px": float(rms), "pose_rms_px": pose_rms, "views": len(views)}
 
 
+def check_pose(board: BoardConfig, view: View, calib: CameraCalibration) -> dict[str, float]:
+    """How far a camera is from its calibration, from one view of the board flat at its measured
+    place: the board's corners projected through the calibration against where they are seen
+    (RMS px), and the camera pose this view implies against the calibrated one (mm, degrees)."""
+    import cv2
+
+    seen_in_base = board.pose_in_base()
+    projected = calib.project(calib.pose.inverse().apply(seen_in_base.apply(view.object_points)))
+    rms = float(np.sqrt(np.mean(np.sum((projected - view.image_points) ** 2, axis=1))))
+    ok, rvec, tvec = cv2.solvePnP(view.object_points, view.image_points, calib.K, calib.dist,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise InputError(view.name, "solvePnP found no board pose in the view")
+    now = seen_in_base.compose(Pose(cv2.Rodrigues(rvec)[0], tvec.reshape(3)).inverse())
+    turn = calib.pose.rotation.T @ now.rotation
+    return {"reprojection_px": rms, "shift_mm": float(np.linalg.norm(now.translation - calib.pose.translation) * 1e3),
+            "turn_deg": float(np.rad2deg(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1.0, 1.0))))}
+
+
 def read_image(path: Path) -> np.ndarray:
     """An image file as RGB uint8 (InputError naming the file when unreadable)."""
     import cv2

@@ -108,21 +108,6 @@ class CameraCalibration:
         return cls(name, width, height, K, dist, parent, Pose(rotation, translation))
 
 
-def sphere_image_centre(centre_cam: np.ndarray, radius: float) -> np.ndarray:
-    """Normalized image coordinates (2,) of the centre of a sphere's silhouette (an ellipse).
-
-    Off the optical axis the silhouette's centre lies outward of the centre's projection: at
-    (tan(theta + alpha) + tan(theta - alpha)) / 2 along the radial direction, theta the centre's
-    angle off the axis, alpha the sphere's angular radius (pinhole, undistorted coordinates).
-    """
-    p = np.asarray(centre_cam, np.float64)
-    off = np.hypot(p[0], p[1])
-    if off < 1e-12:
-        return np.zeros(2)
-    theta, alpha = np.arctan2(off, p[2]), np.arcsin(min(1.0, radius / np.linalg.norm(p)))
-    return p[:2] / off * (np.tan(theta + alpha) + np.tan(theta - alpha)) / 2
-
-
 def _matrix(value: Any, shape: tuple[int, ...], where: str, path: str | Path | None) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != shape or not np.all(np.isfinite(arr)):

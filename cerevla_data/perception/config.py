@@ -6,12 +6,16 @@ with `twin_perception_config`):
     {"format": "cerevla.perception/1",
      "cameras": {"front": {width, height, K, dist, parent: "base", rotation, translation},
                  "wrist": {..., parent: "gripper"}},          # wrist optional
-     "orange": {"radius": 0.025, "hue": [8, 20], "min_saturation": 200, "min_value": 40},
+     "orange": {"radius": 0.025, "radius_range": [0.02, 0.03], "hue": [8, 20], "min_saturation": 200,
+                "min_value": 40},
      "table_z": 0.0,
      "basket": {"goal": [0.2, 0.17, 0.03], "inner_half": 0.06},
      "held_gripper": [20, 41], "min_confidence": 0.35, "held_offset": [-0.0076, 0.0004, -0.0048]}
 
 Lengths in metres in the robot base frame; hue/saturation/value in OpenCV's HSV (H 0-180).
+`radius` is the orange's nominal radius; `radius_range` the sizes an orange may have (default the
+nominal -20 % / +20 %): the estimator measures each silhouette's size, takes a blob outside the
+range for something else, and uses the measured radius where it differs from the nominal.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class PerceptionConfig:
     basket_goal: tuple[float, float, float]
     basket_inner_half: float
     orange_radius: float = 0.025
+    radius_range: tuple[float, float] | None = None  # None: the nominal radius -20 % / +20 %
     colour: OrangeColour = field(default_factory=OrangeColour)
     table_z: float = 0.0
     # Gripper (follower units, 0-100) while it holds the orange: on the twin 26-37 holding the
@@ -61,6 +66,8 @@ class PerceptionConfig:
     def __post_init__(self) -> None:
         if REQUIRED_CAMERA not in self.cameras:
             raise ValueError(f"a perception config needs a {REQUIRED_CAMERA!r} camera")
+        if self.radius_range is None:
+            object.__setattr__(self, "radius_range", (0.8 * self.orange_radius, 1.2 * self.orange_radius))
 
     def with_camera(self, calib: CameraCalibration) -> "PerceptionConfig":
         return replace(self, cameras={**self.cameras, calib.name: calib})
@@ -70,8 +77,8 @@ class PerceptionConfig:
         return {
             "format": FORMAT,
             "cameras": {name: cal.to_dict() for name, cal in self.cameras.items()},
-            "orange": {"radius": self.orange_radius, "hue": list(c.hue), "min_saturation": c.min_saturation,
-                       "min_value": c.min_value},
+            "orange": {"radius": self.orange_radius, "radius_range": list(self.radius_range), "hue": list(c.hue),
+                       "min_saturation": c.min_saturation, "min_value": c.min_value},
             "table_z": self.table_z,
             "basket": {"goal": list(self.basket_goal), "inner_half": self.basket_inner_half},
             "held_gripper": list(self.held_gripper),
@@ -96,8 +103,10 @@ class PerceptionConfig:
             goal = tuple(float(x) for x in b["goal"])
             held = tuple(float(x) for x in d.get("held_gripper", cls.held_gripper))
             offset = tuple(float(x) for x in d.get("held_offset", cls.held_offset))
+            span = o.get("radius_range")
+            span = None if span is None else tuple(float(x) for x in span)
             out = cls(cameras=cameras, basket_goal=goal, basket_inner_half=float(b["inner_half"]),
-                      orange_radius=float(o["radius"]),
+                      orange_radius=float(o["radius"]), radius_range=span,
                       colour=OrangeColour(hue, int(o["min_saturation"]), int(o["min_value"])),
                       table_z=float(d["table_z"]), held_gripper=held,
                       min_confidence=float(d.get("min_confidence", cls.min_confidence)), held_offset=offset)
@@ -108,6 +117,10 @@ class PerceptionConfig:
                              "inner_half must be positive")
         if not all(np.isfinite([*goal, out.table_z, out.orange_radius, out.basket_inner_half])):
             raise InputError(path, "non-finite scene value")
+        lo, hi = out.radius_range if len(out.radius_range) == 2 else (1.0, 0.0)
+        if not 0 < lo <= out.orange_radius <= hi:
+            raise InputError(path, f"orange.radius_range must be 2 numbers around the radius "
+                             f"{out.orange_radius} (got {list(out.radius_range)})")
         return out
 
 

@@ -4,18 +4,27 @@ One pure, deterministic function serves the twin (rendered frames), the SO-101 (
 frames) and recorded datasets (decoded videos):
 
 1. per camera, colour segmentation (HSV thresholds, OpenCV) on a coarse copy of the frame finds
-   the largest orange blob; its centroid and area are then measured at full resolution inside
-   the blob's box (keeps a 640x480 frame well under a millisecond);
-2. the centroid's viewing ray (undistorted, pinhole) is intersected with the plane the orange's
-   centre lies on when it rests: the table at `table_z + radius`, or the basket floor
-   (`basket.goal` z) when the point falls inside the basket;
-3. when the orange is between the jaws (the wrist camera sees it at the grasp point's pixel, or
-   the front blob sits on the projected grasp point at the size it would have there) and the
-   gripper is closed on it, the orange is held and its position is the grasp point from forward
-   kinematics of the twin's MJCF (same calibration ranges as LeRobot's follower);
-4. confidence = the seen area over the area a whole orange would have there; below
-   `min_confidence` a camera does not see it. Nothing seen -> NaN xyz, and only then does the
-   governor's fail-closed rule apply.
+   the orange-coloured blobs; the largest few are measured at full resolution inside their boxes
+   (centroid, area, outline), so the cost hardly grows with the image size;
+2. the orange, not the largest orange-coloured thing: a blob's outline must lie on the cone of
+   rays a sphere's silhouette makes (`silhouette.fit_sphere`, which also finds the arc of a partly
+   hidden orange), and the sphere that cone makes resting on the table or the basket floor must
+   have a radius in `radius_range` (smaller: a ball or a far-away thing; larger: the orange off
+   the rest plane, lifted); two candidates in one camera that disagree -> that camera sees none;
+3. the cone's axis (the ray to the sphere's centre: exact under perspective, and unbiased where
+   part of the orange is hidden) is intersected with the plane the orange's centre lies on when it
+   rests: the table at `table_z + radius`, or the basket floor when the point falls inside the
+   basket; the radius is the measured one where it is off the nominal. A sphere too big to rest
+   there is off the rest plane (lifted, falling): its distance comes from its angular size;
+4. when the orange is between the jaws (it sits at the grasp point's pixel at the size and
+   distance it would have there) and the gripper is closed on it, the orange is held and its
+   position is the grasp point from forward kinematics of the twin's MJCF (same calibration
+   ranges as LeRobot's follower); with a wrist camera, held needs the wrist camera's word (an
+   open jaw in front of the orange puts it at the grasp pixel of the front camera only);
+5. confidence = the seen area over the area a whole orange would have there; below
+   `min_confidence` a camera does not see it. Cameras that see the orange more than
+   `DISAGREE_CAMERAS` radii apart see two different things: nothing is known. Nothing seen -> NaN xyz,
+   and only then does the governor's fail-closed rule apply.
 """
 
 from __future__ import annotations
@@ -27,8 +36,9 @@ from typing import Mapping
 import numpy as np
 
 from cerevla_data.errors import InputError
-from cerevla_data.perception.calibration import CameraCalibration, Pose, sphere_image_centre
+from cerevla_data.perception.calibration import CameraCalibration, Pose
 from cerevla_data.perception.config import PerceptionConfig
+from cerevla_data.perception.silhouette import SphereFit, fit_sphere, outline, resting_radius
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.scene import build_model
 from cerevla_data.sim.tasks.base import APPROACH, PLACE
@@ -43,10 +53,23 @@ MIN_BLOB_PX = 12  # full-resolution pixels; smaller blobs are noise
 # expected radius there, and at least this fraction of the expected area shows.
 AT_GRASP_RADIUS = 0.5
 AT_GRASP_AREA = (0.4, 1.6)
-# A whole blob this much bigger than a resting orange would look is off the rest plane (lifted,
-# falling): its depth then comes from its size instead.
-LIFTED_AREA = 1.3
 WHOLE = 0.9  # confidence of a view that shows (nearly) the whole orange
+CANDIDATES = 4  # the largest orange-coloured blobs of a frame that are measured
+_OPEN = np.ones((3, 3), np.uint8)
+# A blob is round when the outline points within OUTLINE_TOL_PX of one cone cover this fraction
+# of the turn around its centre, and at most this fraction of the outline lies outside the cone
+# (measured on the twin: a whole or partly hidden orange 0 rendered, up to 0.17 through AV1 video,
+# a 40 mm cube 0.32-0.42).
+ROUND = (0.4, 0.2)
+OUTLINE_TOL_PX = 1.0
+# m: the measured radius's noise. A radius this close to the nominal is the nominal; the
+# radius range is widened by it on both sides before a blob is judged too small or too big.
+RADIUS_TOL = 0.002
+# Radii between two estimates that are of two things: pieces of one blob split by an occluder
+# agree within one radius; two cameras within a few (a lifted orange whose size passes for a
+# resting one's is placed on the rest plane, off by up to ~3 radii).
+DISAGREE = 2.0
+DISAGREE_CAMERAS = 4.0
 
 
 @dataclass(frozen=True)
@@ -54,6 +77,9 @@ class Blob:
     centre: np.ndarray  # (2,) pixel coordinates (OpenCV: integer pixel centres)
     area: float  # pixels
     clipped: bool  # touches the image border
+    # The sphere its outline fits (blobs that fit none are not the orange); a ray-cast blob
+    # (`raycast`) carries the true one.
+    sphere: SphereFit
 
 
 @dataclass(frozen=True)
@@ -72,6 +98,10 @@ class OrangeEstimate:
     source: str  # "front", "wrist", "grasp" or "none"
     front: CameraEstimate | None = None
     wrist: CameraEstimate | None = None
+
+    @classmethod
+    def unknown(cls) -> "OrangeEstimate":
+        return cls(np.full(3, np.nan), 0.0, False, "none")
 
     @property
     def known(self) -> bool:
@@ -132,23 +162,41 @@ class OrangeEstimator:
             raise InputError(None, f"joints must be 6 finite follower positions, got shape {joints.shape}")
         return self.combine(*self.camera_estimates(self.blobs(images), joints))
 
-    def blobs(self, images: Mapping[str, np.ndarray]) -> dict[str, Blob | None]:
-        """Each calibrated camera's orange blob (None: no orange seen), every frame checked first."""
+    def blobs(self, images: Mapping[str, np.ndarray]) -> dict[str, tuple[Blob, ...]]:
+        """Each calibrated camera's round orange-coloured blobs, largest first (none: no orange
+        seen), every frame checked first."""
         frames = {name: self._checked(images, calib) for name, calib in self.config.cameras.items()}
-        return {name: self._blob(frame) for name, frame in frames.items()}
+        return {name: self._blobs(frames[name], calib) for name, calib in self.config.cameras.items()}
 
-    def camera_estimates(self, blobs: Mapping[str, Blob | None],
+    def camera_estimates(self, blobs: Mapping[str, tuple[Blob, ...]],
                          joints: np.ndarray) -> tuple[dict[str, CameraEstimate | None], np.ndarray]:
-        """Each camera's estimate from its orange blob (None: no blob), and the point where a held
-        orange's centre is: the steps after segmentation (the error model feeds it ray-cast blobs)."""
+        """Each camera's estimate from its candidate blobs (None: no orange, or two that disagree),
+        and the point where a held orange's centre is: the steps after segmentation (the error
+        model feeds it ray-cast blobs)."""
         grasp, gripper = self._forward(joints)
         closed = self.closed(joints)
         per_cam: dict[str, CameraEstimate | None] = {}
         for name, calib in self.config.cameras.items():
             pose = calib.pose if calib.parent == "base" else gripper.compose(calib.pose)
-            blob = blobs.get(name)
-            per_cam[name] = None if blob is None else self._camera_estimate(blob, calib, pose, grasp if closed else None)
+            found = [e for b in blobs.get(name, ()) if (e := self._camera_estimate(b, calib, pose, grasp if closed else None))]
+            per_cam[name] = self._one(found)
         return per_cam, grasp
+
+    def _one(self, found: list[CameraEstimate]) -> CameraEstimate | None:
+        """The orange among a camera's candidates: pieces of one orange (an occluder splits it)
+        agree, the largest places it and together they show what they show (their confidences
+        add up); two that disagree are two things, and neither is trusted."""
+        if not found:
+            return None
+        best = found[0]
+        if max(np.linalg.norm(e.xyz - best.xyz) for e in found) > DISAGREE * self.config.orange_radius:
+            return None
+        if best.at_grasp:
+            return best
+        shown = min(1.0, sum(e.confidence for e in found))
+        if shown < self.config.min_confidence:
+            return None
+        return CameraEstimate(best.xyz, shown, False, sum(e.pixels for e in found))
 
     def closed(self, joints: np.ndarray) -> bool:
         """The gripper is in the range it holds the orange in (the held test runs only then)."""
@@ -158,14 +206,22 @@ class OrangeEstimator:
     def combine(self, per_cam: Mapping[str, CameraEstimate | None], grasp: np.ndarray) -> OrangeEstimate:
         """One estimate from the cameras': held when one sees the orange at the grasp point."""
         seen = {n: e for n, e in per_cam.items() if e is not None}
-        if any(e.at_grasp for e in seen.values()):
+        # An open jaw in front of the orange puts it at the front camera's grasp pixel; only the
+        # wrist camera, which looks along the jaws, tells held from occluded.
+        judges = [seen.get("wrist")] if "wrist" in per_cam else list(seen.values())
+        if any(e is not None and e.at_grasp for e in judges):
             # Held: every camera that sees the orange sees it at the held point.
             per_cam = {n: e if e is None else CameraEstimate(grasp.copy(), e.confidence, True, e.pixels)
                        for n, e in per_cam.items()}
             conf = max(e.confidence for e in seen.values() if e.at_grasp)
             return OrangeEstimate(grasp.copy(), conf, True, "grasp", per_cam.get("front"), per_cam.get("wrist"))
         front, wrist = per_cam.get("front"), per_cam.get("wrist")
-        if not seen:
+        # At the grasp pixel, and not held: behind the jaw, or held where the wrist camera lost it;
+        # either way it is at no place a camera can tell.
+        seen = {n: e for n, e in seen.items() if not e.at_grasp}
+        points = [e.xyz for e in seen.values()]
+        apart = len(points) > 1 and np.linalg.norm(points[0] - points[1]) > DISAGREE_CAMERAS * self.config.orange_radius
+        if not seen or apart:
             return OrangeEstimate(np.full(3, np.nan), 0.0, False, "none", front, wrist)
         # Of the whole views (occlusion and the image border shift a blob's centre), the one with
         # the most pixels (the closest camera); else the most complete view.
@@ -204,83 +260,104 @@ class OrangeEstimator:
 
         return cv2.inRange(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), self._lo, self._hi)
 
-    def _blob(self, rgb: np.ndarray) -> Blob | None:
-        """The largest orange blob: found on a coarse copy, measured at full resolution."""
+    def _blobs(self, rgb: np.ndarray, calib: CameraCalibration) -> tuple[Blob, ...]:
+        """The round orange-coloured blobs, largest first: found on a coarse copy, measured at full
+        resolution (centroid, area, the sphere their outline fits)."""
         import cv2
 
         h, w = rgb.shape[:2]
         step = max(1, w // COARSE_WIDTH)
-        coarse = np.ascontiguousarray(rgb[::step, ::step])
+        # Every step-th pixel (what rgb[::step, ::step] holds, less a partial last row or column);
+        # OpenCV's nearest-neighbour resize gathers them 4x faster than a strided numpy copy.
+        coarse = cv2.resize(rgb[: h - h % step, : w - w % step], (w // step, h // step), interpolation=cv2.INTER_NEAREST)
         n, _, stats, _ = cv2.connectedComponentsWithStats(self._mask(coarse), connectivity=8)
-        if n < 2:
-            return None
-        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        x, y, bw, bh = (int(v) for v in stats[best, :4])
-        x0, y0 = max(0, (x - 1) * step), max(0, (y - 1) * step)
-        x1, y1 = min(w, (x + bw + 1) * step), min(h, (y + bh + 1) * step)
-        mask = self._mask(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
-        m = cv2.moments(mask, binaryImage=True)
-        if m["m00"] < MIN_BLOB_PX:
-            return None
-        clipped = bool((x0 == 0 and mask[:, 0].any()) or (y0 == 0 and mask[0].any())
-                       or (x1 == w and mask[:, -1].any()) or (y1 == h and mask[-1].any()))
-        return Blob(np.array([x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]]), float(m["m00"]), clipped)
+        out = []
+        for i in 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:CANDIDATES]:
+            x, y, bw, bh = (int(v) for v in stats[i, :4])
+            x0, y0 = max(0, (x - 1) * step), max(0, (y - 1) * step)
+            x1, y1 = min(w, (x + bw + 1) * step), min(h, (y + bh + 1) * step)
+            # Opened: a camera's compression and noise leave one-pixel spurs and specks on a mask's
+            # edge, which an outline test would read as shape.
+            mask = cv2.morphologyEx(self._mask(np.ascontiguousarray(rgb[y0:y1, x0:x1])), cv2.MORPH_OPEN, _OPEN)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            if not contours:
+                continue
+            contour = max(contours, key=len)
+            if len(contours) > 1:  # a neighbour's pixels in the box: this blob alone
+                alone = np.zeros_like(mask)
+                cv2.drawContours(alone, [contour], -1, 255, cv2.FILLED)
+                mask = cv2.bitwise_and(mask, alone)
+            m = cv2.moments(mask, binaryImage=True)
+            if m["m00"] < MIN_BLOB_PX:
+                continue
+            pts = outline(contour, (x0, y0), (w, h))
+            fit = None if pts is None else fit_sphere(calib, pts, OUTLINE_TOL_PX)
+            if fit is None or not fit.round(*ROUND):
+                continue  # not a sphere's outline: a box, the arm's edge, a scrap of colour
+            clipped = bool((x0 == 0 and mask[:, 0].any()) or (y0 == 0 and mask[0].any())
+                           or (x1 == w and mask[:, -1].any()) or (y1 == h and mask[-1].any()))
+            out.append(Blob(np.array([x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]]), float(m["m00"]), clipped, fit))
+        return tuple(out)
 
-    def _expected_area(self, calib: CameraCalibration, depth: float) -> float:
-        """Pixels a whole orange covers at `depth` (m along the optical axis)."""
-        r = self.config.orange_radius
+    def _expected_area(self, calib: CameraCalibration, depth: float, radius: float | None = None) -> float:
+        """Pixels a whole orange (of `radius`, default the nominal) covers at `depth` (m along the
+        optical axis)."""
+        r = self.config.orange_radius if radius is None else radius
         return float(np.pi * calib.K[0, 0] * calib.K[1, 1] * (r / depth) ** 2)
+
+    def _resting_radius(self, fit: SphereFit, pose: Pose) -> float | None:
+        """The radius the fitted sphere has if it rests on the table, or on the basket floor where
+        that puts it in the basket (None: no resting sphere makes this cone)."""
+        cfg = self.config
+        ray = pose.rotation @ fit.ray
+        r = resting_radius(fit, ray, pose.translation, cfg.table_z)
+        if r is not None and self.in_basket(pose.translation + r / fit.sin_alpha * ray):
+            r = resting_radius(fit, ray, pose.translation, cfg.basket_goal[2] - cfg.orange_radius)
+        return r
 
     def _camera_estimate(self, blob: Blob, calib: CameraCalibration, pose: Pose,
                          grasp: np.ndarray | None) -> CameraEstimate | None:
-        """The camera's estimate; with the gripper closed (`grasp` given) first the test for an
-        orange held at `grasp`, whose pixel and size there come from forward kinematics."""
-        g_cam = None if grasp is None else pose.inverse().apply(grasp)
+        """The camera's estimate of a candidate blob (None: not the orange, or too little of it);
+        with the gripper closed (`grasp` given), `at_grasp` says whether it sits where a held
+        orange would, at the pixel, size and distance forward kinematics give."""
+        fit, nominal = blob.sphere, self.config.orange_radius
+        lo, hi = self.config.radius_range
+        lo, hi = lo - RADIUS_TOL, hi + RADIUS_TOL
+        to_cam = pose.inverse()
+        r_hat = self._resting_radius(fit, pose)
+        if r_hat is not None and r_hat < lo:
+            return None  # too small for an orange: a ball, a bead, a far-off thing
+        resting, rest, radius = r_hat is not None and r_hat <= hi, None, nominal  # else too big to rest: lifted
+        if resting:
+            radius = nominal if abs(r_hat - nominal) <= RADIUS_TOL else float(np.clip(r_hat, *self.config.radius_range))
+            rest = self._on_rest_plane(pose.translation, pose.rotation @ fit.ray, radius)
+        g_cam = None if grasp is None else to_cam.apply(grasp)
         if g_cam is not None and g_cam[2] > 0.02:
             g_px = calib.project(g_cam)[0]
             expected = self._expected_area(calib, g_cam[2])
-            near = np.linalg.norm(blob.centre - g_px) < AT_GRASP_RADIUS * np.sqrt(expected / np.pi)
-            if near and AT_GRASP_AREA[0] <= blob.area / expected <= AT_GRASP_AREA[1]:
+            r_held = float(np.linalg.norm(g_cam)) * fit.sin_alpha  # its radius if it is at the grasp point
+            at_grasp = (np.linalg.norm(blob.centre - g_px) < AT_GRASP_RADIUS * np.sqrt(expected / np.pi)
+                        and AT_GRASP_AREA[0] <= blob.area / expected <= AT_GRASP_AREA[1] and lo <= r_held <= hi)
+            # A resting orange behind an open jaw sits at the front camera's grasp pixel too (5-12 cm
+            # behind: 12-26 % farther, measured on the twin); where resting explains its size better
+            # than the grasp point does and puts it elsewhere, it rests.
+            if at_grasp and rest is not None and abs(r_hat - nominal) < abs(r_held - nominal):
+                at_grasp = bool(np.linalg.norm(rest - grasp) <= nominal)
+            if at_grasp:
                 return CameraEstimate(grasp.copy(), min(1.0, blob.area / expected), True, blob.area)
-        xyz = self._locate(calib, pose, blob.centre)
-        if xyz is None:
+        if resting and rest is None:
             return None
-        depth = float((pose.inverse().apply(xyz))[2])
-        ratio = blob.area / self._expected_area(calib, depth)
-        if ratio > LIFTED_AREA and not blob.clipped:
-            xyz = self._from_size(calib, pose, blob)
-            ratio = 1.0
-        if ratio < self.config.min_confidence:
-            return None
-        return CameraEstimate(xyz, min(1.0, ratio), False, blob.area)
+        xyz = rest if resting else pose.apply(fit.ray * nominal / fit.sin_alpha)  # lifted: distance from size
+        ratio = blob.area / self._expected_area(calib, float(to_cam.apply(xyz)[2]), radius)
+        return CameraEstimate(xyz, min(1.0, ratio), False, blob.area)  # `_one` applies min_confidence
 
-    def _from_size(self, calib: CameraCalibration, pose: Pose, blob: Blob) -> np.ndarray:
-        """A whole orange off the rest plane: depth from its apparent size along the centre's ray."""
-        depth = self.config.orange_radius * np.sqrt(np.pi * calib.K[0, 0] * calib.K[1, 1] / blob.area)
-        ray = np.append(calib.normalized(blob.centre)[0], 1.0)
-        return pose.apply(ray * depth)
-
-    def _locate(self, calib: CameraCalibration, pose: Pose, centre_px: np.ndarray) -> np.ndarray | None:
-        """The resting orange whose silhouette is centred at `centre_px`: the silhouette centre
-        sits outward of the centre's projection (perspective), so a fixed-point iteration moves
-        the viewing ray until the predicted silhouette centre matches the measured one."""
-        target = calib.normalized(centre_px)[0]
-        ray_n = target.copy()
-        xyz = None
-        for _ in range(3):
-            xyz = self._on_rest_plane(pose.translation, pose.rotation @ np.append(ray_n, 1.0))
-            if xyz is None:
-                return None
-            ray_n = ray_n + target - sphere_image_centre(pose.inverse().apply(xyz), self.config.orange_radius)
-        return xyz
-
-    def _on_rest_plane(self, origin: np.ndarray, ray: np.ndarray) -> np.ndarray | None:
-        """Where the ray meets the plane of a resting orange's centre: the table, or the basket
-        floor when the table point lies inside the basket."""
+    def _on_rest_plane(self, origin: np.ndarray, ray: np.ndarray, radius: float) -> np.ndarray | None:
+        """Where the ray meets the plane of a resting orange's centre (of `radius`): the table, or
+        the basket floor when the table point lies inside the basket."""
         if ray[2] > -1e-6:
             return None  # looking up or level: never meets the table
         cfg = self.config
-        point = origin + (cfg.table_z + cfg.orange_radius - origin[2]) / ray[2] * ray
+        point = origin + (cfg.table_z + radius - origin[2]) / ray[2] * ray
         if self.in_basket(point):
-            point = origin + (cfg.basket_goal[2] - origin[2]) / ray[2] * ray
+            point = origin + (cfg.basket_goal[2] - cfg.orange_radius + radius - origin[2]) / ray[2] * ray
         return point

@@ -9,7 +9,9 @@ body excluded): a sample shows the orange when it lies inside the image and noth
 before the sphere. As the estimator does, the largest 8-connected piece of the visible samples
 sets a box, and the visible samples in that box make the `Blob` (centroid, area in pixels,
 touching the border) that the estimator's steps after segmentation take
-(`OrangeEstimator.camera_estimates`).
+(`OrangeEstimator.camera_estimates`), with the sphere the estimator would fit to its outline: the
+true one, its share of the outline in view from rays cast just inside the rim at RIM angles
+(inside the image, unoccluded); below the estimator's roundness share the camera has no blob.
 
 Cast against the render model (`TwinCameras(...).model`, decimated meshes, same bodies): the
 full-resolution physics meshes differ from what is drawn where the arm is thin (a jaw tip one
@@ -25,13 +27,16 @@ import numpy as np
 from scipy import ndimage
 
 from cerevla_data.perception.calibration import CameraCalibration, Pose
-from cerevla_data.perception.orange import COARSE_WIDTH, MIN_BLOB_PX, Blob
+from cerevla_data.perception.orange import COARSE_WIDTH, MIN_BLOB_PX, ROUND, Blob
+from cerevla_data.perception.silhouette import SphereFit
 
 # mjvOption's default geom groups, what the twin's cameras draw: 0-2 (table, basket, the arm's
 # visual meshes, the orange); 3 (collision meshes, jaw pads) is never drawn.
 DRAWN_GROUPS = np.array([1, 1, 1, 0, 0, 0], np.uint8)
 MAX_SAMPLES = 200  # silhouette box samples per camera at most (the grid step grows to fit)
 _CIRCLE = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+RIM = np.linspace(0, 2 * np.pi, 36, endpoint=False)  # as the estimator's 10-degree sectors
+RIM_INSET = 0.97  # rim rays at this fraction of the silhouette's angular radius: on the sphere
 _EIGHT = np.ones((3, 3), bool)  # 8-connectivity, as the estimator's segmentation
 
 
@@ -88,8 +93,29 @@ class RayCaster:
         if in_frame.any():
             visible[in_frame] = self._unoccluded(data, pose, rays[in_frame], t_sphere[in_frame])
         fraction = float(visible.sum() / on.sum())
-        blob = self._blob(visible.reshape(len(vs), len(us)), us, vs, step, calib)
+        piece = self._piece(visible.reshape(len(vs), len(us)), us, vs, step, calib)
+        blob = None
+        if piece is not None:  # with the sphere the estimator would fit to its outline: the true one
+            cone = _cone(p, self.radius)
+            shown = self._rim_shown(data, calib, pose, p, cone)
+            blob = Blob(*piece, SphereFit(cone[0], cone[3], shown, shown, 0.0))
+            if not blob.sphere.round(*ROUND):
+                blob = None  # too little of its outline in view: the estimator would not trust it
         return View(fraction, blob, float(in_frame.sum() / on.sum()))
+
+    def _rim_shown(self, data: mujoco.MjData, calib: CameraCalibration, pose: Pose, p: np.ndarray, cone) -> float:
+        """The share of RIM rays, cast just inside the silhouette (`cone`, of `_cone`), that show the
+        orange inside the image (off its border pixel) with nothing in front."""
+        d, u, v, sin_a, _ = cone
+        a = np.arcsin(sin_a) * RIM_INSET
+        rays = np.cos(a) * d + np.sin(a) * (np.cos(RIM)[:, None] * u + np.sin(RIM)[:, None] * v)
+        px = calib.project(rays)
+        inside = (px[:, 0] > 0) & (px[:, 1] > 0) & (px[:, 0] < calib.width - 1) & (px[:, 1] < calib.height - 1)
+        if not inside.any():
+            return 0.0
+        dp = rays[inside] @ p
+        t = dp - np.sqrt(np.maximum(dp**2 - p @ p + self.radius**2, 0))
+        return float(self._unoccluded(data, pose, rays[inside], t).sum() / len(RIM))
 
     def _grid(self, calib: CameraCalibration, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
         """Pixel samples over the silhouette's box (the cone of rays tangent to the sphere), on the
@@ -97,12 +123,7 @@ class RayCaster:
         dist = float(np.linalg.norm(p))
         if dist <= self.radius * 1.05 or p[2] <= self.radius:
             return None  # at or behind the camera: never a usable view
-        d = p / dist
-        # Two unit vectors across the viewing direction (d lies near the optical axis +z).
-        u = np.array([d[2], 0.0, -d[0]]) / np.hypot(d[0], d[2])
-        v = np.array([d[1] * u[2] - d[2] * u[1], d[2] * u[0] - d[0] * u[2], d[0] * u[1] - d[1] * u[0]])
-        sin_a = self.radius / dist
-        cos_a = np.sqrt(1 - sin_a**2)
+        d, u, v, sin_a, cos_a = _cone(p, self.radius)
         edge = cos_a * d + sin_a * (np.cos(_CIRCLE)[:, None] * u + np.sin(_CIRCLE)[:, None] * v)
         if np.any(edge[:, 2] <= 1e-3):
             return None  # the silhouette reaches the camera plane: beside the lens
@@ -129,9 +150,11 @@ class RayCaster:
         return (hits < 0) | (hits >= t_sphere)
 
     @staticmethod
-    def _blob(visible: np.ndarray, us: np.ndarray, vs: np.ndarray, step: int, calib: CameraCalibration) -> Blob | None:
-        """The estimator's measurement: the largest piece's box, widened by one coarse pixel, and
-        every visible sample inside it."""
+    def _piece(visible: np.ndarray, us: np.ndarray, vs: np.ndarray, step: int,
+               calib: CameraCalibration) -> tuple[np.ndarray, float, bool] | None:
+        """The estimator's measurement (centroid, area, clipped): the largest piece's box, widened
+        by one coarse pixel, and every visible sample inside it; the area is every piece's (the
+        estimator adds up the pieces an occluder splits the orange into)."""
         labels, n = ndimage.label(visible, structure=_EIGHT)
         if n == 0:
             return None
@@ -140,10 +163,21 @@ class RayCaster:
         r0, r1 = max(0, rows.min() - 1), rows.max() + 2
         c0, c1 = max(0, cols.min() - 1), cols.max() + 2
         box = visible[r0:r1, c0:c1]
-        area = float(box.sum()) * step**2
-        if area < MIN_BLOB_PX:
+        if float(box.sum()) * step**2 < MIN_BLOB_PX:
             return None
         rr, cc = np.nonzero(box)
         x, y = us[c0 + cc], vs[r0 + rr]
         clipped = bool(np.any((x < step) | (x > calib.width - 1 - step) | (y < step) | (y > calib.height - 1 - step)))
-        return Blob(np.array([x.mean(), y.mean()]), area, clipped)
+        return np.array([x.mean(), y.mean()]), float(visible.sum()) * step**2, clipped
+
+
+def _cone(p: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The silhouette cone of a sphere centred at p (camera frame): its axis d, two unit vectors
+    across it, and the sine and cosine of its half-angle."""
+    dist = float(np.linalg.norm(p))
+    d = p / dist
+    # Two unit vectors across the viewing direction (d lies near the optical axis +z).
+    u = np.array([d[2], 0.0, -d[0]]) / np.hypot(d[0], d[2])
+    v = np.array([d[1] * u[2] - d[2] * u[1], d[2] * u[0] - d[0] * u[2], d[0] * u[1] - d[1] * u[0]])
+    sin_a = radius / dist
+    return d, u, v, sin_a, float(np.sqrt(1 - sin_a**2))

@@ -22,6 +22,9 @@ class RobotObs:
     held: bool | None = None  # the object is between the jaws, from perception
     perception: np.ndarray | None = None  # (9,) perception features (cerevla_data.perception)
     sim: Any = field(default=None, repr=False)  # the twin's true Observation (privileged)
+    # Perception's word the run must hear (a camera no longer agrees with its calibration: the
+    # object is then unknown, fail-closed); None while all is well.
+    notice: str | None = None
 
 
 def perceived(o, estimator, est, images: dict | None = None) -> RobotObs:

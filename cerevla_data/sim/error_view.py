@@ -56,7 +56,8 @@ class Emulation:
         if not posed:
             self.cameras.set_state(self.twin.physics.data)
         views = self.caster.views(self.cameras.data)
-        per_cam, grasp = self.estimator.camera_estimates({n: v.blob for n, v in views.items()}, o.joints)
+        per_cam, grasp = self.estimator.camera_estimates(
+            {n: () if v.blob is None else (v.blob,) for n, v in views.items()}, o.joints)
         return views, per_cam, grasp
 
 

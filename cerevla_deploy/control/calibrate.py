@@ -12,6 +12,12 @@ for each view; the frames are kept in `--capture.save_dir`). The result is a per
 config (cerevla_data.perception.config) written atomically: the new camera plus the scene
 (`--scene.*`, default the twin's), or merged into `--base=perception.json` (keeps its other
 cameras and scene). Flags are draccus (LeRobot style).
+
+A bumped camera? `--check=perception.json` re-checks the config's camera against one view of the
+board flat at `--board.origin` (`--pose_image`, or one frame from `--capture.*`): the board's
+corners projected through the calibration against where they are seen, and the camera's shift
+and turn since; exit 1 when it is off by more than `--check_px` (re-run the calibration), 0 when
+it holds. The running loop watches the same from the orange (`perception.monitor`).
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from typing import Any
 
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
-from cerevla_data.perception.board import BoardConfig, calibrate, detect, read_image
+from cerevla_data.perception.board import BoardConfig, calibrate, check_pose, detect, read_image
 from cerevla_data.perception.config import PerceptionConfig, read_config, write_config
 from cerevla_data.perception.twin import basket_goal
 from cerevla_data.sim.scene import SceneConfig
@@ -62,6 +68,8 @@ class CalibrateConfig(CommandConfig):
     base: str | None = None  # existing perception config to update
     scene: SceneSection = field(default_factory=SceneSection)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
+    check: str | None = None  # a perception config to re-check (one board view) instead of calibrating
+    check_px: float = 2.0  # RMS reprojection (px) above which the camera has moved
 
 
 def _images(folder: Path) -> list[Path]:
@@ -105,11 +113,7 @@ def capture(cfg: CalibrateConfig, camera, prompt=input) -> CalibrateConfig:
     cap = cfg.capture
     views = Path(cap.save_dir) / "views"
     views.mkdir(parents=True, exist_ok=True)
-    try:
-        camera.connect()
-    except Exception as err:  # LeRobot: ConnectionError / RuntimeError with the camera's name
-        raise InputError(None, f"cannot open camera {cap.index_or_path!r} ({type(err).__name__}: "
-                         f"{' '.join(str(err).split())})") from None
+    _connect(camera, cap)
     try:
         for i in range(cap.views):
             prompt(f"view {i + 1}/{cap.views}: hold the board still, tilted 20-40 deg somewhere new, press Enter ")
@@ -117,13 +121,58 @@ def capture(cfg: CalibrateConfig, camera, prompt=input) -> CalibrateConfig:
             found = detect(cfg.board, frame)
             print(f"  {0 if found is None else len(found.object_points)} ChArUco corners")
             cv2.imwrite(str(views / f"{i:02d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        prompt(f"lay the board flat on the table, origin corner at {cfg.board.origin}, yaw {cfg.board.yaw_deg} deg; "
-               "press Enter ")
-        pose = Path(cap.save_dir) / "pose.png"
-        cv2.imwrite(str(pose), cv2.cvtColor(camera.read(), cv2.COLOR_RGB2BGR))
+        pose = _pose_frame(cfg, camera, prompt)
     finally:
         camera.disconnect()
     return replace(cfg, images=str(views), pose_image=str(pose))
+
+
+def _connect(camera, cap: CaptureConfig) -> None:
+    try:
+        camera.connect()
+    except Exception as err:  # LeRobot: ConnectionError / RuntimeError with the camera's name
+        raise InputError(None, f"cannot open camera {cap.index_or_path!r} ({type(err).__name__}: "
+                         f"{' '.join(str(err).split())})") from None
+
+
+def _pose_frame(cfg: CalibrateConfig, camera, prompt) -> Path:
+    import cv2
+
+    prompt(f"lay the board flat on the table, origin corner at {cfg.board.origin}, yaw {cfg.board.yaw_deg} deg; "
+           "press Enter ")
+    pose = Path(cfg.capture.save_dir) / "pose.png"
+    pose.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(pose), cv2.cvtColor(camera.read(), cv2.COLOR_RGB2BGR))
+    return pose
+
+
+def check(cfg: CalibrateConfig, camera=None, prompt=input) -> dict[str, Any]:
+    """`--check`: the config's camera against one view of the board at its measured place."""
+    config = read_config(cfg.check)
+    calib = config.cameras.get(cfg.camera)
+    if calib is None or calib.parent != "base":
+        raise InputError(cfg.check, f"has no fixed (parent 'base') camera {cfg.camera!r} to check against the board")
+    if cfg.capture.index_or_path is not None or camera is not None:
+        camera = camera or lerobot_camera(cfg.capture)
+        _connect(camera, cfg.capture)
+        try:
+            cfg = replace(cfg, pose_image=str(_pose_frame(cfg, camera, prompt)))
+        finally:
+            camera.disconnect()
+    if not cfg.pose_image:
+        raise InputError(None, "--check needs --pose_image=FILE (the board flat at --board.origin) or --capture.*")
+    path = Path(cfg.pose_image)
+    img = read_image(path)
+    if (img.shape[1], img.shape[0]) != (calib.width, calib.height):
+        raise InputError(path, f"is {img.shape[1]}x{img.shape[0]}, camera {cfg.camera!r} is calibrated at "
+                         f"{calib.width}x{calib.height}")
+    view = detect(cfg.board, img, path.name)
+    if view is None:
+        raise InputError(path, "the board was not found (fewer than 8 ChArUco corners); check --board.* against the print")
+    found = check_pose(cfg.board, view, calib)
+    moved = found["reprojection_px"] > cfg.check_px
+    return {"camera": cfg.camera, "config": cfg.check, **{k: round(v, 3) for k, v in found.items()},
+            "check_px": cfg.check_px, "moved": moved, "exit_code": int(moved)}
 
 
 def run(cfg: CalibrateConfig, camera=None) -> dict[str, Any]:
@@ -160,6 +209,14 @@ CONFIG = CalibrateConfig
 
 
 def handle(cfg: CalibrateConfig) -> dict:
+    if cfg.check:
+        summary = check(cfg)
+        if not cfg.json:
+            verdict = "MOVED since calibration: re-run calibrate-camera" if summary["moved"] else "holds"
+            print(f"camera {summary['camera']} of {summary['config']}: the board lands {summary['reprojection_px']:.2f} px "
+                  f"from its calibrated projection (camera {summary['shift_mm']:.1f} mm, {summary['turn_deg']:.2f} deg "
+                  f"from it): {verdict}")
+        return summary
     summary = run(cfg)
     if not cfg.json:
         print(f"wrote {summary['out']}: camera {summary['camera']} {summary['width']}x{summary['height']}, "

@@ -20,6 +20,7 @@ thread), `policy_error`, `bus_lost` (get_observation / send_action raised),
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from typing import Any, Callable
@@ -149,6 +150,7 @@ class ControlLoop:
         self.stop_reason: str | None = None
         self.stop_detail: str | None = None
         self.stop_tick: int | None = None
+        self.notice: tuple[int, str] | None = None  # (tick, text): perception's first notice
         self.shutdown: dict[str, Any] = {}
         self._present: np.ndarray | None = None
         self._connected = False
@@ -236,6 +238,10 @@ class ControlLoop:
         if present.shape != (6,) or not np.all(np.isfinite(present)):
             raise _Stop("bad_observation", f"joint reading {present.tolist()}")
         self._present = present
+        if obs.notice and self.notice is None:
+            self.notice = (self.ticks, obs.notice)
+            print(f"perception, tick {self.ticks}: {obs.notice}; the orange is unknown from here on, so the "
+                  "nominal acts (fail-closed)", file=sys.stderr)
         return obs
 
     def _propose(self, worker: DeadlineWorker, obs: RobotObs, timeout: float, context: str = ""):
@@ -270,7 +276,7 @@ class ControlLoop:
             "replanned": tick.replanned, "plan_age": tick.plan_age, "alpha": tick.alpha,
             "a_N": tick.a_nom, "a_S": tick.a_nat, "a_G": tick.a_gov, "a_exec": tick.action, "veto": tick.veto,
             "q1": None if dec is None else dec.q1, "qK": None if dec is None else dec.qK,
-            "cf_norm": None if dec is None else dec.cf_norm, "reason": tick.reason,
+            "cf_norm": None if dec is None else dec.cf_norm, "reason": tick.reason, "notice": obs.notice,
             "safety": {"source": tick.safety.source, "limit_clipped": tick.safety.limit_clipped,
                        "step_clipped": tick.safety.step_clipped},
             "timings": timings,
@@ -370,6 +376,7 @@ class ControlLoop:
             "stop_reason": reason,
             "stop_detail": self.stop_detail,
             "stop_tick": self.stop_tick,
+            "perception_notice": None if self.notice is None else {"tick": self.notice[0], "text": self.notice[1]},
             "fault": reason in FAULT_STOPS,
             "seconds": round(seconds, 4),
             "tick_ms": {"mean": round(float(np.mean(work)), 4) if work else None,

@@ -10,12 +10,14 @@ from `get_observation` / `send_action` means the bus is gone: the loop stops saf
 from __future__ import annotations
 
 import abc
+import sys
 
 import numpy as np
 
 from cerevla_data.errors import InputError
 from cerevla_data.perception.config import read_config
-from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.monitor import CalibrationMonitor
+from cerevla_data.perception.orange import OrangeEstimate, OrangeEstimator
 from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.scene import build_model
@@ -101,7 +103,9 @@ class LeRobotFollower(Robot):
     robot's camera frames (LeRobot returns them under the camera names): the perceived orange and
     the configured basket goal fill `env_state`, the perceived stage and grasp `stage` and `held`,
     and the estimate's features `perception`. Without it those stay None and the governor's
-    fail-closed rule vetoes every correction.
+    fail-closed rule vetoes every correction. A `CalibrationMonitor` watches the cameras agree
+    with their calibration; once they do not, every estimate is unknown (fail-closed) and the
+    observation's `notice` says why.
     """
 
     name = "so101_follower"
@@ -118,6 +122,7 @@ class LeRobotFollower(Robot):
         if estimator is not None and self.use_degrees:
             raise InputError(None, "--perception.config needs --robot.use_degrees=false (the twin's calibration ranges)")
         self.estimator = estimator
+        self.monitor = None if estimator is None else CalibrationMonitor(estimator.config)
 
     @classmethod
     def from_config(cls, cfg, perception: str | None = None) -> "LeRobotFollower":
@@ -161,6 +166,9 @@ class LeRobotFollower(Robot):
             raise InputError(getattr(self.robot, "calibration_fpath", None),
                              "arm not calibrated for this id: run `lerobot-calibrate --robot.type=so101_follower "
                              "--robot.port=... --robot.id=...` first")
+        if self.monitor is not None and not self.monitor.checks:
+            print("perception: one camera, so its calibration is not checked while running (re-check it with "
+                  "`cerevla-deploy calibrate-camera --check=CONFIG`)", file=sys.stderr)
 
     def get_observation(self) -> RobotObs:
         raw = self.robot.get_observation()
@@ -170,8 +178,11 @@ class LeRobotFollower(Robot):
         if self.estimator is None or not finite:
             return RobotObs(state, raw, eef_pos=eef)
         est = self.estimator.estimate(raw, state)
+        notice = self.monitor.update(est)
+        if notice:
+            est = OrangeEstimate.unknown()
         return RobotObs(state, raw, eef, self.estimator.env_state(est), self.estimator.stage(est), est.held,
-                        est.features())
+                        est.features(), notice=notice)
 
     def send_action(self, goal: np.ndarray) -> np.ndarray:
         sent = self.robot.send_action({k: float(v) for k, v in zip(ACTION_NAMES, goal)})

@@ -57,6 +57,7 @@ TICK_SCHEMA: dict[str, Any] = {
         "qK": _NUM,
         "cf_norm": _NUM,
         "reason": {"type": "string"},
+        "notice": {"type": ["string", "null"], "description": "perception's notice (the object unknown, and why)"},
         "safety": {
             "type": "object",
             "properties": {"source": {"type": "string"}, "limit_clipped": {"type": "boolean"},

@@ -26,7 +26,7 @@ CAMERAS = ("front", "wrist")
 # The body a camera's calibrated pose is relative to (the front camera: the robot base = world).
 CAMERA_PARENT = {"front": "base", "wrist": "gripper"}
 # MuJoCo cameras look along -z with y up; OpenCV's along +z with y down.
-_MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
+MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
 @dataclass
@@ -141,7 +141,7 @@ class TwinCameras:
         # OpenCV puts pixel centres on integers, so the image centre is at (w - 1) / 2.
         K = np.array([[fy, 0, (self.width - 1) / 2], [0, fy, (self.height - 1) / 2], [0, 0, 1.0]])
         body = self.model.body(cam.bodyid[0])
-        rotation = quat_mat(cam.quat) @ _MJ_TO_CV
+        rotation = quat_mat(cam.quat) @ MJ_TO_CV
         parent = CAMERA_PARENT[camera]
         if parent != "base" and body.name != parent:
             raise AssertionError(f"camera {camera} is on body {body.name}, expected {parent}")

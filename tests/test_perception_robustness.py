@@ -1,0 +1,172 @@
+"""Perception that survives a real table: the orange, not the largest orange-coloured thing; its
+size measured, not assumed; held only when held; a camera bumped after calibration noticed.
+(`benchmarks/bench_perception_robustness.py` measures the same at scale.)"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+
+import mujoco
+import numpy as np
+import pytest
+
+from cerevla_data.errors import InputError
+from cerevla_data.perception.calibration import CameraCalibration, Pose
+from cerevla_data.perception.config import PerceptionConfig
+from cerevla_data.perception.monitor import CalibrationMonitor
+from cerevla_data.perception.orange import CameraEstimate, OrangeEstimate, OrangeEstimator
+from cerevla_data.perception.silhouette import fit_sphere
+from cerevla_data.perception.twin import twin_perception_config
+from cerevla_data.sim.kinematics import Kinematics
+from cerevla_data.sim.render.perturb import PerturbedCameras
+from cerevla_data.sim.twin import Twin
+
+W, H = 640, 480
+CAMERA = CameraCalibration("front", W, H, np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), np.zeros(5),
+                           "base", Pose(np.eye(3), np.zeros(3)))
+
+
+def _sphere_outline(centre: np.ndarray, radius: float, n: int = 200) -> np.ndarray:
+    """Pixels on the exact silhouette of a sphere seen by CAMERA (the cone of grazing rays)."""
+    d = np.linalg.norm(centre)
+    c = centre / d
+    alpha = np.arcsin(radius / d)
+    x = np.cross(c, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(c, x)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    rays = np.cos(alpha) * c + np.sin(alpha) * (np.cos(t)[:, None] * x + np.sin(t)[:, None] * y)
+    return CAMERA.project(rays)
+
+
+def test_the_cone_fit_recovers_a_sphere_off_axis_and_half_hidden():
+    centre = np.array([0.12, -0.08, 0.5])  # well off the optical axis: an ellipse, not a circle
+    pts = _sphere_outline(centre, 0.025)
+    fit = fit_sphere(CAMERA, pts, 1.0)
+    assert fit.inliers == 1.0 and fit.span == 1.0 and fit.outside == 0.0
+    np.testing.assert_allclose(fit.ray, centre / np.linalg.norm(centre), atol=1e-6)
+    np.testing.assert_allclose(fit.sin_alpha, 0.025 / np.linalg.norm(centre), rtol=1e-6)
+    # A straight occluder edge across it: the arc is still found, the edge lies inside the cone.
+    arc = pts[pts[:, 0] < np.median(pts[:, 0]) + 5]
+    edge = np.stack([np.full(40, arc[:, 0].max()), np.linspace(arc[:, 1].min(), arc[:, 1].max(), 40)], axis=1)
+    half = fit_sphere(CAMERA, np.concatenate([arc, edge]), 1.0)
+    np.testing.assert_allclose(half.ray, fit.ray, atol=1e-4)
+    assert half.round(0.5, 0.05) and half.outside == 0.0
+
+
+def test_a_square_outline_is_not_round():
+    side = np.linspace(-20, 20, 41)
+    square = np.concatenate([np.stack([side, np.full(41, v)], 1) for v in (-20, 20)]
+                            + [np.stack([np.full(41, v), side], 1) for v in (-20, 20)]) + [320, 240]
+    fit = fit_sphere(CAMERA, square, 1.0)
+    assert fit is None or not fit.round(0.5, 0.05)
+
+
+@pytest.fixture(scope="module")
+def scene(gl):
+    """The twin at its start posture, a 40 mm orange-coloured cube and a 15 mm ball available."""
+    twin = Twin()
+    twin.reset(0)
+    with PerturbedCameras(width=W, height=H, lookalikes=(("box", 0.02), ("sphere", 0.0075))) as cams:
+        yield twin, cams
+
+
+def _estimate(est: OrangeEstimator, twin: Twin, cams: PerturbedCameras) -> OrangeEstimate:
+    images = cams.render(twin.physics.data)
+    return est.estimate({n: images[n] for n in est.config.cameras}, twin.units.from_radians(
+        twin.physics.data.qpos[twin.physics.qpos_ids]))
+
+
+def _put_orange(twin: Twin, xyz) -> None:
+    q = twin.model.joint("orange").qposadr[0]
+    twin.physics.data.qpos[q : q + 3] = xyz
+    mujoco.mj_forward(twin.model, twin.physics.data)
+
+
+@pytest.mark.parametrize("look", [0, 1])
+def test_a_lookalike_is_never_taken_for_the_orange(scene, look):
+    twin, cams = scene
+    est = OrangeEstimator(twin_perception_config(PerturbedCameras(("front",), W, H)))
+    cams.reset_perturbations()
+    thing = np.array([0.28, -0.12, (0.02, 0.0075)[look]])
+    cams.place_lookalike(look, thing, 0.5)
+    _put_orange(twin, [0.2, 0.02, 0.025])
+    seen = _estimate(est, twin, cams)
+    assert seen.known and np.linalg.norm(seen.xyz - [0.2, 0.02, 0.025]) < 0.003
+    _put_orange(twin, [0.2, 0.02, -0.3])  # the orange gone: the look-alike alone
+    alone = _estimate(est, twin, cams)
+    assert not alone.known, alone
+    cams.reset_perturbations()
+
+
+def test_a_bigger_orange_is_measured_not_assumed(scene):
+    twin, cams = scene
+    est = OrangeEstimator(twin_perception_config(PerturbedCameras(("front",), W, H)))
+    cams.reset_perturbations()
+    cams.set_orange_radius(0.029)
+    _put_orange(twin, [0.22, -0.05, 0.029])
+    e = _estimate(est, twin, cams)
+    cams.reset_perturbations()
+    assert e.known and not e.held and np.linalg.norm(e.xyz - [0.22, -0.05, 0.029]) < 0.004, e.xyz
+
+
+def test_an_open_jaw_in_front_of_the_orange_is_not_a_grasp(scene):
+    """The open gripper between the orange and the front camera, at the closure range the held test
+    runs in: the front camera sees the orange at the grasp pixel, the wrist camera does not; a
+    front camera alone sees it too far away, resting where a resting orange's size puts it."""
+    twin, cams = scene
+    config = twin_perception_config(cams)
+    both, front_only = OrangeEstimator(config), OrangeEstimator(replace(config, cameras={"front": config.cameras["front"]}))
+    cams.reset_perturbations()
+    front = cams.calibration("front").pose.translation
+    kin = Kinematics(twin.model)
+    held = 0
+    for orange, u in itertools.product(np.array([[0.22, 0.0, 0.025], [0.2, -0.1, 0.025]]), (0.05, 0.07, 0.09, 0.11)):
+        _put_orange(twin, orange)
+        q = kin.solve(orange + u * (front - orange) / np.linalg.norm(front - orange), twin.task.start_q, iters=60)
+        q[5] = twin.units.to_radians(np.array([0, 0, 0, 0, 0, 30.0]))[5]  # inside held_gripper
+        twin.physics.data.qpos[twin.physics.qpos_ids] = q
+        mujoco.mj_forward(twin.model, twin.physics.data)
+        assert not twin.task.is_grasped(twin.physics)
+        for est in (both, front_only):
+            e = _estimate(est, twin, cams)
+            held += e.held
+            assert not e.known or np.linalg.norm(e.xyz - orange) < 0.01, (u, e.source, e.xyz)
+    assert held == 0
+
+
+def _estimate_pair(front_xyz, wrist_xyz, conf=1.0) -> OrangeEstimate:
+    f = CameraEstimate(np.asarray(front_xyz, float), conf, False, 500.0)
+    w = CameraEstimate(np.asarray(wrist_xyz, float), conf, False, 5000.0)
+    return OrangeEstimate(w.xyz.copy(), conf, False, "wrist", f, w)
+
+
+def test_the_monitor_fires_on_a_steady_offset_and_never_on_noise(scene):
+    twin, cams = scene
+    config = twin_perception_config(cams)
+    rng = np.random.default_rng(0)
+    quiet = CalibrationMonitor(config)
+    p = np.array([0.2, 0.0, 0.025])
+    for _ in range(3000):  # unbiased noise as measured on unmoved twin cameras (~1 mm), with outliers
+        noise = rng.normal(0, 0.001, 3) + (rng.random() < 0.05) * rng.normal(0, 0.015, 3)
+        assert quiet.update(_estimate_pair(p + noise, p)) is None
+    bumped = CalibrationMonitor(config)
+    fired = [bumped.update(_estimate_pair(p + [0.008, 0.0, 0.0] + rng.normal(0, 0.001, 3), p)) for _ in range(12)]
+    assert fired.index(next(f for f in fired if f)) == bumped.window - 1
+    assert "a camera moved since calibration" in fired[-1]
+    held = CalibrationMonitor(config)  # a held or barely seen orange says nothing of the calibration
+    for _ in range(20):
+        assert held.update(_estimate_pair(p + [0.02, 0, 0], p, conf=0.3)) is None
+    assert not CalibrationMonitor(twin_perception_config(PerturbedCameras(("front",), W, H))).checks
+
+
+def test_radius_range_round_trips_and_is_checked(scene, tmp_path):
+    _, cams = scene
+    config = twin_perception_config(cams)
+    assert config.radius_range == pytest.approx((0.02, 0.03))
+    d = config.to_dict()
+    assert PerceptionConfig.from_dict(d).radius_range == pytest.approx((0.02, 0.03))
+    d["orange"]["radius_range"] = [0.03, 0.04]  # does not hold the nominal 0.025
+    with pytest.raises(InputError, match="radius_range"):
+        PerceptionConfig.from_dict(d, tmp_path / "p.json")
