@@ -18,7 +18,9 @@
 #      McNemar p and a bootstrap interval), the H1-geometric row beside it (report_h1_geometric/, paired
 #      in the summary with the main run's frr_mod), and
 #      each earlier round's cerevla on the same seeds (report_r0/ ...: what a round changed)
-#   9. STANDIN=1: the same seeds with the privileged stand-in residual, a labelled ablation (report_standin/)
+#   9. STANDIN=1: the same seeds with the privileged stand-in residual, a labelled ablation (report_standin/);
+#      ANCHORS=1: cerevla at the last round's anchors' own thresholds, before the closed-loop choice
+#      (report_anchors/: what the tune stage changed); GEOMETRIC=0 leaves out stage 6 and its row
 #
 # Every stage's seeds are disjoint, printed, and recorded in its artifacts (a stage handed overlapping
 # seeds refuses). The last stdout line is the evaluation's JSON summary (`cerevla-eval --json`), with
@@ -43,10 +45,11 @@ done
 # (N_EVAL=100 scripts/paper_table.sh ...), and the summary records what ran.
 if [ "$QUICK" = 1 ]; then
   defaults=(N_EM=3 N_TRAIN=10 N_RSSM=3 N_SRC=6 N_THR=4 N_TUNE=3 N_LOCAL=3 N_EVAL=8 FRR_STEPS=300 RSSM_STEPS=150
-            PEER_STEPS=300 ROUNDS=0 TUNE_EVERY_ROUND=0 FOLDS=0 WORKERS=2 STANDIN=0)
+            PEER_STEPS=300 ROUNDS=0 TUNE_EVERY_ROUND=0 FOLDS=0 WORKERS=2 STANDIN=0 ANCHORS=0 GEOMETRIC=1)
 else
   defaults=(N_EM=8 N_TRAIN=120 N_RSSM=40 N_SRC=50 N_THR=20 N_TUNE=40 N_LOCAL=20 N_EVAL=200 FRR_STEPS=2000
-            RSSM_STEPS=1500 PEER_STEPS=1500 ROUNDS=1 TUNE_EVERY_ROUND=0 FOLDS=5 WORKERS=2 STANDIN=0)
+            RSSM_STEPS=1500 PEER_STEPS=1500 ROUNDS=1 TUNE_EVERY_ROUND=0 FOLDS=5 WORKERS=2 STANDIN=0 ANCHORS=0
+            GEOMETRIC=1)
 fi
 for kv in "${defaults[@]}"; do
   name=${kv%%=*}
@@ -112,7 +115,7 @@ tune() {  # THRESHOLDS_IN OUT_DIR SEED H5 H1 ROWS
       --episodes "$N_TUNE" --h5 "$OUT/$4" --governor.h1 "$5" --modes "$6" "${FRR[@]}" --perception.source "$PERCEPTION" \
       "${RUN_ON[@]}" --resume
 }
-ROWS=h1_only,h5_only,h1_h5,cerevla
+ROWS=${ROWS:-h1_only,h5_only,h1_h5,cerevla}  # the governed rows that get thresholds (and a tune)
 GOVERN=()
 THRESHOLDS=()
 for r in $(seq 0 "$ROUNDS"); do
@@ -138,27 +141,35 @@ done
 H5="$OUT/h5_r$last/h5.json" THR="${THRESHOLDS[$last]}"
 
 # 6. H1 geometric: the last round's episodes labelled with the geometric H1, its own contract and thresholds
-label "source_r$last" "source_geometric_labels" geometric
-fit source_geometric_labels h5_geometric
-label "thresholds_r$last" "thresholds_geometric_labels" geometric
-[ -f "$OUT/thresholds_geometric.json" ] || q cerevla-models choose-thresholds "$OUT/thresholds_geometric_labels.parquet" \
-    --h5 "$OUT/h5_geometric/h5.json" --min_br 0.9 --rows h1_only --out "$OUT/thresholds_geometric.json"
-tune thresholds_geometric.json tune_geometric $(( S_TUNE + 1000 * last )) h5_geometric/h5.json geometric h1_only
+if [ "$GEOMETRIC" = 1 ]; then
+  label "source_r$last" "source_geometric_labels" geometric
+  fit source_geometric_labels h5_geometric
+  label "thresholds_r$last" "thresholds_geometric_labels" geometric
+  [ -f "$OUT/thresholds_geometric.json" ] || q cerevla-models choose-thresholds "$OUT/thresholds_geometric_labels.parquet" \
+      --h5 "$OUT/h5_geometric/h5.json" --min_br 0.9 --rows h1_only --out "$OUT/thresholds_geometric.json"
+  tune thresholds_geometric.json tune_geometric $(( S_TUNE + 1000 * last )) h5_geometric/h5.json geometric h1_only
+fi
 
 # 7. local metrics on other episodes of the policy as it is evaluated: cerevla with the last round's H5
 collect local cerevla "$S_LOCAL" "$N_LOCAL" "${FRR[@]}" "${GOVERN[@]}"
 label local local_labels "$RSSM"
-label local local_geometric_labels geometric
+[ "$GEOMETRIC" = 1 ] && label local local_geometric_labels geometric
 
 # 8. the paired evaluation, the H1-geometric row beside it, 9. the stand-in ablation on the same seeds
 EVAL=(--episodes "$N_EVAL" --seed "$S_EVAL" --perception.source "$PERCEPTION" "${RUN_ON[@]}" --resume)  # a rerun continues
-cerevla-eval --modes h1_only "${FRR[@]}" --h5 "$OUT/h5_geometric/h5.json" --governor.h1 geometric \
-  --governor.thresholds "$OUT/tune_geometric/thresholds.json" --labels "$OUT/local_geometric_labels.parquet" \
-  "${EVAL[@]}" --out "$OUT/report_h1_geometric" --json > "$OUT/summary_h1_geometric.json" || { log "failed: H1 geometric"; exit 1; }
+if [ "$GEOMETRIC" = 1 ]; then
+  cerevla-eval --modes h1_only "${FRR[@]}" --h5 "$OUT/h5_geometric/h5.json" --governor.h1 geometric \
+    --governor.thresholds "$OUT/tune_geometric/thresholds.json" --labels "$OUT/local_geometric_labels.parquet" \
+    "${EVAL[@]}" --out "$OUT/report_h1_geometric" --json > "$OUT/summary_h1_geometric.json" || { log "failed: H1 geometric"; exit 1; }
+fi
 for r in $(seq 0 $(( last - 1 ))); do  # what each round changed, in closed loop: the earlier rounds' governor
   q cerevla-eval --modes cerevla "${FRR[@]}" --h5 "$OUT/h5_r$r/h5.json" --governor.thresholds "${THRESHOLDS[$r]}" \
     "${EVAL[@]}" --out "$OUT/report_r$r"
 done
+if [ "$ANCHORS" = 1 ]; then  # the tune stage's starting point, on the same seeds
+  q cerevla-eval --modes cerevla "${FRR[@]}" --h5 "$H5" --governor.thresholds "$OUT/thresholds_r$last.json" \
+    "${EVAL[@]}" --out "$OUT/report_anchors"
+fi
 if [ "$STANDIN" = 1 ]; then
   q cerevla-eval --modes base,frr,cerevla --residual.type=noisy_expert --h5 "$H5" --governor.thresholds "$THR" "${EVAL[@]}" \
     --out "$OUT/report_standin"
@@ -169,18 +180,25 @@ cerevla-eval --modes "$MODES" "${FRR[@]}" --h5 "$H5" --governor.thresholds "$THR
 log "report: $OUT/report/report.md (H1 geometric: $OUT/report_h1_geometric/report.md)"
 python - "$OUT" "$last" "${THRESHOLDS[@]}" <<'PY' > "$OUT/summary.json"
 # The evaluation's summary, with the H1-geometric row and what each label round changed beside it.
-import json, sys
+import json, os, sys
 import polars as pl
 from cerevla_models.metrics import paired_test
 out, last, thresholds = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def summary(name):
     return json.loads(open(f"{out}/{name}").read().splitlines()[-1])
-main, geo = summary("summary_main.json"), summary("summary_h1_geometric.json")
+main = summary("summary_main.json")
 episodes = pl.read_parquet(f"{out}/report/episodes.parquet")
 ref = episodes.filter(pl.col("mode") == "frr_mod")
-main["h1_geometric"] = {k: geo.get(k) for k in ("modes", "local_by_mode", "governors", "h1", "out")}
-geo_ep = pl.read_parquet(f"{out}/report_h1_geometric/episodes.parquet").filter(pl.col("mode") == "h1_only")
-main["h1_geometric"]["vs_frr_mod"] = paired_test(ref, geo_ep, "frr_mod").as_dict() if ref.height else None
+def vs_frr_mod(report, mode):  # a row of its own run, paired with the main run's frr_mod
+    ep = pl.read_parquet(f"{out}/{report}/episodes.parquet").filter(pl.col("mode") == mode)
+    return paired_test(ref, ep, "frr_mod").as_dict() if ref.height else None
+if os.path.exists(f"{out}/summary_h1_geometric.json"):
+    geo = summary("summary_h1_geometric.json")
+    main["h1_geometric"] = {k: geo.get(k) for k in ("modes", "local_by_mode", "governors", "h1", "out")}
+    main["h1_geometric"]["vs_frr_mod"] = vs_frr_mod("report_h1_geometric", "h1_only")
+if os.path.exists(f"{out}/report_anchors/episodes.parquet"):
+    main["anchors"] = {"governor": json.loads(open(f"{out}/thresholds_r{last}.json").read())["rows"]["cerevla"]["governor"],
+                       "cerevla_vs_frr_mod": vs_frr_mod("report_anchors", "cerevla")}
 rounds = {}
 for r in range(last + 1):
     h5 = json.loads(open(f"{out}/h5_r{r}/h5.json").read())
