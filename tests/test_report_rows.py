@@ -55,3 +55,16 @@ def test_a_delayed_row_is_paired_with_base_at_its_own_delay(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "| FutureRTC (d = 4) | 50.00 [15.0, 85.0] | 25.00/25.00/+0.00 | Base (d = 4, uncompensated) |" in text
     assert "paired with the uncompensated base at the same delay" in text
+
+
+def test_the_governor_against_frr_mod_is_split_by_base_outcome(tmp_path):
+    """Where base succeeds the governor can only undo FRR's harm, where base fails only give up its
+    recovery: each side's discordant pairs counted on its own seeds."""
+    ep = _episodes({"base": [True, True, True, False, False, False],
+                    "frr_mod": [False, False, True, True, True, False],
+                    "cerevla": [True, True, True, False, True, False]})
+    summary = write_report(tmp_path, "so101_orange_basket", ep, ["base", "frr_mod", "cerevla"], [], None, "H5")
+    split = summary["vs_frr_mod"]["cerevla"]["by_base"]
+    assert split["succeeds"] == {"n": 3, "n01": 2, "n10": 0, "mcnemar_p": 0.5}
+    assert split["fails"] == {"n": 3, "n01": 0, "n10": 1, "mcnemar_p": 1.0}
+    assert "| 2/1 | 6 | 2/0 of 3 (0.500) | 0/1 of 3 (1.000) |" in (tmp_path / "report.md").read_text()

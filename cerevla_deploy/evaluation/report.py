@@ -70,12 +70,23 @@ def paired_table(episodes: pl.DataFrame, modes: list[str]) -> pl.DataFrame:
 
 
 def governor_tests(episodes: pl.DataFrame, modes: list[str]) -> dict[str, dict]:
-    """Each governed mode against frr_mod on the same seeds ({} without frr_mod)."""
+    """Each governed mode against frr_mod on the same seeds ({} without frr_mod); where base ran,
+    also split by base's outcome (`by_base`): on the seeds base succeeds the governor can only
+    undo FRR's harm, on the seeds it fails only give up FRR's recovery."""
     if GOVERNOR_REFERENCE not in modes:
         return {}
     ref = episodes.filter(pl.col("mode") == GOVERNOR_REFERENCE)
-    return {m: paired_test(ref, episodes.filter(pl.col("mode") == m), GOVERNOR_REFERENCE).as_dict()
-            for m in modes if m in MODES and MODES[m].governed}
+    tests = {m: paired_test(ref, episodes.filter(pl.col("mode") == m), GOVERNOR_REFERENCE).as_dict()
+             for m in modes if m in MODES and MODES[m].governed}
+    if REFERENCE in modes:
+        base = episodes.filter(pl.col("mode") == REFERENCE).select("seed", pl.col("success").alias("base_success"))
+        for m, t in tests.items():
+            t["by_base"] = {}
+            for side, outcome in (("succeeds", True), ("fails", False)):
+                seeds = base.filter(pl.col("base_success") == outcome).select("seed")
+                p = paired_recovery_harm(ref.join(seeds, on="seed"), episodes.filter(pl.col("mode") == m).join(seeds, on="seed"))
+                t["by_base"][side] = {"n": p.n, "n01": p.n01, "n10": p.n10, "mcnemar_p": mcnemar_exact(p.n01, p.n10)}
+    return tests
 
 
 def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
@@ -157,11 +168,17 @@ def _p(value: float | None) -> str:
 
 
 def governor_markdown(tests: dict[str, dict]) -> str:
+    def split(t: dict, side: str) -> list[str]:
+        b = t.get("by_base")
+        return [] if b is None else [f"{b[side]['n01']}/{b[side]['n10']} of {b[side]['n']} ({_p(b[side]['mcnemar_p'])})"]
+
     rows = [[_title(m), f"{_fmt(t['recovery'])}/{_fmt(t['harm'])}/{_fmt(t['net'], sign=True)}",
              f"[{_fmt(t['net_low'], 1, sign=True)}, {_fmt(t['net_high'], 1, sign=True)}]", _p(t["mcnemar_p"]),
-             f"{t['n01']}/{t['n10']}", str(t["n"])] for m, t in tests.items()]
+             f"{t['n01']}/{t['n10']}", str(t["n"]), *split(t, "succeeds"), *split(t, "fails")] for m, t in tests.items()]
+    by_base = any("by_base" in t for t in tests.values())
     return _markdown(["Governed mode", "R/H/Net vs FRR (mod)", "Net 95 % CI (paired bootstrap)", "McNemar p",
-                      "recovered/harmed", "n"], rows)
+                      "recovered/harmed", "n", *(["where base succeeds: recovered/harmed (p)",
+                                                  "where base fails: recovered/harmed (p)"] if by_base else [])], rows)
 
 
 def table2_markdown(row: dict, evaluator: str, more: list[tuple[str, dict]] = ()) -> str:
@@ -307,6 +324,9 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
                   "a difference is the governor's alone. Net 95 % CI: percentile bootstrap over paired seeds (10,000 "
                   "resamples, seeded); McNemar p: exact two-sided test of the discordant pairs. A p above 0.05 means "
                   "the difference is not distinguishable from noise at this N."]
+        if any("by_base" in t for t in tests.values()):
+            lines.append("Split by base's outcome on the same seed: where base succeeds, a recovery against FRR (mod) is FRR's "
+                         "harm undone; where base fails, a harm is FRR's recovery given up (each side's own McNemar p).")
     more = [(_title(m), r) for m, r in ablations.items()]
     if gov is not None or more:
         lines += ["", "## Table II: evaluator", "", table2_markdown(gov, f"CereVLA ({evaluator})" if more else evaluator,
