@@ -170,3 +170,20 @@ def test_radius_range_round_trips_and_is_checked(scene, tmp_path):
     d["orange"]["radius_range"] = [0.03, 0.04]  # does not hold the nominal 0.025
     with pytest.raises(InputError, match="radius_range"):
         PerceptionConfig.from_dict(d, tmp_path / "p.json")
+
+
+def test_once_the_cameras_disagree_every_estimate_is_unknown(scene):
+    twin, cams = scene
+    monitor = CalibrationMonitor(twin_perception_config(cams))
+    p = np.array([0.2, 0.0, 0.025])
+    agreeing = _estimate_pair(p, p)
+    est, notice = monitor.checked(agreeing)
+    assert est is agreeing and notice is None
+    for _ in range(monitor.window):
+        est, notice = monitor.checked(_estimate_pair(p + [0.01, 0.0, 0.0], p))
+    assert notice and not est.known
+    est, notice = monitor.checked(agreeing)  # once and for good, until the episode's reset
+    assert notice and not est.known
+    monitor.reset()
+    est, notice = monitor.checked(agreeing)
+    assert est is agreeing and notice is None

@@ -64,6 +64,12 @@ class CalibrationMonitor:
                                    "`cerevla-deploy calibrate-camera`")
         return self.reason
 
+    def checked(self, estimate: OrangeEstimate) -> tuple[OrangeEstimate, str | None]:
+        """The estimate as a run may use it (unknown once the cameras disagree with their
+        calibration) and the notice that says why (None while they agree)."""
+        notice = self.update(estimate)
+        return (OrangeEstimate.unknown() if notice else estimate), notice
+
     def _disagreement(self, e: OrangeEstimate) -> np.ndarray | None:
         """The front camera's point minus the wrist camera's, for a resting orange both see well."""
         a, b = e.front, e.wrist

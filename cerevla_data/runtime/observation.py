@@ -27,8 +27,8 @@ class RobotObs:
     notice: str | None = None
 
 
-def perceived(o, estimator, est, images: dict | None = None) -> RobotObs:
+def perceived(o, estimator, est, images: dict | None = None, notice: str | None = None) -> RobotObs:
     """The RobotObs of an estimate (an `OrangeEstimate` of `estimator`) at a simulator's
     `Observation` `o` (the twin's truth rides along in `sim`)."""
     return RobotObs(o.joints.copy(), {**o.as_dict(), **(images or {})}, o.eef_pos.copy(), estimator.env_state(est),
-                    estimator.stage(est), est.held, est.features(), o)
+                    estimator.stage(est), est.held, est.features(), o, notice)

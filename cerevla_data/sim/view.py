@@ -3,7 +3,9 @@
 Joints and the grasp point (forward kinematics) are what the arm has. The object comes from the
 perception source:
 - `estimator`: the orange estimator (`cerevla_data.perception`) on the twin's rendered front
-  and wrist frames, with the twin's own camera calibrations: what the arm will have;
+  and wrist frames, with the twin's own camera calibrations: what the arm will have, the
+  calibration monitor included (`cerevla_data.perception.monitor`: once the cameras disagree
+  with their calibration the object is unknown and `RobotObs.notice` says why);
 - `truth`: the simulator's object position and grasp contact, a privileged stand-in for fast
   state-only work that every table using it names;
 - `error_model:FILE`: no rendering: ray casts of the cameras' views through the estimator's own
@@ -17,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from cerevla_data.errors import InputError
+from cerevla_data.perception.monitor import CalibrationMonitor
 from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.runtime.observation import RobotObs, perceived
@@ -63,14 +66,17 @@ class TwinView:
         if source != "truth" and twin is None:
             raise ValueError(f"perception source {kind} sees the twin's cameras: give the twin")
         self.twin, self.source, self.image_size = twin, source, tuple(image_size)
-        self._cameras = self._estimator = self._model = None
+        self._cameras = self._estimator = self._monitor = self._model = None
         if kind == ERROR_MODEL:
             self._model = ErrorModelView(twin, path)
 
     def reset(self, seed: int) -> None:
-        """Start an episode (only the error model keeps state: its per-episode seed)."""
+        """Start an episode: the error model's per-episode seed, the calibration monitor's
+        sightings (an episode's estimates do not depend on the one before)."""
         if self._model is not None:
             self._model.reset(seed)
+        if self._monitor is not None:
+            self._monitor.reset()
 
     def __call__(self, o: Observation) -> RobotObs:
         if self.source == "truth":
@@ -90,8 +96,10 @@ class TwinView:
             w, h = self.image_size
             self._cameras = TwinCameras(width=w, height=h, scene=self.twin.task.scene)
             self._estimator = OrangeEstimator(twin_perception_config(self._cameras, self.twin.task.scene))
+            self._monitor = CalibrationMonitor(self._estimator.config)  # as on the real arm: fail-closed
         images = self._cameras.render(self.twin.physics.data)
-        return perceived(o, self._estimator, self._estimator.estimate(images, o.joints), images)
+        est, notice = self._monitor.checked(self._estimator.estimate(images, o.joints))
+        return perceived(o, self._estimator, est, images, notice)
 
     def close(self) -> None:
         if self._cameras is not None:

@@ -17,7 +17,7 @@ import numpy as np
 from cerevla_data.errors import InputError
 from cerevla_data.perception.config import read_config
 from cerevla_data.perception.monitor import CalibrationMonitor
-from cerevla_data.perception.orange import OrangeEstimate, OrangeEstimator
+from cerevla_data.perception.orange import OrangeEstimator
 from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.scene import build_model
@@ -177,10 +177,7 @@ class LeRobotFollower(Robot):
         eef = self._fk(state) if self._fk is not None and finite else None
         if self.estimator is None or not finite:
             return RobotObs(state, raw, eef_pos=eef)
-        est = self.estimator.estimate(raw, state)
-        notice = self.monitor.update(est)
-        if notice:
-            est = OrangeEstimate.unknown()
+        est, notice = self.monitor.checked(self.estimator.estimate(raw, state))
         return RobotObs(state, raw, eef, self.estimator.env_state(est), self.estimator.stage(est), est.held,
                         est.features(), notice=notice)
 
