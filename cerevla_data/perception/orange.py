@@ -270,10 +270,13 @@ class OrangeEstimator:
         # Every step-th pixel (what rgb[::step, ::step] holds, less a partial last row or column);
         # OpenCV's nearest-neighbour resize gathers them 4x faster than a strided numpy copy.
         coarse = cv2.resize(rgb[: h - h % step, : w - w % step], (w // step, h // step), interpolation=cv2.INTER_NEAREST)
-        n, _, stats, _ = cv2.connectedComponentsWithStats(self._mask(coarse), connectivity=8)
+        # The coarse blobs' outer outlines (8-connected, as components are), ordered by the pixels
+        # they cover: the polygon through the boundary pixels' centres plus the half pixel around it.
+        found, _ = cv2.findContours(self._mask(coarse), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        size = np.array([cv2.contourArea(c) + 0.5 * len(c) + 1.0 for c in found])
         out = []
-        for i in 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:CANDIDATES]:
-            x, y, bw, bh = (int(v) for v in stats[i, :4])
+        for i in np.argsort(-size, kind="stable")[:CANDIDATES]:
+            x, y, bw, bh = cv2.boundingRect(found[i])
             x0, y0 = max(0, (x - 1) * step), max(0, (y - 1) * step)
             x1, y1 = min(w, (x + bw + 1) * step), min(h, (y + bh + 1) * step)
             # Opened: a camera's compression and noise leave one-pixel spurs and specks on a mask's
