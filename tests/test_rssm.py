@@ -115,6 +115,18 @@ def test_bad_input(frames, trained):
         RSSMH1(trained.model).relation_change(frames.reverse())
 
 
+def test_an_unseen_object_is_no_relation_target(frames):
+    """A tick whose perceived object is NaN (the robot's view had none) drops the changes from and
+    to it as targets; the rest of the table trains as before."""
+    unseen = frames.with_columns(pl.when(pl.col("frame_index") == 30).then(pl.lit([float("nan")] * 6))
+                                 .otherwise(pl.col("env_state")).alias("env_state"))
+    seen, part = prepare(frames, SMALL), prepare(unseen, SMALL)
+    dropped = seen.has_next & ~part.has_next
+    assert dropped.sum() == 4  # ticks 29 and 30 of each of the two episodes
+    assert np.isfinite(part.d_rel).all() and np.array_equal(part.d_rel[part.has_next], seen.d_rel[part.has_next])
+    assert np.isfinite(train(part, SMALL, TINY_TRAIN, progress=False).losses).all()
+
+
 def test_cli_train_rssm(frames, tmp_path, capsys):
     from cerevla_models.cli import main
 

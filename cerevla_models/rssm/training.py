@@ -3,9 +3,10 @@
 Inputs (`build_inputs`, shared with the H1 provider's batch path) are what the real arm has:
 joints, grasp point, actions, the nominal plan and, when the table has it, the `perception`
 column; they never read `env_state` or `stage`. Training targets (`prepare`) read the recorded
-truth: per tick t (where the episode has t + 1) the robot-state change s_{t+1} - s_t (joints and
-grasp point) and the relation change r_{t+1} - r_t (metres, r from `env_state`) for the executed
-action a_t.
+`env_state` (the perceived object, or the truth where a table names that stand-in): per tick t
+(where the episode has t + 1, and the object is known at t and t + 1) the robot-state change
+s_{t+1} - s_t (joints and grasp point) and the relation change r_{t+1} - r_t (metres, r from
+`env_state`) for the executed action a_t.
 Predicates: stage (the frames column) and grasp := stage == place and |obj - eef| <
 cfg.grasp_distance (the twin's stage is "place" when the jaws hold the orange or the orange is
 in the basket; the distance test drops the in-basket-released ticks).
@@ -69,14 +70,15 @@ def _episode_shift(x: np.ndarray, starts: np.ndarray, first: np.ndarray) -> np.n
     return prev
 
 
-def _vectors(frames: pl.DataFrame, names: tuple[str, ...], path: str | None) -> dict[str, np.ndarray]:
+def _vectors(frames: pl.DataFrame, names: tuple[str, ...], path: str | None,
+             finite: bool = True) -> dict[str, np.ndarray]:
     cols = {}
     for c in names:
         try:
             m = column_matrix(frames, c)
         except (pl.exceptions.PolarsError, TypeError, ValueError) as err:
             raise InputError(path, f"column {c!r} is not a numeric vector column ({err.__class__.__name__})") from None
-        if not np.isfinite(m).all():
+        if finite and not np.isfinite(m).all():
             raise InputError(path, f"column {c!r} holds NaN or infinite values")
         expected = VECTOR_DIMS.get(c)
         if expected is not None and m.shape[1] != expected:
@@ -123,7 +125,8 @@ def prepare(frames: pl.DataFrame, cfg: RSSMConfig, path: str | None = None) -> R
     _missing(frames, INPUTS + TARGETS, path)
     x = build_inputs(frames, cfg, path)
     frames = frames.sort("episode_index", "frame_index")
-    env_state = _vectors(frames, ("env_state",), path)["env_state"]
+    # the perceived object: NaN on a tick where the robot's view had none
+    env_state = _vectors(frames, ("env_state",), path, finite=False)["env_state"]
     stage = frames.get_column("stage").to_numpy().astype(np.int64)
     starts, n = x["starts"], len(x["obs"])
     lengths = np.diff(np.r_[starts, n])
@@ -132,6 +135,9 @@ def prepare(frames: pl.DataFrame, cfg: RSSMConfig, path: str | None = None) -> R
     has_next = np.ones(n, bool)
     has_next[starts + lengths - 1] = False
     nxt = np.minimum(np.arange(n) + 1, n - 1)
+    # a change from or to a tick without the object in view is no target (its relation is unknown)
+    known = np.isfinite(rel).all(axis=1)
+    has_next &= known & known[nxt]
     d_robot = np.where(has_next[:, None], robot[nxt] - robot, 0.0)
     d_rel = np.where(has_next[:, None], rel[nxt] - rel, 0.0)
     if not has_next.any():
