@@ -182,6 +182,7 @@ python - "$OUT" "$last" "${THRESHOLDS[@]}" <<'PY' > "$OUT/summary.json"
 # The evaluation's summary, with the H1-geometric row and what each label round changed beside it.
 import json, os, sys
 import polars as pl
+from cerevla_deploy.evaluation.report import governor_tests
 from cerevla_models.metrics import paired_test
 out, last, thresholds = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def summary(name):
@@ -189,9 +190,10 @@ def summary(name):
 main = summary("summary_main.json")
 episodes = pl.read_parquet(f"{out}/report/episodes.parquet")
 ref = episodes.filter(pl.col("mode") == "frr_mod")
-def vs_frr_mod(report, mode):  # a row of its own run, paired with the main run's frr_mod
+def vs_frr_mod(report, mode):  # a row of its own run, paired with the main run's frr_mod (and base)
     ep = pl.read_parquet(f"{out}/{report}/episodes.parquet").filter(pl.col("mode") == mode)
-    return paired_test(ref, ep, "frr_mod").as_dict() if ref.height else None
+    both = pl.concat([episodes.filter(pl.col("mode").is_in(["base", "frr_mod"])), ep.select(episodes.columns)])
+    return governor_tests(both, [m for m in ("base", "frr_mod") if m in set(episodes["mode"])] + [mode]).get(mode)
 if os.path.exists(f"{out}/summary_h1_geometric.json"):
     geo = summary("summary_h1_geometric.json")
     main["h1_geometric"] = {k: geo.get(k) for k in ("modes", "local_by_mode", "governors", "h1", "out")}
