@@ -160,21 +160,31 @@ def summarize(rows) -> dict:
     return out
 
 
-def estimator_ms(n: int = 200) -> dict:
+def estimator_ms(repeats: int = 20, frames: int = 22) -> dict:
+    """CPU ms per estimate over `frames` ticks spread through an expert episode (approach, grasp,
+    carry, release: every path of the estimator), at both image sizes; one thread."""
     twin = Twin()
-    twin.reset(0)
+    states = Runner(twin).run(1000, "expert", record=True).log.arrays()["sim_state"]
+    states = states[:: max(1, len(states) // frames)][:frames]
     out = {}
     for w, h in ((640, 480), (320, 240)):
         cams = TwinCameras(width=w, height=h)
         est = OrangeEstimator(twin_perception_config(cams))
-        images = cams.render(twin.physics.data)
-        joints = twin.observe().joints
         front_only = OrangeEstimator(twin_perception_config(TwinCameras(("front",), w, h)))
-        for name, e, imgs in (("tick", est, images), ("frame", front_only, {"front": images["front"]})):
-            e.estimate(imgs, joints)
+        ticks = []
+        for state in states:
+            twin.physics.set_state(state)
+            mujoco.mj_forward(twin.model, twin.physics.data)
+            ticks.append((cams.render(twin.physics.data), twin.observe().joints))
+        for name, e, front in (("tick", est, False), ("frame", front_only, True)):
+            inputs = [({"front": im["front"]} if front else im, j) for im, j in ticks]
+            for im, j in inputs:
+                e.estimate(im, j)
             t, c = time.perf_counter(), time.process_time()
-            for _ in range(n):
-                e.estimate(imgs, joints)
+            for _ in range(repeats):
+                for im, j in inputs:
+                    e.estimate(im, j)
+            n = repeats * len(inputs)
             out[f"{name}_{w}x{h}"] = round((time.perf_counter() - t) / n * 1e3, 3)
             out[f"{name}_{w}x{h}_cpu"] = round((time.process_time() - c) / n * 1e3, 3)
         cams.close()
@@ -270,7 +280,8 @@ def main() -> None:
     print("held offset:", json.dumps(held))
     summary = {"median_err_mm": acc["median_err_mm"], "p95_err_mm": acc["p95_err_mm"], "detect_rate": acc["detect_rate"],
                "false_detections": acc["false_detections"], "ms_per_frame": ms["frame_640x480"],
-               "ms_per_tick_two_cameras": ms["tick_640x480"], "render_fps_320x240": fps["decimated_front_320x240"],
+               "ms_per_tick_two_cameras": ms["tick_640x480"],
+               "ms_per_tick_two_cameras_320x240": ms["tick_320x240_cpu"], "render_fps_320x240": fps["decimated_front_320x240"],
                "render_fps_320x240_wrist": fps["decimated_wrist_320x240"],
                "calib_position_err_mm": cal["position_err_mm_max"], "calib_rotation_err_deg": cal["rotation_err_deg_max"],
                "frames": acc["frames"], "seconds": round(time.perf_counter() - t0, 1)}
