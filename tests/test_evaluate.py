@@ -322,6 +322,7 @@ def test_tune_chooses_each_rows_candidate_in_closed_loop(artifacts, tmp_path, ca
         nets = [c["closed_loop"]["net"] for c in cands]
         best = max(range(len(nets)), key=lambda i: (nets[i], -i))
         assert doc["rows"][row]["governor"] == cands[best]["governor"] and "closed loop" in doc["rows"][row]["selected_by"]
+        assert doc["rows"][row]["metrics"] == cands[best]["metrics"]
         assert set(episodes.filter(pl.col("mode").str.starts_with(f"{row}#"))["mode"]) == {f"{row}#{i}" for i in range(len(cands))}
     assert doc["governor"] == doc["rows"]["cerevla"]["governor"]
     capsys.readouterr()

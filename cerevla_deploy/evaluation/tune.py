@@ -80,6 +80,7 @@ def handle(args: TuneConfig) -> dict:
             tests.append(t.net)
         best = max(range(len(tests)), key=lambda i: (tests[i], -i))  # ties: the earlier candidate
         doc["rows"][r]["governor"] = cands[r][best]["governor"]
+        doc["rows"][r]["metrics"] = cands[r][best]["metrics"]  # the anchors' figures of the one chosen
         doc["rows"][r]["selected_by"] = (f"closed loop: the highest paired Net vs {GOVERNOR_REFERENCE} over seeds "
                                          f"{seeds.start}..{seeds.stop - 1} among {len(tests)} candidate(s)")
         chosen[r] = {"candidate": best, "net": tests[best], "nets": tests, "governor": cands[r][best]["governor"]}
