@@ -68,3 +68,17 @@ def test_the_governor_against_frr_mod_is_split_by_base_outcome(tmp_path):
     assert split["succeeds"] == {"n": 3, "n01": 2, "n10": 0, "mcnemar_p": 0.5}
     assert split["fails"] == {"n": 3, "n01": 0, "n10": 1, "mcnemar_p": 1.0}
     assert "| 2/1 | 6 | 2/0 of 3 (0.500) | 0/1 of 3 (1.000) |" in (tmp_path / "report.md").read_text()
+
+
+def test_a_row_on_its_own_schedule_is_paired_with_base_at_that_schedule(tmp_path):
+    ep = _episodes({"base": [True] * 4, "base_r10": [False, False, True, True],
+                    "vla_corrector_r10": [True, False, True, False], "frequent": [True] * 4})
+    rows = {r["mode"]: r for r in paired_table(ep, ["base", "base_r10", "vla_corrector_r10", "frequent"]).iter_rows(named=True)}
+    assert rows["vla_corrector_r10"]["reference"] == "base_r10" and (rows["vla_corrector_r10"]["n01"], rows["vla_corrector_r10"]["n10"]) == (1, 1)
+    assert rows["base_r10"]["reference"] == "base" and rows["frequent"]["reference"] == "base"
+    alone = paired_table(ep.filter(pl.col("mode") != "base_r10"), ["base", "vla_corrector_r10"])
+    assert alone.filter(pl.col("mode") == "vla_corrector_r10")["reference"].item() == "base"
+    three = ["base", "base_r10", "vla_corrector_r10"]
+    write_report(tmp_path, "so101_orange_basket", ep.filter(pl.col("mode").is_in(three)), three, [], None, "H5")
+    text = (tmp_path / "report.md").read_text()
+    assert "paired with base at that R" in text and "same delay" not in text

@@ -63,10 +63,14 @@ class ExecutionMode:
 MODES: dict[str, ExecutionMode] = {m.name: m for m in (
     ExecutionMode("base", "Base", delayable=True),
     ExecutionMode("frequent", "Frequent replanning", replan_every=1),
+    # the nominal's schedule at VLA-Corrector's own open loop (n_action_steps = 10 = its k)
+    ExecutionMode("base_r10", "Base (R = 10)", replan_every=10),
     ExecutionMode("frr", "FRR", residual=True, alpha=1.0),
     ExecutionMode("frr_mod", "FRR (modulation variant)", residual=True, shadow=True),
     ExecutionMode("vla_corrector", "VLA-Corrector", planning="vla_corrector"),
     ExecutionMode("vla_corrector_ogg", "VLA-Corrector (OGG)", planning="vla_corrector_ogg"),
+    ExecutionMode("vla_corrector_r10", "VLA-Corrector (R = 10, the original's open loop)", planning="vla_corrector",
+                  replan_every=10),
     ExecutionMode("future_rtc", "FutureRTC", planning="future_rtc", delayable=True),
     ExecutionMode("future_rtc_oracle", "FutureRTC (oracle object, ceiling)", planning="future_rtc",
                   delayable=True, oracle=True),

@@ -38,14 +38,17 @@ def native_reference(modes) -> str:
 def reference_of(mode: str, modes) -> str | None:
     """A row's Table I reference: a delayed row (`NAME@D`) against `base@D`, the same delay with
     no compensation, where it ran (so the row shows what compensating the delay does, not what the
-    delay costs); every other row, and a delayed one without its base@D, against base."""
+    delay costs); a row on its own schedule R against `base_rR` where that ran (VLA-Corrector at
+    its original's open loop against the nominal at the same R); every other row, and one
+    without its own base, against base."""
     try:
-        delay = get_mode(mode).delay
-    except InputError:  # a name outside the registry (a hand-made table) has no delay
-        delay = 0
-    delayed = f"{REFERENCE}@{delay}"
-    if delay and mode != delayed and delayed in modes:
-        return delayed
+        m = get_mode(mode)
+        delay, own_r = m.delay, m.replan_every
+    except InputError:  # a name outside the registry (a hand-made table) has neither
+        delay = own_r = None
+    for own in ((f"{REFERENCE}@{delay}" if delay else None), (f"{REFERENCE}_r{own_r}" if own_r else None)):
+        if own is not None and mode != own and own in modes:
+            return own
     return REFERENCE if REFERENCE in modes and mode != REFERENCE else None
 
 
@@ -315,9 +318,12 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
              "exact two-sided test of the discordant pairs."]
     if REFERENCE not in modes:
         lines.append("No `base` mode ran, so there is no paired R/H/Net.")
-    if any(r not in (None, REFERENCE) for r in table["reference"]):
+    if any(r is not None and r.startswith(f"{REFERENCE}@") for r in table["reference"]):
         lines.append("A delayed row (d > 0) is paired with the uncompensated base at the same delay, so its R/H/Net is "
                      "what its delay compensation does; Base (d = 0) is the first row.")
+    if any(r is not None and r.startswith(f"{REFERENCE}_r") for r in table["reference"]):
+        lines.append("A row on its own replanning schedule (R = 10) is paired with base at that R, so its R/H/Net is what "
+                     "the method adds to that schedule.")
     if tests:
         lines += ["", "## The governor against FRR (mod)", "", governor_markdown(tests), "",
                   "The reference for a governed mode is `frr_mod`: the same residual and learned alpha with no veto, so "
