@@ -59,7 +59,7 @@ done
 # WORKERS) or ray (ADDRESS: a cluster; empty: a local Ray with WORKERS CPUs). Every output is the same either way.
 EXECUTOR=${EXECUTOR:-local} ADDRESS=${ADDRESS:-}
 RUN_ON=(--workers "$WORKERS" --executor "$EXECUTOR" ${ADDRESS:+--address "$ADDRESS"})
-MODES=${MODES:-base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,base@2,future_rtc@2,base@4,future_rtc@4,rtc@2,rtc_handoff@2,h1_only,h5_only,h1_h5,cerevla}
+MODES=${MODES:-base,frequent,frr,frr_mod,vla_corrector,vla_corrector_ogg,base_r10,vla_corrector_r10,base@2,future_rtc@2,base@4,future_rtc@4,rtc@2,rtc_handoff@2,h1_only,h5_only,h1_h5,cerevla}
 # Round r's source / threshold / tune seeds start 1000 r above round 0's.
 S_EM=50000 S_TRAIN=10000 S_RSSM=60000 S_SRC=20000 S_THR=30000 S_TUNE=70000 S_LOCAL=40000 S_EVAL=0
 export HF_HUB_OFFLINE=1
