@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from cerevla_data.perception.board import BoardConfig
-from cerevla_data.perception.config import read_config
+from cerevla_data.perception.config import read_config, write_config
 from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.render.cameras import BoardCameras
@@ -87,9 +88,6 @@ def test_recovers_the_camera_pose(shots, tmp_path, capsys):
 
 
 def test_check_tells_a_bumped_camera_from_one_that_holds(shots, tmp_path, capsys):
-    from cerevla_data.perception.config import write_config
-    from cerevla_data.perception.twin import twin_perception_config
-
     root, truth = shots
     config = write_config(twin_perception_config(TwinCameras(("front",), 640, 480)), tmp_path / "perception.json")
     rc, held, _ = _run([f"--check={config}", f"--pose_image={root / 'flat.png'}", *FLAGS], capsys)

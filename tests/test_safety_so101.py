@@ -18,13 +18,18 @@ from fake_feetech_bus import FakeFeetechBus
 from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
 
 from cerevla_data.errors import InputError
+from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.runtime.modes import MODES
 from cerevla_data.runtime.safety import SafetyLayer
 from cerevla_data.runtime.tick import TickStep
+from cerevla_data.sim.render import TwinCameras
+from cerevla_data.sim.twin import Twin
 from cerevla_deploy.control.configuration_deploy import DeployConfig, SafetyConfig, SO101RobotConfig
 from cerevla_deploy.control.loop import ControlLoop
 from cerevla_deploy.control.robots import MOTORS, LeRobotFollower
 from cerevla_deploy.control.runlog import RunLog, read_ticks
+from cerevla_models.consequence.evaluator import GovernedEvaluator
 
 MAX_STEP, GRIPPER_STEP = 4.0, 8.0
 
@@ -250,7 +255,6 @@ def test_ctrl_c_stops_safely_and_closes_log(tmp_path):
 
 def test_governed_on_real_arm_without_perception_executes_nominal(tmp_path, h5_artifact):
     """No eef/object evidence on a bare arm: every corrected tick is vetoed, the arm runs a_N."""
-    from cerevla_models.consequence.evaluator import GovernedEvaluator
 
     class GentleNominal:
         name = "gentle"
@@ -335,11 +339,6 @@ def perceiving_arm(tmp_path: Path, start: dict | None = None, wrist_shift=None):
     import mujoco
     from twin_cameras import FakeTwinCamera
 
-    from cerevla_data.perception.orange import OrangeEstimator
-    from cerevla_data.perception.twin import twin_perception_config
-    from cerevla_data.sim.render import TwinCameras
-    from cerevla_data.sim.twin import Twin
-
     twin = Twin()
     twin.reset(0)
     if start == "twin":
@@ -363,7 +362,6 @@ def test_governed_on_real_arm_with_camera_perception_decides_on_evidence(tmp_pat
     """LeRobot's follower with two cameras that show the twin posed by the bus's own joint readings:
     the estimator finds the orange, H1/H5 have evidence, and the governor vetoes some corrections
     and keeps others (without perception it vetoed them all, above)."""
-    from cerevla_models.consequence.evaluator import GovernedEvaluator
     from cerevla_models.consequence.governor import GovernorConfig
 
     class Alternating:
@@ -399,7 +397,6 @@ def test_a_bumped_camera_is_noticed_and_the_run_falls_back_to_the_nominal(tmp_pa
     """The wrist camera moved 1 cm after calibration: within a few ticks the calibration monitor
     says so (one line, the summary, the log), and from then on the orange is unknown, so the
     governor vetoes every correction (fail-closed)."""
-    from cerevla_models.consequence.evaluator import GovernedEvaluator
     from cerevla_models.consequence.governor import GovernorConfig
 
     class Nudge:
