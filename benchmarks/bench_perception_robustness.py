@@ -17,6 +17,9 @@ estimator keeps the calibration of the unperturbed cameras, as a calibration fil
 - Sequences (`--runs` expert episodes per moved-camera condition, first 2 s = 60 ticks at 30 Hz,
   320x240; and `--ticks` unmoved ticks): does `CalibrationMonitor` notice within 2 s, and does it
   stay quiet on unmoved cameras.
+- Continuity (`--continuity-runs` whole expert episodes per condition, 320x240): the estimator
+  alone beside `OrangeTracker` with no look-alike and with a ball of the orange's own size and
+  colour on the table (from the start; set down at tick 30): known rate, wrong-object ticks, error.
 Last line: one JSON object.
 """
 
@@ -35,6 +38,7 @@ import numpy as np
 from bench_perception import episode_frames, placements
 from cerevla_data.perception.monitor import CalibrationMonitor
 from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.tracking import OrangeTracker
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.kinematics import Kinematics
@@ -211,6 +215,53 @@ def sequences(args) -> dict:
     return out
 
 
+def continuity(args) -> dict:
+    """The estimator alone vs `OrangeTracker` over whole expert episodes (320x240, every tick): no
+    look-alike, and a ball of the orange's size and colour on the table from the start or set down
+    at tick 30. Per tick: known, wrong object (nearer the ball than the orange), error."""
+    twin = Twin()
+    runner = Runner(twin)
+    cams = PerturbedCameras(width=320, height=240, lookalikes=(("sphere", twin.task.scene.orange_radius),))
+    est = OrangeEstimator(twin_perception_config(cams))
+    tracker = OrangeTracker(est)
+    rng = np.random.default_rng(13)
+    out = {}
+    for condition, appears in (("none", None), ("ball_from_start", 0), ("ball_at_tick_30", 30)):
+        rows = {"alone": [], "tracked": []}
+        for k in range(args.continuity_runs):
+            log = runner.run(5000 + k, "expert", record=True).log.arrays()
+            orange0 = log["env_state"][0, :3]
+            while True:  # on the table in the workspace, clear of the orange and the basket
+                xy = rng.uniform([0.12, -0.18], [0.32, 0.12])
+                if np.linalg.norm(xy - orange0[:2]) > 0.07 and np.linalg.norm(xy - [0.2, 0.17]) > 0.1:
+                    break
+            ball = np.array([*xy, twin.task.scene.orange_radius])
+            cams.reset_perturbations()
+            tracker.reset()
+            for t in range(len(log["sim_state"])):
+                if appears is not None and t == appears:
+                    cams.place_lookalike(0, ball)
+                images = cams.render(log["sim_state"][t])
+                orange = log["env_state"][t, :3]
+                for name, e in (("alone", est.estimate(images, log["state"][t])),
+                                ("tracked", tracker.estimate(images, log["state"][t]))):
+                    err = float(np.linalg.norm(e.xyz - orange)) * 1e3 if e.known else np.nan
+                    wrong = appears is not None and t >= appears and e.known and np.linalg.norm(e.xyz - ball) < np.linalg.norm(e.xyz - orange)
+                    rows[name].append((e.known, wrong, err))
+        out[condition] = {}
+        for name, r in rows.items():
+            known = np.array([x[0] for x in r])
+            err = np.array([x[2] for x in r])
+            ok = err[known]
+            out[condition][name] = {"ticks": len(r), "known_rate": round(float(known.mean()), 4),
+                                    "wrong_object": int(sum(x[1] for x in r)),
+                                    "median_err_mm": round(float(np.median(ok)), 2) if ok.size else None,
+                                    "over_20mm": int((ok > 20).sum())}
+        print("continuity", condition, json.dumps(out[condition]), flush=True)
+    cams.close()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--placements", type=int, default=100)
@@ -218,6 +269,7 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=3000)
     ap.add_argument("--skip-scenes", action="store_true")
     ap.add_argument("--skip-sequences", action="store_true")
+    ap.add_argument("--continuity-runs", type=int, default=50, help="expert episodes per continuity condition (0: none)")
     ap.add_argument("--conditions", default=",".join(CONDITIONS), help="scene conditions, comma-separated")
     args = ap.parse_args()
     args.conditions = [c for c in args.conditions.split(",") if c]
@@ -227,11 +279,13 @@ def main() -> None:
     t0 = time.perf_counter()
     seq = {"unmoved": {"false_alarms": None, "ticks": 0}} if args.skip_sequences else sequences(args)
     rows = {} if args.skip_scenes else scene_rows(args)
+    cont = continuity(args) if args.continuity_runs else {}
     summary = {"conditions": {c: {k: v["both"][k] for k in ("detect_rate", "median_err_mm", "p95_err_mm", "over_20mm",
                                                               "false_detections", "wrong_object", "false_held")}
                               for c, v in rows.items()},
                "noticed_within_2s": {c: v["noticed_within_2s"] for c, v in seq.items() if c in MOVES},
                "unmoved_false_alarms": seq["unmoved"]["false_alarms"], "unmoved_ticks": seq["unmoved"]["ticks"],
+               "continuity": {c: {n: v[n]["wrong_object"] for n in v} for c, v in cont.items()},
                "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(summary))
 

@@ -17,6 +17,7 @@ from cerevla_data.perception.config import PerceptionConfig
 from cerevla_data.perception.monitor import CalibrationMonitor
 from cerevla_data.perception.orange import CameraEstimate, OrangeEstimate, OrangeEstimator
 from cerevla_data.perception.silhouette import fit_sphere
+from cerevla_data.perception.tracking import OrangeTracker
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.render.perturb import PerturbedCameras
@@ -65,10 +66,11 @@ def test_a_square_outline_is_not_round():
 
 @pytest.fixture(scope="module")
 def scene(gl):
-    """The twin at its start posture, a 40 mm orange-coloured cube and a 15 mm ball available."""
+    """The twin at its start posture, a 40 mm orange-coloured cube, a 15 mm ball and a ball of the
+    orange's own size available."""
     twin = Twin()
     twin.reset(0)
-    with PerturbedCameras(width=W, height=H, lookalikes=(("box", 0.02), ("sphere", 0.0075))) as cams:
+    with PerturbedCameras(width=W, height=H, lookalikes=(("box", 0.02), ("sphere", 0.0075), ("sphere", 0.025))) as cams:
         yield twin, cams
 
 
@@ -97,6 +99,36 @@ def test_a_lookalike_is_never_taken_for_the_orange(scene, look):
     _put_orange(twin, [0.2, 0.02, -0.3])  # the orange gone: the look-alike alone
     alone = _estimate(est, twin, cams)
     assert not alone.known, alone
+    cams.reset_perturbations()
+
+
+def test_an_orange_sized_ball_is_told_apart_by_where_the_orange_was(scene):
+    """On one frame a ball of the orange's size and colour is an orange; over a run, the tracker
+    keeps the orange it has been seeing, and takes the ball for it only once it alone persists."""
+    twin, cams = scene
+    config = twin_perception_config(cams)
+    est = OrangeEstimator(config)
+    tracker = OrangeTracker(est, confirm=3)
+    cams.reset_perturbations()
+    orange, ball = np.array([0.2, 0.02, 0.025]), np.array([0.27, -0.1, 0.025])
+    _put_orange(twin, orange)
+    joints = twin.units.from_radians(twin.physics.data.qpos[twin.physics.qpos_ids])
+
+    def both(e):  # the frame through the estimator alone, then through the tracker
+        images = cams.render(twin.physics.data)
+        return est.estimate(images, joints), tracker.estimate(images, joints)
+
+    alone, tracked = both(None)
+    assert np.linalg.norm(tracked.xyz - orange) < 0.003 and np.linalg.norm(alone.xyz - orange) < 0.003
+    cams.place_lookalike(2, ball)
+    alone, tracked = both(None)
+    assert not alone.known or np.linalg.norm(alone.xyz - orange) > 0.003  # the frame alone cannot tell
+    assert np.linalg.norm(tracked.xyz - orange) < 0.003, tracked
+    _put_orange(twin, [0.2, 0.02, -0.3])  # the orange gone, the arm far from both: the ball alone
+    seen = [both(None) for _ in range(3)]
+    assert all(np.linalg.norm(a.xyz - ball) < 0.003 for a, _ in seen)
+    assert [t.known for _, t in seen] == [False, False, True] and tracker.rejected == 2
+    assert np.linalg.norm(seen[-1][1].xyz - ball) < 0.003
     cams.reset_perturbations()
 
 
@@ -187,3 +219,44 @@ def test_once_the_cameras_disagree_every_estimate_is_unknown(scene):
     monitor.reset()
     est, notice = monitor.checked(agreeing)
     assert est is agreeing and notice is None
+
+
+def test_the_tracker_lets_the_orange_move_only_where_something_moves_it(scene):
+    twin, cams = scene
+    tracker = OrangeTracker(OrangeEstimator(twin_perception_config(cams)), confirm=2)
+    far = np.array([0.0, 0.3, 0.2])  # the grasp point, away from the table
+    p = np.array([0.2, 0.0, 0.025])
+    at = lambda xyz, held=False: OrangeEstimate(np.asarray(xyz, float), 1.0, held, "front")  # noqa: E731
+    assert tracker.update(at(p), far).known  # the first sighting
+    assert tracker.update(at(p + [0.03, 0, 0]), far).known  # within the gate: noise, a roll
+    jumped = tracker.update(at(p + [0.2, 0, 0]), far)
+    assert not jumped.known and jumped.source == "none"
+    assert tracker.update(at(p + [0.2, 0, 0]), p + [0.2, 0, 0.03]).known  # the arm is there: it moved it
+    assert tracker.update(at([0.1, 0.1, 0.2], held=True), far).held  # held: where the gripper is
+    assert not tracker.update(at([0.1, 0.1, 0.025]), far).known  # resting the next moment: not this orange
+    assert tracker.update(at([0.11, 0.1, 0.1]), far).known  # released, falling below where it was held
+    assert tracker.update(at([0.12, 0.09, 0.025]), far).known  # and landed
+    # a new place persisting `confirm` sightings, none at the last place between them
+    assert [tracker.update(at(p + [0, 0.2, 0]), far).known for _ in range(2)] == [False, True]
+    tracker.reset()
+    assert tracker.last is None and tracker.update(at(p + [0.3, 0, 0]), far).known
+    # jaws closed at the orange, the wrist camera blind: the front camera's resting orange may be held
+    tracker.reset()
+    jaws = p + [0.01, 0, 0.02]
+    assert not tracker.update(at(p), jaws, closed=True).known
+    assert tracker.update(at(p), jaws, closed=False).known
+    assert tracker.update(at(p), far, closed=True).known  # closed away from it: it is not in them
+
+
+def test_the_last_place_settles_candidates_that_disagree(scene):
+    twin, cams = scene
+    est = OrangeEstimator(twin_perception_config(cams))
+    a, b = np.array([0.2, 0.0, 0.025]), np.array([0.3, -0.1, 0.025])
+    cand = [CameraEstimate(b, 1.0, False, 900.0), CameraEstimate(a, 1.0, False, 800.0)]
+    assert est._one(cand) is None
+    np.testing.assert_array_equal(est._one(cand, near=a + 0.002).xyz, a)
+    assert est._one(cand, near=np.array([0.0, 0.2, 0.025])) is None  # neither is where the orange was
+    per_cam = {"front": CameraEstimate(b, 1.0, False, 900.0), "wrist": CameraEstimate(a, 1.0, False, 5000.0)}
+    grasp = np.array([0.0, 0.3, 0.2])
+    assert not est.combine(per_cam, grasp).known
+    np.testing.assert_array_equal(est.combine(per_cam, grasp, near=b).xyz, b)

@@ -29,6 +29,7 @@ from cerevla_data.lerobot_io.convert import convert
 from cerevla_data.lerobot_io.meta import one_line, read_meta
 from cerevla_data.perception.config import PerceptionConfig, read_config
 from cerevla_data.perception.orange import OrangeEstimator, PERCEPTION_NAMES
+from cerevla_data.perception.tracking import OrangeTracker
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.sim.render import TwinCameras
 from cerevla_data.sim.scene import build_model
@@ -120,6 +121,7 @@ def perceive(root: str | Path, out: str | Path, config_path: str | Path | None =
         frames = pl.read_parquet(converted["out"])
         provenance = {k.decode(): v.decode() for k, v in (pq.read_schema(converted["out"]).metadata or {}).items()}
     estimator = OrangeEstimator(config)
+    tracker = OrangeTracker(estimator)  # an episode's frames in order, as a run sees them
     decoders = {n: _Decoder(meta, decode, root, image_key(n)) for n in config.cameras}
     per_episode = frames.partition_by("episode_index", maintain_order=True)
     feats, stages, env = [], [], []
@@ -128,12 +130,13 @@ def perceive(root: str | Path, out: str | Path, config_path: str | Path | None =
             episode = int(ep_frames["episode_index"][0])
             ts = ep_frames["timestamp"].to_numpy()
             streams = {n: d.frames(episode, ts) for n, d in decoders.items()}
+            tracker.reset()
             for i, joints in enumerate(ep_frames["state"].to_numpy()):
                 images = {n: next(s, None) for n, s in streams.items()}
                 short = [n for n, img in images.items() if img is None]
                 if short:
                     raise InputError(root, f"{image_key(short[0])} of episode {episode} has {i} frames, the data {len(ts)}")
-                est = estimator.estimate(images, np.asarray(joints, np.float64))
+                est = tracker.estimate(images, joints)
                 feats.append(est.features())
                 stages.append(estimator.stage(est))
                 env.append(estimator.env_state(est))

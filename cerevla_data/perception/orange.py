@@ -156,11 +156,18 @@ class OrangeEstimator:
         return gripper.apply(held), gripper
 
     # -- public ---------------------------------------------------------------------------
-    def estimate(self, images: Mapping[str, np.ndarray], joints: np.ndarray) -> OrangeEstimate:
+    def estimate(self, images: Mapping[str, np.ndarray], joints: np.ndarray,
+                 near: np.ndarray | None = None) -> OrangeEstimate:
+        """`near`: where the orange was last seen (`tracking.OrangeTracker`), which settles two
+        candidates that disagree."""
         joints = np.asarray(joints, np.float64)
         if joints.shape != (6,) or not np.all(np.isfinite(joints)):
             raise InputError(None, f"joints must be 6 finite follower positions, got shape {joints.shape}")
-        return self.combine(*self.camera_estimates(self.blobs(images), joints))
+        return self.combine(*self.camera_estimates(self.blobs(images), joints, near), near=near)
+
+    def grasp_point(self, joints: np.ndarray) -> np.ndarray:
+        """Where a held orange's centre is at these follower positions (base frame, m)."""
+        return self._forward(np.asarray(joints, np.float64))[0]
 
     def blobs(self, images: Mapping[str, np.ndarray]) -> dict[str, tuple[Blob, ...]]:
         """Each calibrated camera's round orange-coloured blobs, largest first (none: no orange
@@ -168,28 +175,32 @@ class OrangeEstimator:
         frames = {name: self._checked(images, calib) for name, calib in self.config.cameras.items()}
         return {name: self._blobs(frames[name], calib) for name, calib in self.config.cameras.items()}
 
-    def camera_estimates(self, blobs: Mapping[str, tuple[Blob, ...]],
-                         joints: np.ndarray) -> tuple[dict[str, CameraEstimate | None], np.ndarray]:
-        """Each camera's estimate from its candidate blobs (None: no orange, or two that disagree),
-        and the point where a held orange's centre is: the steps after segmentation (the error
-        model feeds it ray-cast blobs)."""
+    def camera_estimates(self, blobs: Mapping[str, tuple[Blob, ...]], joints: np.ndarray,
+                         near: np.ndarray | None = None) -> tuple[dict[str, CameraEstimate | None], np.ndarray]:
+        """Each camera's estimate from its candidate blobs (None: no orange, or two that disagree
+        and neither is `near`, the orange's last place), and the point where a held orange's
+        centre is: the steps after segmentation (the error model feeds it ray-cast blobs)."""
         grasp, gripper = self._forward(joints)
         closed = self.closed(joints)
         per_cam: dict[str, CameraEstimate | None] = {}
         for name, calib in self.config.cameras.items():
             pose = calib.pose if calib.parent == "base" else gripper.compose(calib.pose)
             found = [e for b in blobs.get(name, ()) if (e := self._camera_estimate(b, calib, pose, grasp if closed else None))]
-            per_cam[name] = self._one(found)
+            per_cam[name] = self._one(found, near)
         return per_cam, grasp
 
-    def _one(self, found: list[CameraEstimate]) -> CameraEstimate | None:
+    def _one(self, found: list[CameraEstimate], near: np.ndarray | None = None) -> CameraEstimate | None:
         """The orange among a camera's candidates: pieces of one orange (an occluder splits it)
         agree, the largest places it and together they show what they show (their confidences
-        add up); two that disagree are two things, and neither is trusted."""
+        add up); two that disagree are two things, and neither is trusted unless the ones at
+        `near` (the orange's last place) agree."""
+        apart = DISAGREE * self.config.orange_radius
+        if near is not None and found and max(np.linalg.norm(e.xyz - found[0].xyz) for e in found) > apart:
+            found = [e for e in found if np.linalg.norm(e.xyz - near) <= apart]
         if not found:
             return None
         best = found[0]
-        if max(np.linalg.norm(e.xyz - best.xyz) for e in found) > DISAGREE * self.config.orange_radius:
+        if max(np.linalg.norm(e.xyz - best.xyz) for e in found) > apart:
             return None
         if best.at_grasp:
             return best
@@ -203,8 +214,10 @@ class OrangeEstimator:
         lo, hi = self.config.held_gripper
         return bool(lo <= joints[5] <= hi)
 
-    def combine(self, per_cam: Mapping[str, CameraEstimate | None], grasp: np.ndarray) -> OrangeEstimate:
-        """One estimate from the cameras': held when one sees the orange at the grasp point."""
+    def combine(self, per_cam: Mapping[str, CameraEstimate | None], grasp: np.ndarray,
+                near: np.ndarray | None = None) -> OrangeEstimate:
+        """One estimate from the cameras': held when one sees the orange at the grasp point; of two
+        that disagree, the one at `near` (the orange's last place), if one is."""
         seen = {n: e for n, e in per_cam.items() if e is not None}
         # An open jaw in front of the orange puts it at the front camera's grasp pixel; only the
         # wrist camera, which looks along the jaws, tells held from occluded.
@@ -221,6 +234,9 @@ class OrangeEstimator:
         seen = {n: e for n, e in seen.items() if not e.at_grasp}
         points = [e.xyz for e in seen.values()]
         apart = len(points) > 1 and np.linalg.norm(points[0] - points[1]) > DISAGREE_CAMERAS * self.config.orange_radius
+        if apart and near is not None:
+            at = {n: e for n, e in seen.items() if np.linalg.norm(e.xyz - near) <= DISAGREE * self.config.orange_radius}
+            seen, apart = (at, False) if len(at) == 1 else (seen, True)
         if not seen or apart:
             return OrangeEstimate(np.full(3, np.nan), 0.0, False, "none", front, wrist)
         # Of the whole views (occlusion and the image border shift a blob's centre), the one with

@@ -4,8 +4,9 @@ Joints and the grasp point (forward kinematics) are what the arm has. The object
 perception source:
 - `estimator`: the orange estimator (`cerevla_data.perception`) on the twin's rendered front
   and wrist frames, with the twin's own camera calibrations: what the arm will have, the
-  calibration monitor included (`cerevla_data.perception.monitor`: once the cameras disagree
-  with their calibration the object is unknown and `RobotObs.notice` says why);
+  continuity tracker and the calibration monitor included (`cerevla_data.perception.tracking`,
+  `.monitor`: once the cameras disagree with their calibration the object is unknown and
+  `RobotObs.notice` says why);
 - `truth`: the simulator's object position and grasp contact, a privileged stand-in for fast
   state-only work that every table using it names;
 - `error_model:FILE`: no rendering: ray casts of the cameras' views through the estimator's own
@@ -21,6 +22,7 @@ import numpy as np
 from cerevla_data.errors import InputError
 from cerevla_data.perception.monitor import CalibrationMonitor
 from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.tracking import OrangeTracker
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.runtime.observation import RobotObs, perceived
 from cerevla_data.sim.error_view import ErrorModelView
@@ -66,16 +68,17 @@ class TwinView:
         if source != "truth" and twin is None:
             raise ValueError(f"perception source {kind} sees the twin's cameras: give the twin")
         self.twin, self.source, self.image_size = twin, source, tuple(image_size)
-        self._cameras = self._estimator = self._monitor = self._model = None
+        self._cameras = self._estimator = self._tracker = self._monitor = self._model = None
         if kind == ERROR_MODEL:
             self._model = ErrorModelView(twin, path)
 
     def reset(self, seed: int) -> None:
-        """Start an episode: the error model's per-episode seed, the calibration monitor's
-        sightings (an episode's estimates do not depend on the one before)."""
+        """Start an episode: the error model's per-episode seed, the tracker's last place and the
+        calibration monitor's sightings (an episode's estimates do not depend on the one before)."""
         if self._model is not None:
             self._model.reset(seed)
         if self._monitor is not None:
+            self._tracker.reset()
             self._monitor.reset()
 
     def __call__(self, o: Observation) -> RobotObs:
@@ -96,9 +99,10 @@ class TwinView:
             w, h = self.image_size
             self._cameras = TwinCameras(width=w, height=h, scene=self.twin.task.scene)
             self._estimator = OrangeEstimator(twin_perception_config(self._cameras, self.twin.task.scene))
+            self._tracker = OrangeTracker(self._estimator)
             self._monitor = CalibrationMonitor(self._estimator.config)  # as on the real arm: fail-closed
         images = self._cameras.render(self.twin.physics.data)
-        est, notice = self._monitor.checked(self._estimator.estimate(images, o.joints))
+        est, notice = self._monitor.checked(self._tracker.estimate(images, o.joints))
         return perceived(o, self._estimator, est, images, notice)
 
     def close(self) -> None:

@@ -18,6 +18,7 @@ from cerevla_data.errors import InputError
 from cerevla_data.perception.config import read_config
 from cerevla_data.perception.monitor import CalibrationMonitor
 from cerevla_data.perception.orange import OrangeEstimator
+from cerevla_data.perception.tracking import OrangeTracker
 from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.scene import build_model
@@ -123,6 +124,7 @@ class LeRobotFollower(Robot):
             raise InputError(None, "--perception.config needs --robot.use_degrees=false (the twin's calibration ranges)")
         self.estimator = estimator
         self.monitor = None if estimator is None else CalibrationMonitor(estimator.config)
+        self.tracker = None if estimator is None else OrangeTracker(estimator)  # continuity over the run
 
     @classmethod
     def from_config(cls, cfg, perception: str | None = None) -> "LeRobotFollower":
@@ -177,7 +179,7 @@ class LeRobotFollower(Robot):
         eef = self._fk(state) if self._fk is not None and finite else None
         if self.estimator is None or not finite:
             return RobotObs(state, raw, eef_pos=eef)
-        est, notice = self.monitor.checked(self.estimator.estimate(raw, state))
+        est, notice = self.monitor.checked(self.tracker.estimate(raw, state))
         return RobotObs(state, raw, eef, self.estimator.env_state(est), self.estimator.stage(est), est.held,
                         est.features(), notice=notice)
 
