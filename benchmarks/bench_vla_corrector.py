@@ -15,7 +15,8 @@ disturbs them but the nominal's own imperfection), open loop on the recorded tic
 - every checkable tick gets OGG's target (predicted minus observed change) and its first action
   is guided as `vla_corrector_ogg` does (`DynamicsPredictor.guide`, 0.55 eta on f's standardized
   increment): per joint median / p90 of |shift|, beside the nominal's per-tick |a_t - a_{t-1}|.
-A JSON line comes last.
+A JSON line comes last; its `false_triggers_per_100` and `ogg_shift_median_units` (per joint) are
+those of f on the most episodes.
 """
 
 from __future__ import annotations
@@ -70,6 +71,8 @@ def evidence(f: DynamicsPredictor, episodes: list, eta: float) -> dict:
     return {"E_median": round(float(np.median(errors)), 3),
             "E_above_floor": round(float(np.mean(errors > DetectorConfig().base_noise_floor)), 3),
             "fires_per_100_ticks_succeeded": rate[True], "fires_per_100_ticks_failed": rate[False],
+            # every fire on an episode the nominal succeeds in is false (nothing disturbed it)
+            "false_triggers_per_100": round(100 * fires[True] / ticks[True], 2) if n[True] else None,
             "nominal_per_tick": stats(per_tick), "ogg_shift": stats(shift),
             "shift_over_per_tick": round(float(np.median(shift) / np.median(per_tick)), 3)}
 
@@ -94,8 +97,10 @@ def main() -> None:
             print(f"f on {n} episodes: E median {row['E_median']}, {row['E_above_floor']:.0%} above the floor; fires / 100 "
                   f"ticks: {row['fires_per_100_ticks_succeeded']} succeeded, {row['fires_per_100_ticks_failed']} failed; "
                   f"OGG shift {row['ogg_shift']['median']} vs per tick {row['nominal_per_tick']['median']}", flush=True)
+    last = out[f"train_{args.train_episodes[-1]}"]  # the issue's figures: f on the most episodes
     print(json.dumps({"held_out_seeds": [HELD_OUT.start, HELD_OUT.stop - 1], "steps": args.steps, "eta": args.eta,
-                      "replan_every": args.replan_every, **out}))
+                      "replan_every": args.replan_every, "false_triggers_per_100": last["false_triggers_per_100"],
+                      "ogg_shift_median_units": last["ogg_shift"]["median"], **out}))
 
 
 if __name__ == "__main__":
