@@ -1,6 +1,6 @@
 """Perception on the twin: the orange estimator's accuracy and cost, rendering speed, calibration.
 
-    python benchmarks/bench_perception.py [--placements 500 --episodes 20 --stride 3] [--json]
+    python benchmarks/bench_perception.py [--placements 500 --episodes 20 --stride 3] [--samples 4] [--json]
 
 - Accuracy: >= 500 random placements (orange anywhere in the task's spawn region or in the
   basket; arm at its start posture, at random postures, or hovering 4-20 cm above the orange,
@@ -13,7 +13,9 @@
 - Estimator ms per camera frame and per two-camera tick at 640x480 and 320x240, one thread.
 - Render fps per camera, 320x240 and 640x480, decimated vs the full 322k-triangle meshes: wall
   clock and per CPU-second of this process (llvmpipe's threads included; robust to a loaded
-  machine). Run with LP_NUM_THREADS=1 for one core.
+  machine). Run with LP_NUM_THREADS=1 for one core. And both cameras per tick at 320x240 with
+  the offscreen buffer's multisampling (MuJoCo's default, 4 samples) and without, alternately.
+  `--samples` sets the accuracy cameras' multisampling.
 - Calibration: intrinsics + pose recovered from rendered ChArUco views (3 seeds) vs the truth.
 - The held orange's offset from the grasp site (what `PerceptionConfig.held_offset` holds).
 Last line: one JSON object.
@@ -99,8 +101,8 @@ def plain_front(est: OrangeEstimator, image: np.ndarray) -> np.ndarray:
 
 def accuracy(args) -> dict:
     twin = Twin()
-    cams = TwinCameras(width=640, height=480)
-    truth_cams = TwinCameras(width=320, height=240)
+    cams = TwinCameras(width=640, height=480, samples=args.samples)
+    truth_cams = TwinCameras(width=320, height=240, samples=args.samples)
     est = OrangeEstimator(twin_perception_config(cams))
     small = OrangeEstimator(twin_perception_config(truth_cams))  # the same scenes at 320x240
     units = twin.units
@@ -207,6 +209,20 @@ def render_fps(frames: int = 40, full_frames: int = 6) -> dict:
                 out[key] = round(n / (time.perf_counter() - t), 1)
                 out[f"{key}_cpu"] = round(n / (time.process_time() - c), 1)  # per CPU-second: robust to load
                 cams.close()
+    # Both cameras per tick at the twin's size, with the offscreen buffer's multisampling (MuJoCo's
+    # default 4) and without, alternating so that the machine's load falls on both alike.
+    cams = {k: TwinCameras(width=320, height=240, samples=k) for k in (4, 0)}
+    ms = {k: [] for k in cams}
+    for c in cams.values():
+        c.render(log[0])
+    for k in range(frames):
+        for samples, c in cams.items():
+            t = time.perf_counter()
+            c.render(log[(k * 7) % len(log)])
+            ms[samples].append((time.perf_counter() - t) * 1e3)
+    for samples, c in cams.items():
+        out[f"render_ms_per_tick_320x240{'' if samples == 4 else '_samples0'}"] = round(float(np.median(ms[samples])), 2)
+        c.close()
     out["triangles_decimated"] = int(TwinCameras(("front",), 16, 16).model.mesh_facenum.sum())
     out["triangles_full"] = int(TwinCameras(("front",), 16, 16, model_cfg=RenderModelConfig(decimate=False)).model.mesh_facenum.sum())
     return out
@@ -263,6 +279,7 @@ def main() -> None:
     ap.add_argument("--placements", type=int, default=500)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--stride", type=int, default=3)
+    ap.add_argument("--samples", type=int, default=4, help="the accuracy cameras' multisampling (MuJoCo's offsamples)")
     ap.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -283,6 +300,8 @@ def main() -> None:
                "ms_per_tick_two_cameras": ms["tick_640x480"],
                "ms_per_tick_two_cameras_320x240": ms["tick_320x240_cpu"], "render_fps_320x240": fps["decimated_front_320x240"],
                "render_fps_320x240_wrist": fps["decimated_wrist_320x240"],
+               "render_ms_per_tick_320x240": fps["render_ms_per_tick_320x240"],
+               "render_ms_per_tick_320x240_samples0": fps["render_ms_per_tick_320x240_samples0"], "samples": args.samples,
                "calib_position_err_mm": cal["position_err_mm_max"], "calib_rotation_err_deg": cal["rotation_err_deg_max"],
                "frames": acc["frames"], "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(summary))

@@ -79,6 +79,18 @@ def test_images_from_state_and_from_mjdata_agree(cams, episode):
         cams.render(state[:-1])
 
 
+def test_multisampling_is_each_cameras_own(cams, episode):
+    """Instances share the cached render model; one's `samples` must not change another's images."""
+    _, log, _ = episode
+    state = log["sim_state"][40]
+    before = cams.render(state)["front"]  # the default: 4 samples
+    with TwinCameras(width=W, height=H) as fresh, TwinCameras(width=W, height=H, samples=0) as plain:
+        aliased = plain.render(state)["front"]  # made before `fresh` makes its GL context
+        np.testing.assert_array_equal(fresh.render(state)["front"], before)
+    edges = np.any(aliased != before, axis=-1)
+    assert 0 < edges.mean() < 0.1  # only the edges' pixels differ
+
+
 def test_calibration_projects_the_orange_onto_its_pixels(cams, episode):
     """The true calibration (intrinsics from fovy, pose) puts the orange's silhouette where its
     segmentation mask is, in both cameras (conventions: pixel centres, axes, wrist parent)."""

@@ -38,6 +38,7 @@ class TwinCameras:
     height: int = 480
     scene: SceneConfig = field(default_factory=SceneConfig)
     model_cfg: RenderModelConfig = field(default_factory=RenderModelConfig)
+    samples: int = 4  # multisampling of the offscreen buffer (MuJoCo's `offsamples`)
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
@@ -79,6 +80,8 @@ class TwinCameras:
     @property
     def renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
+            # The render model is shared (cached); its GL context reads the samples once, here.
+            self.model.vis.quality.offsamples = self.samples
             try:
                 self._renderer = mujoco.Renderer(self.model, self.height, self.width)
             except Exception:
