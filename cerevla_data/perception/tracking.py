@@ -11,9 +11,11 @@ what could have moved it since. Per tick, an estimate that is not held is the or
   elsewhere the next moment: the fall that would put it there passes through the air;
 - otherwise it is something else, and the estimate is unknown (NaN: fail-closed), unless one
   place outside the gate persists: the orange was moved while unseen, or the first sighting was
-  wrong (`confirm` such sightings, none at the last place between them);
-- and never, not held, at the jaws while they are closed and the wrist camera (the judge of held)
-  sees nothing: an orange-coloured thing behind a held orange merges with it in the wrist view.
+  wrong (`confirm` such sightings, none at the last place between them).
+Before all that, an estimate that is not held but lies at the jaws while they are closed and the
+wrist camera (the judge of held) sees nothing is unknown: an orange-coloured thing behind a held
+orange merges with it in the wrist view, and the front camera takes the lifted orange for one
+resting below it.
 The last place is also the estimator's hint: of two candidates that disagree (in one camera, or
 between the cameras) the one at the last place is the orange. An unknown estimate keeps the
 cameras' own estimates, which the calibration monitor compares.
