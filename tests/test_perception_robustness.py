@@ -114,18 +114,18 @@ def test_an_orange_sized_ball_is_told_apart_by_where_the_orange_was(scene):
     _put_orange(twin, orange)
     joints = twin.units.from_radians(twin.physics.data.qpos[twin.physics.qpos_ids])
 
-    def both(e):  # the frame through the estimator alone, then through the tracker
+    def both():  # the frame through the estimator alone, then through the tracker
         images = cams.render(twin.physics.data)
         return est.estimate(images, joints), tracker.estimate(images, joints)
 
-    alone, tracked = both(None)
+    alone, tracked = both()
     assert np.linalg.norm(tracked.xyz - orange) < 0.003 and np.linalg.norm(alone.xyz - orange) < 0.003
     cams.place_lookalike(2, ball)
-    alone, tracked = both(None)
+    alone, tracked = both()
     assert not alone.known or np.linalg.norm(alone.xyz - orange) > 0.003  # the frame alone cannot tell
     assert np.linalg.norm(tracked.xyz - orange) < 0.003, tracked
     _put_orange(twin, [0.2, 0.02, -0.3])  # the orange gone, the arm far from both: the ball alone
-    seen = [both(None) for _ in range(3)]
+    seen = [both() for _ in range(3)]
     assert all(np.linalg.norm(a.xyz - ball) < 0.003 for a, _ in seen)
     assert [t.known for _, t in seen] == [False, False, True] and tracker.rejected == 2
     assert np.linalg.norm(seen[-1][1].xyz - ball) < 0.003

@@ -160,14 +160,16 @@ class OrangeEstimator:
                  near: np.ndarray | None = None) -> OrangeEstimate:
         """`near`: where the orange was last seen (`tracking.OrangeTracker`), which settles two
         candidates that disagree."""
+        return self.estimate_at(images, joints, near)[0]
+
+    def estimate_at(self, images: Mapping[str, np.ndarray], joints: np.ndarray,
+                    near: np.ndarray | None = None) -> tuple[OrangeEstimate, np.ndarray]:
+        """`estimate`, and the grasp point it used (the tracker's too: one forward kinematics a tick)."""
         joints = np.asarray(joints, np.float64)
         if joints.shape != (6,) or not np.all(np.isfinite(joints)):
             raise InputError(None, f"joints must be 6 finite follower positions, got shape {joints.shape}")
-        return self.combine(*self.camera_estimates(self.blobs(images), joints, near), near=near)
-
-    def grasp_point(self, joints: np.ndarray) -> np.ndarray:
-        """Where a held orange's centre is at these follower positions (base frame, m)."""
-        return self._forward(np.asarray(joints, np.float64))[0]
+        per_cam, grasp = self.camera_estimates(self.blobs(images), joints, near)
+        return self.combine(per_cam, grasp, near=near), grasp
 
     def blobs(self, images: Mapping[str, np.ndarray]) -> dict[str, tuple[Blob, ...]]:
         """Each calibrated camera's round orange-coloured blobs, largest first (none: no orange

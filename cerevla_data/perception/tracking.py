@@ -56,8 +56,8 @@ class OrangeTracker:
         self.rejected = 0  # ticks this run whose estimate was taken for something else
 
     def estimate(self, images: Mapping[str, np.ndarray], joints: np.ndarray) -> OrangeEstimate:
-        e = self.estimator.estimate(images, joints, near=self.last)
-        return self.update(e, self.estimator.grasp_point(joints), self.estimator.closed(joints))
+        e, grasp = self.estimator.estimate_at(images, joints, near=self.last)
+        return self.update(e, grasp, self.estimator.closed(np.asarray(joints, np.float64)))
 
     def update(self, e: OrangeEstimate, grasp: np.ndarray, closed: bool = False) -> OrangeEstimate:
         """The estimate as the run may use it, given the grasp point at this tick and whether the
