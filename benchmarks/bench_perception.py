@@ -1,6 +1,6 @@
 """Perception on the twin: the orange estimator's accuracy and cost, rendering speed, calibration.
 
-    python benchmarks/bench_perception.py [--placements 500 --episodes 20 --stride 3] [--samples 4] [--json]
+    python benchmarks/bench_perception.py [--placements 500 --episodes 20 --stride 3] [--samples 0 --table-grid 0.05] [--json]
 
 - Accuracy: >= 500 random placements (orange anywhere in the task's spawn region or in the
   basket; arm at its start posture, at random postures, or hovering 4-20 cm above the orange,
@@ -13,9 +13,11 @@
 - Estimator ms per camera frame and per two-camera tick at 640x480 and 320x240, one thread.
 - Render fps per camera, 320x240 and 640x480, decimated vs the full 322k-triangle meshes: wall
   clock and per CPU-second of this process (llvmpipe's threads included; robust to a loaded
-  machine). Run with LP_NUM_THREADS=1 for one core. And both cameras per tick at 320x240 with
-  the offscreen buffer's multisampling (MuJoCo's default, 4 samples) and without, alternately.
-  `--samples` sets the accuracy cameras' multisampling.
+  machine). And both cameras per tick at 320x240, wall ms (per camera) and CPU ms, today's
+  render beside the one before (MuJoCo's default 4-sample multisampling, the table drawn as the
+  physics scene's 1 cm grid) and multisampling off alone, alternately. For one core run it as
+  `LP_NUM_THREADS=0 taskset -c 0 python ...` (llvmpipe then rasterizes in the calling thread).
+  `--samples` / `--table-grid` set the accuracy cameras' looks (today's by default).
 - Calibration: intrinsics + pose recovered from rendered ChArUco views (3 seeds) vs the truth.
 - The held orange's offset from the grasp site (what `PerceptionConfig.held_offset` holds).
 Last line: one JSON object.
@@ -39,7 +41,7 @@ from cerevla_data.perception.twin import basket_goal, twin_perception_config
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.kinematics import Kinematics
 from cerevla_data.sim.render import RenderModelConfig, TwinCameras
-from cerevla_data.sim.render.cameras import BoardCameras
+from cerevla_data.sim.render.cameras import CAMERAS, BoardCameras
 from cerevla_data.sim.twin import Twin
 
 VISIBLE_FRACTION = 0.5
@@ -101,8 +103,9 @@ def plain_front(est: OrangeEstimator, image: np.ndarray) -> np.ndarray:
 
 def accuracy(args) -> dict:
     twin = Twin()
-    cams = TwinCameras(width=640, height=480, samples=args.samples)
-    truth_cams = TwinCameras(width=320, height=240, samples=args.samples)
+    looks = {"samples": args.samples, "model_cfg": RenderModelConfig(table_grid_m=args.table_grid)}
+    cams = TwinCameras(width=640, height=480, **looks)
+    truth_cams = TwinCameras(width=320, height=240, **looks)
     est = OrangeEstimator(twin_perception_config(cams))
     small = OrangeEstimator(twin_perception_config(truth_cams))  # the same scenes at 320x240
     units = twin.units
@@ -209,19 +212,32 @@ def render_fps(frames: int = 40, full_frames: int = 6) -> dict:
                 out[key] = round(n / (time.perf_counter() - t), 1)
                 out[f"{key}_cpu"] = round(n / (time.process_time() - c), 1)  # per CPU-second: robust to load
                 cams.close()
-    # Both cameras per tick at the twin's size, with the offscreen buffer's multisampling (MuJoCo's
-    # default 4) and without, alternating so that the machine's load falls on both alike.
-    cams = {k: TwinCameras(width=320, height=240, samples=k) for k in (4, 0)}
-    ms = {k: [] for k in cams}
+    # Both cameras per tick at the twin's size, today's render beside the earlier ones,
+    # alternating so that the machine's load falls on all alike: MuJoCo's default 4-sample
+    # multisampling and the physics scene's 1 cm table grid (before), then each lever alone.
+    variants = {"before": (4, 0.01), "samples0": (0, 0.01), "now": (0, RenderModelConfig().table_grid_m)}
+    cams = {k: TwinCameras(width=320, height=240, samples=s, model_cfg=RenderModelConfig(table_grid_m=g))
+            for k, (s, g) in variants.items()}
+    wall = {k: {cam: [] for cam in CAMERAS} for k in cams}
+    cpu = {k: [] for k in cams}
     for c in cams.values():
         c.render(log[0])
-    for k in range(frames):
-        for samples, c in cams.items():
-            t = time.perf_counter()
-            c.render(log[(k * 7) % len(log)])
-            ms[samples].append((time.perf_counter() - t) * 1e3)
-    for samples, c in cams.items():
-        out[f"render_ms_per_tick_320x240{'' if samples == 4 else '_samples0'}"] = round(float(np.median(ms[samples])), 2)
+    for k in range(frames * 3):
+        for name, c in cams.items():
+            c.set_state(log[(k * 7) % len(log)])
+            t0 = time.process_time()
+            for cam in CAMERAS:
+                t = time.perf_counter()
+                c.renderer.update_scene(c.data, camera=cam)
+                c.renderer.render()
+                wall[name][cam].append((time.perf_counter() - t) * 1e3)
+            cpu[name].append((time.process_time() - t0) * 1e3)
+    for name, c in cams.items():
+        suffix = "" if name == "now" else f"_{name}"
+        per_cam = {cam: float(np.median(v)) for cam, v in wall[name].items()}
+        out[f"render_ms_per_tick_320x240{suffix}"] = round(sum(per_cam.values()), 2)
+        out[f"render_cpu_ms_per_tick_320x240{suffix}"] = round(float(np.median(cpu[name])), 2)
+        out[f"render_fps_320x240{suffix}"] = {cam: round(1e3 / v, 1) for cam, v in per_cam.items()}
         c.close()
     out["triangles_decimated"] = int(TwinCameras(("front",), 16, 16).model.mesh_facenum.sum())
     out["triangles_full"] = int(TwinCameras(("front",), 16, 16, model_cfg=RenderModelConfig(decimate=False)).model.mesh_facenum.sum())
@@ -279,7 +295,10 @@ def main() -> None:
     ap.add_argument("--placements", type=int, default=500)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--stride", type=int, default=3)
-    ap.add_argument("--samples", type=int, default=4, help="the accuracy cameras' multisampling (MuJoCo's offsamples)")
+    ap.add_argument("--samples", type=int, default=TwinCameras.samples,
+                    help="the accuracy cameras' multisampling (MuJoCo's offsamples)")
+    ap.add_argument("--table-grid", type=float, default=RenderModelConfig.table_grid_m,
+                    help="the accuracy cameras' table grid, m (RenderModelConfig.table_grid_m)")
     ap.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -301,7 +320,11 @@ def main() -> None:
                "ms_per_tick_two_cameras_320x240": ms["tick_320x240_cpu"], "render_fps_320x240": fps["decimated_front_320x240"],
                "render_fps_320x240_wrist": fps["decimated_wrist_320x240"],
                "render_ms_per_tick_320x240": fps["render_ms_per_tick_320x240"],
-               "render_ms_per_tick_320x240_samples0": fps["render_ms_per_tick_320x240_samples0"], "samples": args.samples,
+               "render_ms_per_tick_320x240_before": fps["render_ms_per_tick_320x240_before"],
+               "render_ms_per_tick_320x240_samples0": fps["render_ms_per_tick_320x240_samples0"],
+               "render_cpu_ms_per_tick_320x240": fps["render_cpu_ms_per_tick_320x240"],
+               "render_cpu_ms_per_tick_320x240_before": fps["render_cpu_ms_per_tick_320x240_before"],
+               "samples": args.samples, "table_grid_m": args.table_grid,
                "calib_position_err_mm": cal["position_err_mm_max"], "calib_rotation_err_deg": cal["rotation_err_deg_max"],
                "frames": acc["frames"], "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(summary))

@@ -6,7 +6,8 @@
 Runs `cerevla-deploy run --robot.type=sim --realtime=true` (the real command, in this process)
 on consecutive seeds until the ticks add up to `--ticks`, then reports over all of them the
 effective rate, the overrun rate (a tick that missed its 33.3 ms deadline), and the per-tick work
-(observe + decide + send + log) median / p99 from each run's summary. Beside it, the same episodes
+(observe + decide + send + log) median / p99 from each run's summary, and with the rendered
+estimator the cameras' render time per tick. Beside it, the same episodes
 unpaced (`--realtime=false`): the rate the loop could sustain, the headroom against 30 Hz. The
 artifacts come from `scripts/paper_table.sh` (FRR exported to ONNX, H5 fitted with the H1 given).
 Last line: one JSON object.
@@ -19,12 +20,14 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from cerevla_deploy.control.cli import main as deploy
 
 
 def run(args: argparse.Namespace, realtime: bool, seed: int, max_ticks: int, log_dir: Path) -> dict:
     name = f"{'rt' if realtime else 'free'}_{seed}"
-    argv = ["run", "--robot.type=sim", f"--seed={seed}", f"--perception.config={args.perception}",
+    argv = ["run", "--robot.type=sim", f"--seed={seed}", f"--perception.source={args.perception}",
             f"--mode={args.mode}", "--residual.type=frr", f"--residual.path={args.frr}", f"--h5={args.h5}",
             f"--realtime={'true' if realtime else 'false'}", f"--max_ticks={max_ticks}", f"--log.dir={log_dir}",
             f"--log.name={name}"]
@@ -48,6 +51,9 @@ def totals(runs: list[dict]) -> dict:
         "tick_ms_p99_max": max(r["tick_ms"]["p99"] for r in runs),
         "success": sum(bool(r["success"]) for r in runs),
         "vetoes": sum(r["vetoes"] for r in runs),
+        # the cameras' rendering per tick (rendered perception only): the median of the runs' medians
+        "render_ms_median": (round(float(np.median([r["render_ms"]["p50"] for r in runs])), 3)
+                             if all(r.get("render_ms") for r in runs) else None),
     }
 
 
@@ -55,8 +61,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frr", required=True, help="FRR folder (exported: frr.onnx beside the weights)")
     p.add_argument("--h5", required=True, help="h5.json fitted with the H1 given")
-    p.add_argument("--governor.h1", help="H1 provider (rssm:DIR); default: the H5 artifact's")
-    p.add_argument("--perception.source", default="estimator", help="estimator | error_model:FILE | truth")
+    p.add_argument("--governor.h1", dest="h1", help="H1 provider (rssm:DIR); default: the H5 artifact's")
+    p.add_argument("--perception.source", dest="perception", default="estimator",
+                   help="estimator | error_model:FILE | truth")
     p.add_argument("--mode", default="cerevla")
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--seed", type=int, default=0)
@@ -73,8 +80,10 @@ def main() -> None:
           f"overruns {rt['overruns']} ({100 * rt['overrun_rate']:.2f} %), tick work p50 {rt['tick_ms_p50_median']} ms, "
           f"p99 max {rt['tick_ms_p99_max']} ms")
     print(f"unpaced, same episodes: {fr['effective_hz']} Hz = {fr['effective_hz'] / 30:.2f}x the 30 Hz budget")
-    print(json.dumps({"perception": args.perception, "mode": args.mode, "h1": args.h1, "frr": args.frr,
-                      "realtime": rt, "unpaced": fr, "headroom": round(fr["effective_hz"] / 30, 3)}))
+    print(json.dumps({"hz": rt["effective_hz"], "overrun_rate": rt["overrun_rate"], "tick_p99_ms": rt["tick_ms_p99_max"],
+                      "render_ms_median": rt["render_ms_median"], "perception": args.perception, "mode": args.mode,
+                      "h1": args.h1, "frr": args.frr, "realtime": rt, "unpaced": fr,
+                      "headroom": round(fr["effective_hz"] / 30, 3)}))
 
 
 if __name__ == "__main__":

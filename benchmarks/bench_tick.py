@@ -1,7 +1,7 @@
 """The whole per-tick decision layer on one CPU core: torch eager and the exported graphs side by side.
 
     .venv/bin/python benchmarks/bench_tick.py [--checkpoint FRR_DIR] [--rssm RSSM_DIR] [--episodes 3]
-                                              [--threads 1] [--repeats 2]
+                                              [--threads 1] [--repeats 2] [--json]
 
 Ticks come from twin episodes (`Runner`, mode `frr`, `NoisyExpertResidual`); every recorded tick
 is replayed through the parts below in order, once per backend, interleaved tick by tick so
@@ -193,6 +193,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=100, help="first episode seed")
     ap.add_argument("--repeats", type=int, default=2, help="passes over the recorded ticks (the first warms up)")
     ap.add_argument("--threads", type=int, default=1, help="intra-op threads of torch and onnxruntime")
+    ap.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     episodes = record_ticks(args.episodes, args.seed)
@@ -261,6 +262,7 @@ def main() -> None:
         "total_median_ms": round(o["total"][0], 4), "total_p99_ms": round(o["total"][1], 4),
         "eager_total_median_ms": round(t["total"][0], 4), "eager_total_p99_ms": round(t["total"][1], 4),
         "frr_median_ms": round(o["frr"][0], 4), "h1_median_ms": round(o["h1"][0], 4),
+        "estimator_median_ms": round(o["estimator"][0], 4),
         "eager_frr_median_ms": round(t["frr"][0], 4), "eager_h1_median_ms": round(t["h1"][0], 4),
         "total_cpu_median_ms": round(busy["onnx"]["total"][0], 4), "total_cpu_p99_ms": round(busy["onnx"]["total"][1], 4),
         "eager_total_cpu_median_ms": round(busy["torch"]["total"][0], 4),

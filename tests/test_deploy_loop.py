@@ -292,6 +292,21 @@ def test_frr_residual_checkpoint_on_the_twin(tmp_path, h5_path, frr_checkpoint, 
     assert s["nonfinite"]["native"] == 0 and s["tick_parts_ms"]["residual_ms"] > 0
 
 
+def test_bench_realtime_runs_the_command_it_measures(h5_path, frr_checkpoint, capsys, monkeypatch):
+    """benchmarks/bench_realtime.py end to end at a toy size: its flags reach `cerevla-deploy run`
+    and its last line carries the figures benchmarks/README.md quotes."""
+    import runpy
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["bench_realtime.py", "--frr", str(frr_checkpoint), "--h5", str(h5_path),
+                                      "--perception.source", "truth", "--ticks", "12"])
+    runpy.run_path(str(Path(__file__).parents[1] / "benchmarks" / "bench_realtime.py"), run_name="__main__")
+    s = _last_json(capsys)
+    assert s["perception"] == "truth" and s["realtime"]["ticks"] == 12 and s["unpaced"]["ticks"] == 12
+    assert s["hz"] > 0 and 0 <= s["overrun_rate"] <= 1 and s["tick_p99_ms"] > 0
+    assert s["render_ms_median"] is None  # nothing rendered with the truth source
+
+
 def test_governor_thresholds_file_and_explicit_flags(tmp_path):
     from cerevla_data.config.sections import GovernorSection
     from cerevla_data.errors import InputError

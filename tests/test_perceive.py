@@ -74,14 +74,20 @@ def test_perceive_gives_real_features(dataset, tmp_path, capsys):
     perception = np.stack(frames["perception"].to_numpy())
     assert perception.shape == (106, len(PERCEPTION_NAMES)) and np.isfinite(perception).all()
     env = np.stack(frames["env_state"].to_numpy())
+    # Where the cameras' estimates do not make one place, the orange is unknown (NaN: fail-closed):
+    # here one frame, the orange leaving the opening jaws.
+    seen = np.isfinite(env[:, :3]).all(axis=1)
+    assert seen.sum() >= 104
     np.testing.assert_allclose(env[:, 3:], np.broadcast_to(twin_perception_config(TwinCameras(("front",), *SIZE)).basket_goal, (106, 3)), atol=1e-6)
     assert set(frames["stage"].unique().to_list()) == {0, 1}
     labels = tmp_path / "features.parquet"
     rc, stdout, err = run_cli(["label", str(out), "--features_only", "--out", str(labels), "--json"], capsys)
     assert rc == 0, err
     feats = pl.read_parquet(labels)
-    for col in ("dist_obj_eef", "dist_obj_goal", "stage_onehot_approach", "stage_progress_10"):
-        assert feats[col].null_count() == 0 and np.isfinite(feats[col].to_numpy()).all(), col
+    for col in ("dist_obj_eef", "dist_obj_goal", "stage_progress_10"):  # from the orange's place: unknown where it is
+        assert feats[col].null_count() == 0 and (np.isfinite(feats[col].to_numpy()) == seen).all(), col
+    stage = feats["stage_onehot_approach"]
+    assert stage.null_count() == 0 and np.isfinite(stage.to_numpy()).all()
 
 
 def _twin_config(tmp_path: Path, size=SIZE, cameras=("front", "wrist")) -> Path:

@@ -83,12 +83,29 @@ def test_multisampling_is_each_cameras_own(cams, episode):
     """Instances share the cached render model; one's `samples` must not change another's images."""
     _, log, _ = episode
     state = log["sim_state"][40]
-    before = cams.render(state)["front"]  # the default: 4 samples
-    with TwinCameras(width=W, height=H) as fresh, TwinCameras(width=W, height=H, samples=0) as plain:
-        aliased = plain.render(state)["front"]  # made before `fresh` makes its GL context
+    before = cams.render(state)["front"]  # the default: no multisampling
+    with TwinCameras(width=W, height=H) as fresh, TwinCameras(width=W, height=H, samples=4) as smooth:
+        smoothed = smooth.render(state)["front"]  # made before `fresh` makes its GL context
         np.testing.assert_array_equal(fresh.render(state)["front"], before)
-    edges = np.any(aliased != before, axis=-1)
+    edges = np.any(smoothed != before, axis=-1)
     assert 0 < edges.mean() < 0.1  # only the edges' pixels differ
+
+
+def test_the_coarser_table_grid_barely_changes_the_images(cams, episode):
+    """The table is drawn as a 5 cm grid, not the physics scene's 1 cm (its cost on a CPU renderer);
+    the lighting interpolated over larger quads moves a pixel by a few grey levels at most, and
+    under one on average, in either camera (the wrist camera, near the table, the most)."""
+    from cerevla_data.sim.render.model import RenderModelConfig
+
+    _, log, _ = episode
+    assert cams.model.geom_size[cams.model.geom("table").id, 2] == RenderModelConfig().table_grid_m == 0.05
+    with TwinCameras(width=W, height=H, model_cfg=RenderModelConfig(table_grid_m=0.01)) as fine:
+        assert fine.model.geom_size[fine.model.geom("table").id, 2] == 0.01
+        for state in log["sim_state"][::25]:
+            coarse, detailed = cams.render(state), fine.render(state)
+            for name in cams.cameras:
+                diff = np.abs(coarse[name].astype(int) - detailed[name])
+                assert diff.max() <= 4 and diff.mean() < 1, name
 
 
 def test_calibration_projects_the_orange_onto_its_pixels(cams, episode):

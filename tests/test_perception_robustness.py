@@ -246,6 +246,15 @@ def test_the_tracker_lets_the_orange_move_only_where_something_moves_it(scene):
     assert not tracker.update(at(p), jaws, closed=True).known
     assert tracker.update(at(p), jaws, closed=False).known
     assert tracker.update(at(p), far, closed=True).known  # closed away from it: it is not in them
+    # ... as far from the jaws as the front camera misplaces a lifted orange (past the gate)
+    tracker.reset()
+    assert not tracker.update(at(p), p + [0.06, 0, 0.03], closed=True).known
+    # the wrist camera sees something, but elsewhere: it does not see the orange there
+    tracker.reset()
+    seen = lambda xyz, wrist: OrangeEstimate(np.asarray(xyz, float), 1.0, False, "front", None,  # noqa: E731
+                                             CameraEstimate(np.asarray(wrist, float), 1.0, False, 5000.0))
+    assert not tracker.update(seen(p, p + [0.1, -0.1, 0]), jaws, closed=True).known
+    assert tracker.update(seen(p, p), jaws, closed=True).known  # it sees it there: not in the jaws
 
 
 def test_the_last_place_settles_candidates_that_disagree(scene):
@@ -256,6 +265,9 @@ def test_the_last_place_settles_candidates_that_disagree(scene):
     assert est._one(cand) is None
     np.testing.assert_array_equal(est._one(cand, near=a + 0.002).xyz, a)
     assert est._one(cand, near=np.array([0.0, 0.2, 0.025])) is None  # neither is where the orange was
+    held = [CameraEstimate(b, 1.0, False, 900.0), CameraEstimate(a, 1.0, True, 800.0)]
+    for near in (None, b):  # the one at the grasp point is held, whatever the last place says
+        np.testing.assert_array_equal(est._one(held, near=near).xyz, a)
     per_cam = {"front": CameraEstimate(b, 1.0, False, 900.0), "wrist": CameraEstimate(a, 1.0, False, 5000.0)}
     grasp = np.array([0.0, 0.3, 0.2])
     assert not est.combine(per_cam, grasp).known

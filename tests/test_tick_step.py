@@ -3,6 +3,7 @@ and the same seed and mode executing the same actions in `cerevla-eval` and `cer
 
 from __future__ import annotations
 
+import json
 import math
 from types import SimpleNamespace
 
@@ -205,6 +206,9 @@ def test_eval_and_deploy_execute_the_same_actions(tmp_path, h5_path, peer_models
         argv.append(f"--h5={h5_path}")
     assert main(argv) == 0
     capsys.readouterr()
+    render = json.loads((tmp_path / "run.summary.json").read_text())["render_ms"]  # the cameras' time, if rendered
+    assert (render is not None) == (perception == "estimator")
+    assert render is None or 0 < render["p50"] <= render["p99"]
     ticks = read_ticks(tmp_path / "run.mcap")
     sent = np.array([t["a_exec"] for t in ticks])
     np.testing.assert_array_equal(sent, ref.log.arrays()["action"])

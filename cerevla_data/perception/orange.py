@@ -194,11 +194,15 @@ class OrangeEstimator:
     def _one(self, found: list[CameraEstimate], near: np.ndarray | None = None) -> CameraEstimate | None:
         """The orange among a camera's candidates: pieces of one orange (an occluder splits it)
         agree, the largest places it and together they show what they show (their confidences
-        add up); two that disagree are two things, and neither is trusted unless the ones at
-        `near` (the orange's last place) agree."""
+        add up); two that disagree are two things, and neither is trusted unless one is at the
+        grasp point (held) or the ones at `near` (the orange's last place) agree."""
         apart = DISAGREE * self.config.orange_radius
-        if near is not None and found and max(np.linalg.norm(e.xyz - found[0].xyz) for e in found) > apart:
-            found = [e for e in found if np.linalg.norm(e.xyz - near) <= apart]
+        if found and max(np.linalg.norm(e.xyz - found[0].xyz) for e in found) > apart:
+            held = [e for e in found if e.at_grasp]
+            # The one at the grasp point, jaws closed, is the held orange, wherever it was last
+            # seen (a last place gone wrong must not hide it); else the one at `near`.
+            found = held[:1] if held else found if near is None else [
+                e for e in found if np.linalg.norm(e.xyz - near) <= apart]
         if not found:
             return None
         best = found[0]

@@ -12,10 +12,11 @@ what could have moved it since. Per tick, an estimate that is not held is the or
 - otherwise it is something else, and the estimate is unknown (NaN: fail-closed), unless one
   place outside the gate persists: the orange was moved while unseen, or the first sighting was
   wrong (`confirm` such sightings, none at the last place between them).
-Before all that, an estimate that is not held but lies at the jaws while they are closed and the
-wrist camera (the judge of held) sees nothing is unknown: an orange-coloured thing behind a held
-orange merges with it in the wrist view, and the front camera takes the lifted orange for one
-resting below it.
+Before all that, an estimate that is not held but lies at the jaws (within the few radii the
+front camera misplaces a lifted orange by) while they are closed, and
+that the wrist camera (the judge of held) does not see there, is unknown: an orange-coloured
+thing behind a held orange merges with it in the wrist view or is all the wrist camera shows,
+and the front camera takes the lifted orange for one resting below it.
 The last place is also the estimator's hint: of two candidates that disagree (in one camera, or
 between the cameras) the one at the last place is the orange. An unknown estimate keeps the
 cameras' own estimates, which the calibration monitor compares.
@@ -28,7 +29,7 @@ from typing import Mapping
 
 import numpy as np
 
-from cerevla_data.perception.orange import OrangeEstimate, OrangeEstimator
+from cerevla_data.perception.orange import DISAGREE_CAMERAS, OrangeEstimate, OrangeEstimator
 
 # The gate's radius in orange radii: estimator noise is a few mm, a roll a centimetre a tick, and
 # the jaws push the orange's centre no farther than about its diameter from the grasp point.
@@ -44,6 +45,8 @@ class OrangeTracker:
         self.estimator, self.confirm = estimator, confirm
         cfg = estimator.config
         self.gate = GATE_RADII * cfg.orange_radius
+        # how far from the jaws the front camera puts a lifted orange it takes for a resting one
+        self.jaws = DISAGREE_CAMERAS * cfg.orange_radius
         self._wrist = "wrist" in cfg.cameras
         self._rest_top = max(cfg.table_z, cfg.basket_goal[2] - cfg.orange_radius) + cfg.radius_range[1] + AIR
         self._pending: deque = deque(maxlen=confirm)
@@ -64,9 +67,11 @@ class OrangeTracker:
         jaws are in the range they hold the orange in."""
         if not e.known:
             return e
-        if closed and self._wrist and e.wrist is None and not e.held and np.linalg.norm(e.xyz - grasp) <= self.gate:
-            # Jaws closed, the wrist camera (the judge of held) blind: the orange may be held, and
-            # the front camera takes a lifted orange it sees in part for one resting below it.
+        if closed and self._wrist and not e.held and np.linalg.norm(e.xyz - grasp) <= self.jaws and (
+                e.wrist is None or np.linalg.norm(e.wrist.xyz - e.xyz) > self.gate):
+            # Jaws closed and the wrist camera (the judge of held) does not see it there (it sees
+            # nothing, or something elsewhere): the orange may be held, and the front camera
+            # takes a lifted orange it sees in part for one resting below it.
             return self._unknown(e)
         if self._continues(e.xyz, grasp) or e.held:
             return self._accept(e)

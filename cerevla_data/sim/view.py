@@ -17,6 +17,8 @@ The twin's true observation rides along in `RobotObs.sim` for the expert and nam
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from cerevla_data.errors import InputError
@@ -69,6 +71,7 @@ class TwinView:
             raise ValueError(f"perception source {kind} sees the twin's cameras: give the twin")
         self.twin, self.source, self.image_size = twin, source, tuple(image_size)
         self._cameras = self._estimator = self._tracker = self._monitor = self._model = None
+        self.render_ms: list[float] = []  # wall ms per rendered tick (both cameras), `estimator` only
         if kind == ERROR_MODEL:
             self._model = ErrorModelView(twin, path)
 
@@ -101,7 +104,9 @@ class TwinView:
             self._estimator = OrangeEstimator(twin_perception_config(self._cameras, self.twin.task.scene))
             self._tracker = OrangeTracker(self._estimator)
             self._monitor = CalibrationMonitor(self._estimator.config)  # as on the real arm: fail-closed
+        t = time.perf_counter()
         images = self._cameras.render(self.twin.physics.data)
+        self.render_ms.append((time.perf_counter() - t) * 1e3)
         est, notice = self._monitor.checked(self._tracker.estimate(images, o.joints))
         return perceived(o, self._estimator, est, images, notice)
 

@@ -121,6 +121,12 @@ def _pctl(values, q) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
 
 
+def _render_ms(robot) -> dict | None:
+    """Median / p99 of the twin's camera rendering per tick, where the robot renders (sim, estimator)."""
+    ms = getattr(robot, "render_ms", None)
+    return {"p50": _pctl(ms, 50), "p99": _pctl(ms, 99)} if ms else None
+
+
 def _one_line(err: BaseException) -> str:
     return " ".join(f"{type(err).__name__}: {err}".split())
 
@@ -382,6 +388,7 @@ class ControlLoop:
             "tick_ms": {"mean": round(float(np.mean(work)), 4) if work else None,
                         "p50": _pctl(work, 50), "p99": _pctl(work, 99), "max": max(work) if work else None},
             "tick_parts_ms": {k: round(float(np.mean(v)), 4) for k, v in self.parts.items() if v},
+            "render_ms": _render_ms(self.robot),
             "nonfinite": {"nominal": counts["nonfinite_nominal"], "native": counts["nonfinite_native"]},
             "evaluator_errors": counts["evaluator_errors"],
             "safety": dict(self.step.safety.counts),

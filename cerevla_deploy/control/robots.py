@@ -78,6 +78,11 @@ class SimRobot(Robot):
     def get_observation(self) -> RobotObs:
         return self.view(self._obs)
 
+    @property
+    def render_ms(self) -> list[float]:
+        """Wall ms per tick spent rendering the cameras (empty unless perception renders them)."""
+        return self.view.render_ms
+
     def send_action(self, goal: np.ndarray) -> np.ndarray:
         goal = np.asarray(goal, dtype=np.float64)
         self._obs = self.twin.step(goal)

@@ -38,7 +38,9 @@ class TwinCameras:
     height: int = 480
     scene: SceneConfig = field(default_factory=SceneConfig)
     model_cfg: RenderModelConfig = field(default_factory=RenderModelConfig)
-    samples: int = 4  # multisampling of the offscreen buffer (MuJoCo's `offsamples`)
+    # Multisampling of the offscreen buffer (MuJoCo's `offsamples`, 4 by default there): over half
+    # the render cost on Mesa's CPU renderer, and the estimator is no less accurate without it.
+    samples: int = 0
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
@@ -169,6 +171,9 @@ class BoardCameras(TwinCameras):
     """TwinCameras with a printed calibration board that `place_board` poses (tests, benchmarks)."""
 
     board: object = None  # a cerevla_data.perception.board.BoardConfig
+    # Calibration views are stills, off the tick path: smooth edges keep the corners' sub-pixel
+    # refinement as accurate as before (without: 2.11 mm against 1.62 mm, `bench_perception.py`).
+    samples: int = 4
 
     def _build_model(self) -> mujoco.MjModel:
         image = self.board.image()

@@ -7,7 +7,8 @@ and actuators, hence the same qpos and mjSTATE_INTEGRATION layout), then for dra
   that stop quadric decimation) and decimated with `fast-simplification`; the collision copies
   of the meshes are dropped (rendering never needs contacts);
 - a front camera looking at the workspace and a wrist camera on the gripper body;
-- a wood-grain table texture, matte materials, soft lighting, shadows off.
+- a wood-grain table texture, matte materials, soft lighting, shadows off;
+- the table drawn as a coarser grid (see `RenderModelConfig.table_grid_m`).
 Compiled models are cached as MJB under the project's cache folder, keyed like the physics one.
 """
 
@@ -46,6 +47,12 @@ class RenderModelConfig:
     decimate: bool = True
     target_fraction: float = 0.05  # triangles kept per arm mesh
     weld_m: float = 0.0005  # vertex weld grid before decimation
+    # MuJoCo draws a plane as a grid of quads at its third size (the physics scene's 1 cm: 40,000
+    # quads for the 2 m table). On Mesa's CPU renderer that grid was the front camera's largest
+    # cost. At 5 cm the lighting, interpolated over larger quads, moves a pixel by 4 grey levels at
+    # most (the wrist camera near the table; under 1 on average) and the estimator's error not at
+    # all (benchmarks/README.md).
+    table_grid_m: float = 0.05
 
 
 def look_at(pos: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -124,7 +131,7 @@ def _wood(size: int) -> np.ndarray:
     return (rgb * 255).astype(np.uint8)
 
 
-def _looks(spec: mujoco.MjSpec) -> None:
+def _looks(spec: mujoco.MjSpec, cfg: RenderModelConfig) -> None:
     tex = spec.add_texture(name="table_wood", type=mujoco.mjtTexture.mjTEXTURE_2D, width=TABLE_TEXTURE_SIZE,
                            height=TABLE_TEXTURE_SIZE, nchannel=3)
     tex.data = _wood(TABLE_TEXTURE_SIZE).tobytes()
@@ -132,6 +139,7 @@ def _looks(spec: mujoco.MjSpec) -> None:
     mat = spec.add_material(name="table_wood", rgba=table.rgba, texrepeat=[8, 8], specular=0.1, shininess=0.1)
     mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "table_wood"
     table.material = "table_wood"
+    table.size = [*table.size[:2], cfg.table_grid_m]
     orange = spec.geom("orange")
     orange.group = ORANGE_GROUP
     spec.add_material(name="orange_skin", rgba=orange.rgba, specular=0.25, shininess=0.2)
@@ -166,7 +174,7 @@ def _cameras(spec: mujoco.MjSpec) -> None:
 def render_spec(scene: SceneConfig, cfg: RenderModelConfig) -> mujoco.MjSpec:
     spec = build_spec(scene)
     _light_meshes(spec, build_model(scene), cfg)
-    _looks(spec)
+    _looks(spec, cfg)
     _cameras(spec)
     return spec
 
