@@ -15,7 +15,7 @@ from cerevla_data.perception.orange import PERCEPTION_NAMES, OrangeEstimator
 from cerevla_data.perception.twin import twin_perception_config
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.render import TwinCameras
-from cerevla_data.sim.render.model import build_render_model
+from cerevla_data.sim.render.model import RenderModelConfig, build_render_model
 from cerevla_data.sim.scene import SceneConfig, build_model
 from cerevla_data.sim.tasks.base import APPROACH, PLACE
 from cerevla_data.sim.twin import Twin
@@ -95,8 +95,6 @@ def test_the_coarser_table_grid_barely_changes_the_images(cams, episode):
     """The table is drawn as a 5 cm grid, not the physics scene's 1 cm (its cost on a CPU renderer);
     the lighting interpolated over larger quads moves a pixel by a few grey levels at most, and
     under one on average, in either camera (the wrist camera, near the table, the most)."""
-    from cerevla_data.sim.render.model import RenderModelConfig
-
     _, log, _ = episode
     assert cams.model.geom_size[cams.model.geom("table").id, 2] == RenderModelConfig().table_grid_m == 0.05
     with TwinCameras(width=W, height=H, model_cfg=RenderModelConfig(table_grid_m=0.01)) as fine:

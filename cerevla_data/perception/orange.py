@@ -199,10 +199,10 @@ class OrangeEstimator:
         apart = DISAGREE * self.config.orange_radius
         if found and max(np.linalg.norm(e.xyz - found[0].xyz) for e in found) > apart:
             held = [e for e in found if e.at_grasp]
-            # The one at the grasp point, jaws closed, is the held orange, wherever it was last
-            # seen (a last place gone wrong must not hide it); else the one at `near`.
-            found = held[:1] if held else found if near is None else [
-                e for e in found if np.linalg.norm(e.xyz - near) <= apart]
+            if held:  # jaws closed: the held orange, wherever it was last seen (a wrong `near` must not hide it)
+                found = held[:1]
+            elif near is not None:
+                found = [e for e in found if np.linalg.norm(e.xyz - near) <= apart]
         if not found:
             return None
         best = found[0]

@@ -71,13 +71,14 @@ class TwinView:
             raise ValueError(f"perception source {kind} sees the twin's cameras: give the twin")
         self.twin, self.source, self.image_size = twin, source, tuple(image_size)
         self._cameras = self._estimator = self._tracker = self._monitor = self._model = None
-        self.render_ms: list[float] = []  # wall ms per rendered tick (both cameras), `estimator` only
+        self.render_ms: list[float] = []  # wall ms per rendered tick of this episode (`estimator` only)
         if kind == ERROR_MODEL:
             self._model = ErrorModelView(twin, path)
 
     def reset(self, seed: int) -> None:
         """Start an episode: the error model's per-episode seed, the tracker's last place and the
         calibration monitor's sightings (an episode's estimates do not depend on the one before)."""
+        self.render_ms.clear()
         if self._model is not None:
             self._model.reset(seed)
         if self._monitor is not None:
