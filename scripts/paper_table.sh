@@ -21,6 +21,8 @@
 #   9. STANDIN=1: the same seeds with the privileged stand-in residual, a labelled ablation (report_standin/);
 #      ANCHORS=1: cerevla at the last round's anchors' own thresholds, before the closed-loop choice
 #      (report_anchors/: what the tune stage changed); GEOMETRIC=0 leaves out stage 6 and its row
+#  10. RENDERED=1: the core rows (RENDERED_MODES) again on the same seeds with the rendered estimator itself
+#      in the loop in place of its error model (report_rendered/; per-mode agreement under "rendered")
 #
 # Every stage's seeds are disjoint, printed, and recorded in its artifacts (a stage handed overlapping
 # seeds refuses). The last stdout line is the evaluation's JSON summary (`cerevla-eval --json`), with
@@ -45,11 +47,11 @@ done
 # (N_EVAL=100 scripts/paper_table.sh ...), and the summary records what ran.
 if [ "$QUICK" = 1 ]; then
   defaults=(N_EM=3 N_TRAIN=10 N_RSSM=3 N_SRC=6 N_THR=4 N_TUNE=3 N_LOCAL=3 N_EVAL=8 FRR_STEPS=300 RSSM_STEPS=150
-            PEER_STEPS=300 ROUNDS=0 TUNE_EVERY_ROUND=0 FOLDS=0 WORKERS=2 STANDIN=0 ANCHORS=0 GEOMETRIC=1)
+            PEER_STEPS=300 ROUNDS=0 TUNE_EVERY_ROUND=0 FOLDS=0 WORKERS=2 STANDIN=0 ANCHORS=0 GEOMETRIC=1 RENDERED=0)
 else
   defaults=(N_EM=8 N_TRAIN=120 N_RSSM=40 N_SRC=50 N_THR=20 N_TUNE=40 N_LOCAL=20 N_EVAL=200 FRR_STEPS=2000
             RSSM_STEPS=1500 PEER_STEPS=1500 ROUNDS=1 TUNE_EVERY_ROUND=0 FOLDS=5 WORKERS=2 STANDIN=0 ANCHORS=0
-            GEOMETRIC=1)
+            GEOMETRIC=1 RENDERED=0)
 fi
 for kv in "${defaults[@]}"; do
   name=${kv%%=*}
@@ -177,12 +179,16 @@ fi
 cerevla-eval --modes "$MODES" "${FRR[@]}" --h5 "$H5" --governor.thresholds "$THR" --labels "$OUT/local_labels.parquet" \
   --vla_corrector.dynamics "$OUT/dynamics" --future_rtc.handoff "$OUT/handoff" \
   "${EVAL[@]}" --out "$OUT/report" --json > "$OUT/summary_main.json" || { log "failed: evaluation"; exit 1; }
+if [ "$RENDERED" = 1 ]; then  # 10. the same models and seeds with the estimator on the rendered cameras
+  q cerevla-eval --modes "${RENDERED_MODES:-base,frr,frr_mod,cerevla}" "${FRR[@]}" --h5 "$H5" --governor.thresholds "$THR" \
+    --episodes "$N_EVAL" --seed "$S_EVAL" --perception.source estimator "${RUN_ON[@]}" --resume --out "$OUT/report_rendered"
+fi
 log "report: $OUT/report/report.md (H1 geometric: $OUT/report_h1_geometric/report.md)"
 python - "$OUT" "$last" "${THRESHOLDS[@]}" <<'PY' > "$OUT/summary.json"
 # The evaluation's summary, with the H1-geometric row and what each label round changed beside it.
 import json, os, sys
 import polars as pl
-from cerevla_deploy.evaluation.report import governor_tests
+from cerevla_deploy.evaluation.report import governor_tests, source_agreement
 from cerevla_models.metrics import paired_test
 out, last, thresholds = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def summary(name):
@@ -210,6 +216,10 @@ for r in range(last + 1):
                  "governor": json.loads(open(thresholds[r]).read())["governor"],
                  "cerevla_vs_frr_mod": t}
 main["rounds"] = rounds
+if os.path.exists(f"{out}/report_rendered/episodes.parquet"):  # the rendered estimator against its stand-in, seed by seed
+    rendered = pl.read_parquet(f"{out}/report_rendered/episodes.parquet")
+    main["rendered"] = {"by_mode": source_agreement(episodes, rendered),
+                        "governors": governor_tests(rendered, rendered["mode"].unique().to_list())}
 print(json.dumps(main, sort_keys=True))
 PY
 tail -n 1 "$OUT/summary.json"

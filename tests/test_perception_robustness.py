@@ -132,6 +132,34 @@ def test_an_orange_sized_ball_is_told_apart_by_where_the_orange_was(scene):
     cams.reset_perturbations()
 
 
+def test_a_first_sighting_beside_an_unsettled_lookalike_waits(scene):
+    """With an orange-sized ball in view from the start, the frame says it saw two things, and a
+    tracker with nothing known yet takes neither until a frame shows one alone."""
+    twin, cams = scene
+    est = OrangeEstimator(twin_perception_config(cams))
+    tracker = OrangeTracker(est)
+    cams.reset_perturbations()
+    orange = np.array([0.2, 0.02, 0.025])
+    _put_orange(twin, orange)
+    joints = twin.units.from_radians(twin.physics.data.qpos[twin.physics.qpos_ids])
+    clear = est.estimate(cams.render(twin.physics.data), joints)
+    assert clear.known and not clear.ambiguous
+    cams.place_lookalike(2, np.array([0.27, -0.1, 0.025]))
+    images = cams.render(twin.physics.data)
+    alone = est.estimate(images, joints)
+    assert alone.ambiguous
+    assert not tracker.estimate(images, joints).known and tracker.last is None
+    cams.reset_perturbations()  # the ball gone: the orange alone
+    tracked = tracker.estimate(cams.render(twin.physics.data), joints)
+    assert np.linalg.norm(tracked.xyz - orange) < 0.003
+    # an ambiguous estimate that still names a place is held off only while nothing is known
+    tracker.reset()
+    guess = OrangeEstimate(orange.copy(), 1.0, False, "wrist", ambiguous=True)
+    assert not tracker.update(guess, np.array([0.0, 0.3, 0.2])).known
+    tracker.update(OrangeEstimate(orange.copy(), 1.0, False, "wrist"), np.array([0.0, 0.3, 0.2]))
+    assert tracker.update(guess, np.array([0.0, 0.3, 0.2])).known
+
+
 def test_a_bigger_orange_is_measured_not_assumed(scene):
     twin, cams = scene
     est = OrangeEstimator(twin_perception_config(PerturbedCameras(("front",), W, H)))

@@ -6,7 +6,7 @@ import numpy as np
 import polars as pl
 
 from cerevla_deploy.evaluation.evaluate import EPISODE_SCHEMA
-from cerevla_deploy.evaluation.report import paired_table, write_plots, write_report
+from cerevla_deploy.evaluation.report import paired_table, source_agreement, write_plots, write_report
 
 
 def _episodes(modes: dict[str, list[bool]]) -> pl.DataFrame:
@@ -82,3 +82,15 @@ def test_a_row_on_its_own_schedule_is_paired_with_base_at_that_schedule(tmp_path
     write_report(tmp_path, "so101_orange_basket", ep.filter(pl.col("mode").is_in(three)), three, [], None, "H5")
     text = (tmp_path / "report.md").read_text()
     assert "paired with base at that R" in text and "same delay" not in text
+
+
+def test_source_agreement_pairs_the_two_perception_runs_seed_by_seed():
+    stand_in = _episodes({"base": [True, False, True, True], "cerevla": [True, True, False, False]})
+    # the rendered run misses seed 3 of cerevla (unfinished): only the seeds both ran are compared
+    rendered = _episodes({"base": [True, True, True, False], "cerevla": [True, True, True]})
+    out = source_agreement(stand_in, rendered)
+    assert out["base"]["n"] == 4 and out["base"]["agreement"] == 50.0
+    assert out["base"]["stand_in_success"] == 75.0 and out["base"]["rendered_success"] == 75.0
+    assert out["base"]["rendered_vs_stand_in"]["n01"] == 1 and out["base"]["rendered_vs_stand_in"]["n10"] == 1
+    assert out["cerevla"]["n"] == 3 and np.isclose(out["cerevla"]["agreement"], 200 / 3)
+    assert out["cerevla"]["rendered_vs_stand_in"]["net"] > 0

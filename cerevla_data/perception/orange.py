@@ -98,6 +98,10 @@ class OrangeEstimate:
     source: str  # "front", "wrist", "grasp" or "none"
     front: CameraEstimate | None = None
     wrist: CameraEstimate | None = None
+    # Two things were seen and neither settled (two candidates of one camera, or the cameras apart):
+    # either may be the orange, so a first sighting in such a frame is a guess (`OrangeTracker`
+    # waits for a clear one).
+    ambiguous: bool = False
 
     @classmethod
     def unknown(cls) -> "OrangeEstimate":
@@ -168,8 +172,8 @@ class OrangeEstimator:
         joints = np.asarray(joints, np.float64)
         if joints.shape != (6,) or not np.all(np.isfinite(joints)):
             raise InputError(None, f"joints must be 6 finite follower positions, got shape {joints.shape}")
-        per_cam, grasp = self.camera_estimates(self.blobs(images), joints, near)
-        return self.combine(per_cam, grasp, near=near), grasp
+        per_cam, grasp, ambiguous = self.camera_estimates(self.blobs(images), joints, near)
+        return self.combine(per_cam, grasp, near=near, ambiguous=ambiguous), grasp
 
     def blobs(self, images: Mapping[str, np.ndarray]) -> dict[str, tuple[Blob, ...]]:
         """Each calibrated camera's round orange-coloured blobs, largest first (none: no orange
@@ -178,18 +182,26 @@ class OrangeEstimator:
         return {name: self._blobs(frames[name], calib) for name, calib in self.config.cameras.items()}
 
     def camera_estimates(self, blobs: Mapping[str, tuple[Blob, ...]], joints: np.ndarray,
-                         near: np.ndarray | None = None) -> tuple[dict[str, CameraEstimate | None], np.ndarray]:
+                         near: np.ndarray | None = None) -> tuple[dict[str, CameraEstimate | None], np.ndarray, tuple[str, ...]]:
         """Each camera's estimate from its candidate blobs (None: no orange, or two that disagree
-        and neither is `near`, the orange's last place), and the point where a held orange's
-        centre is: the steps after segmentation (the error model feeds it ray-cast blobs)."""
+        and neither is `near`, the orange's last place), the point where a held orange's centre
+        is, and the cameras whose candidates disagreed unsettled: the steps after segmentation
+        (the error model feeds it ray-cast blobs)."""
         grasp, gripper = self._forward(joints)
         closed = self.closed(joints)
         per_cam: dict[str, CameraEstimate | None] = {}
+        ambiguous = []
         for name, calib in self.config.cameras.items():
             pose = calib.pose if calib.parent == "base" else gripper.compose(calib.pose)
             found = [e for b in blobs.get(name, ()) if (e := self._camera_estimate(b, calib, pose, grasp if closed else None))]
             per_cam[name] = self._one(found, near)
-        return per_cam, grasp
+            if per_cam[name] is None and self._apart(found):
+                ambiguous.append(name)
+        return per_cam, grasp, tuple(ambiguous)
+
+    def _apart(self, found: list[CameraEstimate]) -> bool:
+        """Candidates of one camera that lie too far apart to be pieces of one orange."""
+        return bool(found) and max(np.linalg.norm(e.xyz - found[0].xyz) for e in found) > DISAGREE * self.config.orange_radius
 
     def _one(self, found: list[CameraEstimate], near: np.ndarray | None = None) -> CameraEstimate | None:
         """The orange among a camera's candidates: pieces of one orange (an occluder splits it)
@@ -197,7 +209,7 @@ class OrangeEstimator:
         add up); two that disagree are two things, and neither is trusted unless one is at the
         grasp point (held) or the ones at `near` (the orange's last place) agree."""
         apart = DISAGREE * self.config.orange_radius
-        if found and max(np.linalg.norm(e.xyz - found[0].xyz) for e in found) > apart:
+        if self._apart(found):
             held = [e for e in found if e.at_grasp]
             if held:  # jaws closed: the held orange, wherever it was last seen (a wrong `near` must not hide it)
                 found = held[:1]
@@ -221,9 +233,11 @@ class OrangeEstimator:
         return bool(lo <= joints[5] <= hi)
 
     def combine(self, per_cam: Mapping[str, CameraEstimate | None], grasp: np.ndarray,
-                near: np.ndarray | None = None) -> OrangeEstimate:
+                near: np.ndarray | None = None, ambiguous: tuple[str, ...] = ()) -> OrangeEstimate:
         """One estimate from the cameras': held when one sees the orange at the grasp point; of two
-        that disagree, the one at `near` (the orange's last place), if one is."""
+        that disagree, the one at `near` (the orange's last place), if one is. `ambiguous`: the
+        cameras that saw two things (`camera_estimates`); the estimate says so."""
+        unsettled = bool(ambiguous)
         seen = {n: e for n, e in per_cam.items() if e is not None}
         # An open jaw in front of the orange puts it at the front camera's grasp pixel; only the
         # wrist camera, which looks along the jaws, tells held from occluded.
@@ -233,7 +247,7 @@ class OrangeEstimator:
             per_cam = {n: e if e is None else CameraEstimate(grasp.copy(), e.confidence, True, e.pixels)
                        for n, e in per_cam.items()}
             conf = max(e.confidence for e in seen.values() if e.at_grasp)
-            return OrangeEstimate(grasp.copy(), conf, True, "grasp", per_cam.get("front"), per_cam.get("wrist"))
+            return OrangeEstimate(grasp.copy(), conf, True, "grasp", per_cam.get("front"), per_cam.get("wrist"), unsettled)
         front, wrist = per_cam.get("front"), per_cam.get("wrist")
         # At the grasp pixel, and not held: behind the jaw, or held where the wrist camera lost it;
         # either way it is at no place a camera can tell.
@@ -244,13 +258,13 @@ class OrangeEstimator:
             at = {n: e for n, e in seen.items() if np.linalg.norm(e.xyz - near) <= DISAGREE * self.config.orange_radius}
             seen, apart = (at, False) if len(at) == 1 else (seen, True)
         if not seen or apart:
-            return OrangeEstimate(np.full(3, np.nan), 0.0, False, "none", front, wrist)
+            return OrangeEstimate(np.full(3, np.nan), 0.0, False, "none", front, wrist, unsettled or apart)
         # Of the whole views (occlusion and the image border shift a blob's centre), the one with
         # the most pixels (the closest camera); else the most complete view.
         whole = [n for n, e in seen.items() if e.confidence >= WHOLE]
         name = max(whole, key=lambda n: seen[n].pixels) if whole else max(seen, key=lambda n: seen[n].confidence)
         best = seen[name]
-        return OrangeEstimate(best.xyz.copy(), best.confidence, False, name, front, wrist)
+        return OrangeEstimate(best.xyz.copy(), best.confidence, False, name, front, wrist, unsettled)
 
     def stage(self, estimate: OrangeEstimate) -> int:
         """The perceived stage (as the task's `stage`): place once held or in the basket."""

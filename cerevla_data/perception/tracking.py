@@ -3,7 +3,9 @@
 The estimator judges one frame, and on one frame an orange-coloured ball of the orange's size is
 the orange. Over a run it is not: `OrangeTracker` remembers where the orange was last seen and
 what could have moved it since. Per tick, an estimate that is not held is the orange when
-- nothing is known yet (the first sighting);
+- nothing is known yet (the first sighting), and no camera saw two things it could not settle
+  (`OrangeEstimate.ambiguous`: with a look-alike in view from the start, either may be the
+  orange, and the hint would keep a wrong guess until the scene changes);
 - it lies within `gate` of the last place (noise, a roll), or of the grasp point (the arm pushed
   it there);
 - it falls: last held, it is in the air below where it was held or below the jaws (within
@@ -67,6 +69,8 @@ class OrangeTracker:
         jaws are in the range they hold the orange in."""
         if not e.known:
             return e
+        if self.last is None and e.ambiguous and not e.held:
+            return self._unknown(e)  # a first sighting beside an unsettled second thing is a guess
         if closed and self._wrist and not e.held and np.linalg.norm(e.xyz - grasp) <= self.jaws and (
                 e.wrist is None or np.linalg.norm(e.wrist.xyz - e.xyz) > self.gate):
             # Jaws closed and the wrist camera (the judge of held) does not see it there (it sees

@@ -73,7 +73,7 @@ class RecordingView:
     def __call__(self, o: Observation) -> RobotObs:
         est = self.estimator
         images = self.cameras.render(self.twin.physics.data)
-        rendered, grasp = est.camera_estimates(est.blobs(images), o.joints)
+        rendered, grasp, _ = est.camera_estimates(est.blobs(images), o.joints)
         views, emulated, _ = self.emulation(o, posed=True)
         r, e = est.combine(rendered, grasp), est.combine(emulated, grasp)
         row = {"tick": self.twin.tick, "place": PLACES.index(place(self.twin, o)), "truth": o.env_state[:3].tolist(),

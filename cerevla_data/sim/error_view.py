@@ -56,7 +56,7 @@ class Emulation:
         if not posed:
             self.cameras.set_state(self.twin.physics.data)
         views = self.caster.views(self.cameras.data)
-        per_cam, grasp = self.estimator.camera_estimates(
+        per_cam, grasp, _ = self.estimator.camera_estimates(  # one blob a camera: never ambiguous
             {n: () if v.blob is None else (v.blob,) for n, v in views.items()}, o.joints)
         return views, per_cam, grasp
 

@@ -92,6 +92,22 @@ def governor_tests(episodes: pl.DataFrame, modes: list[str]) -> dict[str, dict]:
     return tests
 
 
+def source_agreement(stand_in: pl.DataFrame, rendered: pl.DataFrame) -> dict[str, dict]:
+    """Per mode, the same seeds run under two perception sources (the error-model stand-in and the
+    rendered estimator): each one's success %, the share of seeds whose outcome agreed, and the
+    rendered run paired against the stand-in (McNemar p, bootstrap interval of the Net)."""
+    out = {}
+    for mode in rendered.get_column("mode").unique(maintain_order=True).to_list():
+        a, b = (ep.filter(pl.col("mode") == mode) for ep in (stand_in, rendered))
+        both = a.select("seed", pl.col("success").alias("a")).join(b.select("seed", pl.col("success").alias("b")), on="seed")
+        if both.height == 0:
+            continue
+        out[mode] = {"n": both.height, "stand_in_success": 100 * both["a"].mean(), "rendered_success": 100 * both["b"].mean(),
+                     "agreement": 100 * (both["a"] == both["b"]).mean(),
+                     "rendered_vs_stand_in": paired_test(a.join(both.select("seed"), on="seed"), b, "stand_in").as_dict()}
+    return out
+
+
 def common_success(episodes: pl.DataFrame, modes: tuple[str, ...]) -> list[int]:
     """Seeds on which every mode of `modes` succeeded (the paper's common-success subset)."""
     ok = episodes.filter(pl.col("mode").is_in(modes) & pl.col("success"))
