@@ -132,3 +132,19 @@ def test_choose_thresholds_needs_both_classes():
     label, q1, qK, log_cf = _anchors()
     with pytest.raises(ValueError, match="beneficial and harmful"):
         choose_thresholds(np.where(label == -1, 0, label), q1, qK, log_cf)
+
+
+@pytest.mark.parametrize("row", ["cerevla", "h1_only", "h5_only"])
+def test_choose_thresholds_reads_non_finite_evidence_as_the_governor_does(row):
+    """Anchors whose object was unseen carry NaN evidence: the choice stays finite and its
+    reported metrics are what the governor (which vetoes on such evidence) does with it."""
+    from cerevla_data.runtime.modes import MODES
+
+    gates = MODES[row].gates
+    label, q1, qK, log_cf = _anchors()
+    q1[::41], qK[::37], log_cf[::43] = np.nan, np.nan, np.nan
+    choice = choose_thresholds(label, q1, qK, log_cf, min_br=0.9, points=6, gates=gates)
+    c = choice.config
+    assert not any(math.isnan(v) for v in (c.tau1, c.tauK, c.delta))
+    assert choice.metrics == local_decision_metrics(label, veto_mask(c, q1, qK, np.exp(log_cf), gates=gates))
+    assert choice.metrics.br >= 0.9

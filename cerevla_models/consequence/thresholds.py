@@ -5,7 +5,8 @@ ties broken by veto precision, then BR. Candidates are quantiles of each evidenc
 the non-neutral anchors. A term the row applies (its `gates`) is searched over its quantiles
 only, never its open value (tau = +inf, delta = 0): a row whose chosen threshold passed every
 tick would be another row under its name. A term the row leaves out is fixed open. The lowest
-quantile vetoes nothing, so a feasible answer (BR = 1) always exists.
+quantile vetoes nothing but the anchors whose evidence is non-finite (the object unseen: the
+governor vetoes on them, and so does the count here), so a feasible answer (the best BR) always exists.
 
 Besides the best point, `choose_thresholds` returns the best point at a few stricter BR floors
 (`CANDIDATE_FLOORS` of the way from min_br to 1): the candidates a short closed-loop run
@@ -49,7 +50,11 @@ class ThresholdChoice:
 
 
 def _grid(values: np.ndarray, points: int) -> np.ndarray:
-    return np.unique(np.quantile(values, np.linspace(0.0, 1.0, points)))
+    """Quantiles of the finite values (a non-finite one is read as the veto's side, `veto_mask`)."""
+    finite = values[np.isfinite(values)]
+    if not finite.size:
+        raise ValueError("threshold choice needs anchors with finite evidence")
+    return np.unique(np.quantile(finite, np.linspace(0.0, 1.0, points)))
 
 
 def choose_thresholds(
@@ -76,8 +81,10 @@ def choose_thresholds(
     t1 = _grid(q1, points) if H1 in gates else np.array([np.inf])
     tk = _grid(qK, points) if H5 in gates else np.array([np.inf])
     td = _grid(lc, points) if CF in gates else np.array([-np.inf])
-    gate1, gatek = q1[:, None] < t1, qK[:, None] < tk
-    gated = (lc[:, None] >= td).astype(np.float64)
+    # non-finite evidence (the object unseen) read as the governor reads it: on the veto's side
+    gate1 = np.where(np.isfinite(q1), q1, -np.inf)[:, None] < t1
+    gatek = np.where(np.isfinite(qK), qK, -np.inf)[:, None] < tk
+    gated = (np.where(np.isnan(lc), np.inf, lc)[:, None] >= td).astype(np.float64)  # log 0 = -inf: no change
     by_class = np.stack([label == 1, label == -1], axis=1)  # (n, 2)
     # vetoed[a, b, c, k]: anchors of class k vetoed by (t1[a], tk[b], td[c]); one matmul per tau1
     vetoed = np.empty((t1.size, tk.size, td.size, 2))
@@ -89,7 +96,8 @@ def choose_thresholds(
     precision = np.divide(neg, pos + neg, out=np.full_like(neg, -1.0), where=(pos + neg) > 0)
 
     def best_at(floor: float) -> Candidate:
-        feasible = np.flatnonzero(br >= floor - 1e-12)
+        # BR = 1 is out of reach when a beneficial anchor's evidence is non-finite: the floor caps at the best BR
+        feasible = np.flatnonzero(br >= min(floor, br.max()) - 1e-12)
         best = feasible[np.lexsort((br[feasible], precision[feasible], hr[feasible]))[-1]]
         a, b, c = np.unravel_index(best, vetoed.shape[:3])
         config = GovernorConfig(tau1=float(t1[a]), tauK=float(tk[b]), delta=float(np.exp(td[c])), d_min=d_min)
