@@ -188,7 +188,7 @@ def test_cli_trains_saves_and_is_seeded(tmp_path, frames_path, capsys):
     FRRResidual.load(tmp_path / "a")  # loads as a residual source
 
 
-@pytest.mark.parametrize("problem", ["missing_expert", "missing_nominal", "nan", "missing_file"])
+@pytest.mark.parametrize("problem", ["missing_expert", "missing_nominal", "nan", "missing_file", "delta_actions"])
 def test_cli_bad_input_exits_2(tmp_path, split, problem, capsys):
     frames = split[0].head(50)
     path = tmp_path / "frames.parquet"
@@ -198,13 +198,16 @@ def test_cli_bad_input_exits_2(tmp_path, split, problem, capsys):
         frames = frames.drop("nominal_chunk")
     elif problem == "nan":
         frames = frames.with_columns(pl.col("expert_chunk").list.eval(pl.element() * float("nan")))
+    elif problem == "delta_actions":  # a LIBERO-like table: 7 action values beside an 8-value state
+        frames = frames.with_columns(pl.concat_list(pl.col("state").list.concat([0.0, 0.0])).alias("state"),
+                                     pl.col("action").list.concat([0.0]).alias("action"))
     if problem != "missing_file":
         frames.write_parquet(path)
     assert main(["train-frr", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(path) in err and "Traceback" not in err
     expected = {"missing_expert": "expert_chunk", "missing_nominal": "nominal_chunk", "nan": "non-finite",
-                "missing_file": "no such file"}[problem]
+                "missing_file": "no such file", "delta_actions": "delta actions"}[problem]
     assert expected in err
     assert not (tmp_path / "out" / "model.safetensors").exists()
 

@@ -138,6 +138,9 @@ def config_for_frames(frames: pl.DataFrame, path: Path | None = None, visual_col
         return int(_list_column(frames, col, path).list.len().max() or 0)
 
     action_dim = width("state")
+    if "action" in frames.columns and width("action") != action_dim:
+        raise InputError(path, f"actions have {width('action')} values and the state {action_dim}: FRR corrects "
+                               "joint-position goals (the SO-101's); delta actions (LIBERO's OSC) are not supported")
     chunk_values = width("expert_chunk")
     if chunk_values % action_dim:
         raise InputError(path, f"expert_chunk has {chunk_values} values, not a multiple of the action size {action_dim}")
