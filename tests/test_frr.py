@@ -207,7 +207,7 @@ def test_cli_bad_input_exits_2(tmp_path, split, problem, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(path) in err and "Traceback" not in err
     expected = {"missing_expert": "expert_chunk", "missing_nominal": "nominal_chunk", "nan": "non-finite",
-                "missing_file": "no such file", "delta_actions": "delta actions"}[problem]
+                "missing_file": "no such file", "delta_actions": "delta-action table needs its robot_type"}[problem]
     assert expected in err
     assert not (tmp_path / "out" / "model.safetensors").exists()
 

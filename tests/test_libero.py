@@ -336,6 +336,36 @@ def test_peer_modes_run_on_libero(drawer_peer_models):
     assert first.counts["triggers"] == 0 and run("vla_corrector")[0].counts["triggers"] > 0
 
 
+def test_frr_learns_and_runs_in_the_osc_action_space(drawer_peer_models, tmp_path):
+    """FRR on Panda frames: 7 OSC deltas beside the 8-value observed state, the plan not taken
+    relative to the state, bounds [-1, 1], the object and goal points (`env_state`, the truth
+    stand-in) as its visual context; the learned residual drives LIBERO deterministically, and a
+    robot of another kind refuses it in one line."""
+    from cerevla_data.errors import InputError
+    from cerevla_data.rollout.runner import Runner
+    from cerevla_data.sim.twin import Twin
+    from cerevla_models.cli import main as models_main
+
+    out = tmp_path / "frr"
+    assert models_main(["train-frr", str(drawer_peer_models / "frames.parquet"), "--out", str(out), "--steps", "150",
+                        "--batch_size", "64", "--visual_column", "env_state", "--quiet"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert (cfg["robot_type"], cfg["action_dim"], cfg["state"], cfg["state_dim"]) == ("panda", 7, "observed", 8)
+    assert (cfg["visual_column"], cfg["visual_dim"]) == ("env_state", 6)  # object and goal points (truth stand-in)
+    assert cfg["action_low"] == [-1.0] * 7 and cfg["action_high"] == [1.0] * 7
+    runner = Runner(env_of(DRAWER), f"frr:{out}")
+
+    def run(seed=1):
+        res = runner.run(seed, "frr", record=True, record_expert=False, max_ticks=40)
+        return res.log.arrays()["action"]
+
+    first, base = run(), runner.run(1, "base", record=True, record_expert=False, max_ticks=40).log.arrays()["action"]
+    np.testing.assert_array_equal(run(), first)
+    assert np.abs(first).max() <= 1.0 and not np.array_equal(first, base)
+    with pytest.raises(InputError, match="trained on panda frames"):
+        Runner(Twin(), f"frr:{out}")
+
+
 # -- LeRobot policies -----------------------------------------------------------------------------
 def _tiny_libero_policy(root, size: int = 64):
     """A randomly initialised LeRobot ACT with a LIBERO policy's inputs and output (two cameras, the

@@ -15,11 +15,12 @@ import numpy as np
 
 from cerevla_data.runtime.modes import get_mode
 from cerevla_data.runtime.safety import SafetyLayer
-from cerevla_data.runtime.sources import make_residual
+from cerevla_data.runtime.sources import check_robot, make_residual
 from cerevla_data.runtime.tick import Evaluator, ResidualSource, Tick, TickStep, shifted_plan
 from cerevla_data.sim.backends import parts
 from cerevla_data.sim.policies import ChunkPolicy
 from cerevla_data.sim.twin import Twin
+from cerevla_data.sim.units import ROBOT_TYPE
 from cerevla_data.sim.view import TwinView
 
 
@@ -64,6 +65,8 @@ class Runner:
         self.expert = default.expert
         self.nominal = nominal or default.nominal
         self.residual = make_residual(residual, self.expert) if isinstance(residual, str) else residual
+        if self.residual is not None:
+            check_robot(self.residual, getattr(twin, "robot_type", ROBOT_TYPE))
         self.evaluator = evaluator
         self.safety = safety or default.safety
         self.view = view or default.view

@@ -36,6 +36,14 @@ def make_residual(spec: str, expert=None, **options) -> ResidualSource:
     return factory(arg, **options)
 
 
+def check_robot(source: ResidualSource, robot_type: str) -> None:
+    """Refuse a learned residual trained on another robot's frames: its actions would not fit."""
+    trained = getattr(source, "robot_type", None)
+    if trained is not None and trained != robot_type:
+        raise InputError(getattr(source, "path", None), f"the residual was trained on {trained} frames, "
+                                                         f"but the robot here is {robot_type}")
+
+
 def describe(source: ResidualSource | None) -> dict | None:
     """What a dataset's metadata and a table record about the residual that ran."""
     if source is None:

@@ -39,7 +39,7 @@ from cerevla_data.rollout.pool import Retries, run_episodes
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.runtime.modes import GATES, MODES, get_mode
 from cerevla_data.runtime.planners import PlanningConfig, check_models, make_planner
-from cerevla_data.runtime.sources import STAND_IN, describe, make_residual
+from cerevla_data.runtime.sources import STAND_IN, check_robot, describe, make_residual
 from cerevla_data.seeds import ranges, refuse_overlap
 from cerevla_data.sim.backends import check_task, make_env, parts, robot_type_of
 from cerevla_data.sim.libero.suites import is_libero_name
@@ -321,7 +321,9 @@ def prepare(args: EvaluateConfig, modes: list[str]) -> Prepared:
         if args.residual.spec is None:
             raise InputError(None, f"--modes {','.join(modes)} need a residual: --residual.type=frr --residual.path=DIR "
                                    f"(a trained FRR) or --residual.type={STAND_IN} (the stand-in)")
-        residual = describe(make_residual(args.residual.spec, parts(make_env(args.task)).expert))  # one line here, not in a worker
+        source = make_residual(args.residual.spec, parts(make_env(args.task)).expert)  # one line here, not in a worker
+        check_robot(source, robot_type_of(args.task))
+        residual = describe(source)
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     governed = [m for m in modes if MODES[m.partition("@")[0]].governed]
     if governed and h5 is None:

@@ -15,7 +15,7 @@ from cerevla_data.atomic import write_json
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.seeds import frames_seeds
-from cerevla_data.tables_io import read_table
+from cerevla_data.tables_io import read_table, table_metadata
 from cerevla_models.frr.configuration_frr import FRRTrainConfig
 
 _T = FRRTrainConfig()  # the defaults, read once (the configuration module needs no torch)
@@ -61,7 +61,8 @@ def handle(args) -> dict:
     if args.flow_width is not None and args.flow_width < 1:
         raise InputError(None, f"--flow_width must be at least 1, got {args.flow_width}")
     width = {"flow_width": args.flow_width} if args.flow_width else {}
-    cfg = config_for_frames(frames, args.frames, visual_column=visual, **width)
+    robot = table_metadata(args.frames).get("robot_type")  # the frames' robot (LIBERO's acts in deltas)
+    cfg = config_for_frames(frames, args.frames, visual_column=visual, **width, **({"robot_type": robot} if robot else {}))
     data = frames_to_data(frames, cfg, args.frames)
     tcfg = FRRTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                           device=args.device, threads=args.threads)

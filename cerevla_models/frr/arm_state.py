@@ -9,6 +9,8 @@ Two layouts (`FRRConfig.state`):
   The residual lives in joint space; measured on held-out twin ticks with the same training,
   this layout put the corrected action closer to the expert than the paper's (benchmarks/README.md).
 Either way everything comes from the joints, which the real arm reports.
+- "observed": a robot that reports its pose itself, taken as is (LIBERO's Panda: EEF position,
+  axis-angle and the two finger joints, the paper's 8-d s_t as LeRobot's LIBERO processor builds it).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from cerevla_data.sim.units import JointUnits
 
 STATE_DIM = 8  # the paper's layout
 EEF = slice(0, 3)  # grasp point inside the paper's s_t
-LAYOUTS = {"paper": (STATE_DIM, EEF), "joints": (len(ARM_JOINTS) + 3, slice(len(ARM_JOINTS), len(ARM_JOINTS) + 3))}
+LAYOUTS = {"paper": (STATE_DIM, EEF), "joints": (len(ARM_JOINTS) + 3, slice(len(ARM_JOINTS), len(ARM_JOINTS) + 3)),
+           "observed": (STATE_DIM, EEF)}
 
 
 def layout(kind: str) -> tuple[int, slice]:
@@ -48,6 +51,8 @@ class ArmState:
 
     def state(self, joints: np.ndarray, kind: str) -> np.ndarray:
         """s_t in layout `kind` (float64): (n, d) for joints (n, 6), (d,) for one posture (6,)."""
+        if kind == "observed":
+            return np.asarray(joints, dtype=np.float64)
         paper = self(joints)
         if kind == "paper":
             return paper

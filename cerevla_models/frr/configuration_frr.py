@@ -6,13 +6,18 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from cerevla_data.sim.policies.base import CHUNK, REPLAN_EVERY
-from cerevla_data.sim.units import UNIT_HIGH, UNIT_LOW
+from cerevla_data.sim.backends import delta_actions_of_robot
+from cerevla_data.sim.units import ROBOT_TYPE, UNIT_HIGH, UNIT_LOW
 from cerevla_models.perception import VisualContext
 from cerevla_models.pretrained import PretrainedConfig, TrainConfig
 
 # SO-101 follower action bounds (follower units).
 SO101_ACTION_LOW = tuple(UNIT_LOW.tolist())
 SO101_ACTION_HIGH = tuple(UNIT_HIGH.tolist())
+# A delta-action robot (LIBERO's Panda): OSC deltas and gripper normalized to [-1, 1]; half the
+# gripper's range between expert and plan is a phase error (the SO-101's 25 units: a quarter).
+DELTA_ACTION_BOUND = 1.0
+DELTA_GRIPPER_PHASE = 1.0
 
 
 @dataclass
@@ -22,8 +27,11 @@ class FRRConfig(VisualContext, PretrainedConfig):
     # -- shapes (set from the frames table at training time) -------------------------------
     chunk_len: int = CHUNK
     action_dim: int = 6
-    state: str = "joints"  # s_t layout (frr/arm_state.py): "joints" (q + FK grasp point) or "paper" (8-d)
-    state_dim: int = 9  # 9 for "joints", 8 for "paper"
+    robot_type: str = ROBOT_TYPE  # of the frames it was trained on: the SO-101 (joint goals) or LIBERO's panda (deltas)
+    # s_t layout (frr/arm_state.py): "joints" (q + FK grasp point), "paper" (8-d) or, for a
+    # delta-action robot, "observed" (its own state reading as is)
+    state: str = "joints"
+    state_dim: int = 9  # 9 for "joints", 8 for "paper" (and LIBERO's observed state)
     history: int = 8  # s_{t-7:t}
     n_tasks: int = 1
     visual_dim: int = 0  # z_vis width: 9 for the `perception` column, 0 without visual context
@@ -48,6 +56,11 @@ class FRRConfig(VisualContext, PretrainedConfig):
     # -- inference -------------------------------------------------------------------------
     n_candidates: int = 4
     heun_steps: int = 4
+
+    @property
+    def delta_actions(self) -> bool:
+        """Actions are increments (LIBERO's OSC), not goals: the plan is not taken relative to the state."""
+        return delta_actions_of_robot(self.robot_type)
 
 
 @dataclass

@@ -18,8 +18,9 @@ import polars as pl
 import torch
 
 from cerevla_data.errors import InputError
+from cerevla_data.sim.backends import delta_actions_of_robot
 from cerevla_models.frr.arm_state import ArmState, layout
-from cerevla_models.frr.configuration_frr import FRRConfig
+from cerevla_models.frr.configuration_frr import DELTA_ACTION_BOUND, DELTA_GRIPPER_PHASE, FRRConfig
 from cerevla_models.perception import PERCEPTION_COLUMN, derived_features
 
 REQUIRED = ("episode_index", "frame_index", "state", "plan_age", "expert_chunk", "nominal_chunk")
@@ -114,6 +115,13 @@ def _require(frames: pl.DataFrame, columns: tuple[str, ...], path: Path | None) 
         raise InputError(path, f"null values in column(s): {', '.join(nulls)}")
 
 
+def plan_anchor(joints: np.ndarray, cfg: FRRConfig) -> np.ndarray:
+    """What the plan is taken relative to: the joint reading for goal actions, zero for increments."""
+    if cfg.delta_actions:
+        return np.zeros((*np.shape(joints)[:-1], cfg.action_dim), dtype=np.float32)
+    return joints
+
+
 def visual_block(ctx: Context, cfg: FRRConfig) -> torch.Tensor:
     """The visual inputs the encoder reads: z_vis, plus the inputs derived from it when z_vis is
     the perception vector (the orange relative to the grasp point of s_t)."""
@@ -126,7 +134,8 @@ def visual_block(ctx: Context, cfg: FRRConfig) -> torch.Tensor:
 def config_for_frames(frames: pl.DataFrame, path: Path | None = None, visual_column: str | None = AUTO,
                       **overrides) -> FRRConfig:
     """An FRRConfig whose shapes match the table: action = joint-position targets (the width of
-    `state`), chunk length from `expert_chunk`, tasks from `task_index`, z_vis from
+    `state`), or for a delta-action `robot_type` (LIBERO's) the width of `action` with s_t the
+    state as observed; chunk length from `expert_chunk`, tasks from `task_index`, z_vis from
     `visual_column` ("auto": `perception` if the table has it; None: no visual context)."""
     _require(frames, REQUIRED, path)
     if visual_column == AUTO:
@@ -137,16 +146,26 @@ def config_for_frames(frames: pl.DataFrame, path: Path | None = None, visual_col
     def width(col: str) -> int:
         return int(_list_column(frames, col, path).list.len().max() or 0)
 
-    action_dim = width("state")
-    if "action" in frames.columns and width("action") != action_dim:
-        raise InputError(path, f"actions have {width('action')} values and the state {action_dim}: FRR corrects "
-                               "joint-position goals (the SO-101's); delta actions (LIBERO's OSC) are not supported")
+    robot = overrides.get("robot_type", FRRConfig.robot_type)
+    cfg = {}
+    if delta_actions_of_robot(robot):  # increments in [-1, 1]; s_t is the robot's own reading
+        if "action" not in frames.columns:
+            raise InputError(path, "missing column(s): action (a delta-action robot's width)")
+        action_dim = width("action")
+        cfg = dict(state="observed", state_dim=width("state"), action_low=(-DELTA_ACTION_BOUND,) * action_dim,
+                   action_high=(DELTA_ACTION_BOUND,) * action_dim, gripper_phase_units=DELTA_GRIPPER_PHASE)
+    else:  # joint-position goals: one per joint of `state`
+        action_dim = width("state")
+        if "action" in frames.columns and width("action") != action_dim:
+            raise InputError(path, f"actions have {width('action')} values and the state {action_dim}: FRR corrects "
+                                   f"joint-position goals on {robot} frames (a delta-action table needs "
+                                   "its robot_type, which `convert` records)")
+        cfg["state_dim"] = layout(overrides.get("state", FRRConfig.state))[0]
     chunk_values = width("expert_chunk")
     if chunk_values % action_dim:
         raise InputError(path, f"expert_chunk has {chunk_values} values, not a multiple of the action size {action_dim}")
-    state = overrides.get("state", FRRConfig.state)
-    cfg = dict(action_dim=action_dim, state_dim=layout(state)[0], chunk_len=chunk_values // action_dim,
-               visual_column=visual_column or None, visual_dim=width(visual_column) if visual_column else 0)
+    cfg.update(action_dim=action_dim, chunk_len=chunk_values // action_dim, visual_column=visual_column or None,
+               visual_dim=width(visual_column) if visual_column else 0)
     if "task_index" in frames.columns:
         cfg["n_tasks"] = int(frames.get_column("task_index").max()) + 1
     return FRRConfig(**{**cfg, **overrides})
@@ -157,8 +176,9 @@ def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = Non
     _require(frames, REQUIRED + ((cfg.visual_column,) if cfg.visual_column else ()), path)
     frames = frames.sort("episode_index", "frame_index")
     joints = _matrix(frames, "state", path)
-    if joints.shape[1] != cfg.action_dim or cfg.state_dim != layout(cfg.state)[0]:
-        raise InputError(path, f"state has {joints.shape[1]} joints, config expects {cfg.action_dim}")
+    expected = cfg.state_dim if cfg.delta_actions else cfg.action_dim
+    if joints.shape[1] != expected or cfg.state_dim != layout(cfg.state)[0]:
+        raise InputError(path, f"state has {joints.shape[1]} values, config expects {expected}")
     state = ArmState().state(joints, cfg.state).astype(np.float32)
     shape = (frames.height, cfg.chunk_len, cfg.action_dim)
     chunks = {}
@@ -199,7 +219,7 @@ def frames_to_data(frames: pl.DataFrame, cfg: FRRConfig, path: Path | None = Non
     f32 = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     ctx = Context(
         history=f32(state[hist_idx]),
-        joints=f32(joints),
+        joints=f32(plan_anchor(joints, cfg)),
         plan=f32(chunks["nominal_chunk"]),
         valid=torch.from_numpy(np.arange(cfg.chunk_len)[None, :] < (cfg.chunk_len - age)[:, None]),
         task=torch.from_numpy(task.astype(np.int64)),

@@ -15,7 +15,7 @@ from cerevla_data.runtime.observation import RobotObs
 from cerevla_data.runtime.tick import shifted_plan
 from cerevla_models.frr.arm_state import ArmState
 from cerevla_models.frr.configuration_frr import FRRConfig
-from cerevla_models.frr.dataset import Context
+from cerevla_models.frr.dataset import Context, plan_anchor
 from cerevla_models.frr.decision import Backend, Proposal, TorchBackend, draw_noise
 from cerevla_models.frr.modeling_frr import FRRModel
 from cerevla_models.pretrained import CONFIG_NAME
@@ -92,7 +92,7 @@ class FRRResidual:
         to = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)[None]  # noqa: E731
         return Context(
             history=to(np.stack(self.history)),
-            joints=to(joints),
+            joints=to(plan_anchor(joints, cfg)),
             plan=to(shifted_plan(chunk, plan_age)),
             valid=torch.from_numpy(np.arange(cfg.chunk_len) < cfg.chunk_len - plan_age).to(self.device)[None],
             task=self.task,
@@ -111,5 +111,7 @@ class FRRResidual:
 
     def propose(self, obs: RobotObs, nominal_chunk: np.ndarray, plan_age: int) -> tuple[np.ndarray, float]:
         """The tick step's residual protocol: the robot's joints and its perception features
-        (`RobotObs.perception`), never the simulator's state."""
-        return self.step(obs.state, nominal_chunk, plan_age, obs.perception)
+        (`RobotObs.perception`), never the simulator's state. A model whose visual context is the
+        `env_state` column reads the observation's (on LIBERO: the `truth` stand-in, named as such)."""
+        visual = obs.env_state if self.cfg.visual_column == "env_state" else obs.perception
+        return self.step(obs.state, nominal_chunk, plan_age, visual)
