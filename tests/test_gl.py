@@ -70,3 +70,28 @@ def test_without_gl_rendering_is_one_line_and_state_only_work_goes_on(monkeypatc
     assert "offscreen rendering is unavailable" in err and "\n" not in err
     assert main(["collect", "--mode", "base", "--episodes", "1", "--perception.source", "truth", "--out",
                  str(tmp_path / "state")]) == 0
+
+
+class _Gone(Exception):
+    def __init__(self, err):
+        super().__init__(f"EGL error {err:#x}")
+        self.err = err
+
+
+class _Renderer:  # what _close_renderer touches of a mujoco.Renderer
+    def __init__(self, err):
+        self._gl_context, self.err = None, err
+
+    def close(self):
+        raise _Gone(self.err)
+
+
+def test_a_renderer_freed_after_its_display_is_gone_is_let_go():
+    """A pool worker's exit may terminate the EGL display before the renderer's finalizer runs:
+    that finalizer stays quiet (no 'Exception ignored' traceback per worker); any other GL error
+    still surfaces."""
+    from cerevla_data.sim.render.cameras import EGL_NOT_INITIALIZED, _close_renderer
+
+    _close_renderer(_Renderer(EGL_NOT_INITIALIZED))
+    with pytest.raises(_Gone):
+        _close_renderer(_Renderer(0x3003))  # EGL_BAD_ALLOC

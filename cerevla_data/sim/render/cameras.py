@@ -158,12 +158,20 @@ class TwinCameras:
 
 
 
+EGL_NOT_INITIALIZED = 0x3001  # the EGL spec's error code for a display already terminated
+
+
 def _close_renderer(renderer: mujoco.Renderer) -> None:
     """Free a renderer with its own context current: destroying an EGL context while another
-    renderer's is current left that other renderer drawing garbage (Mesa, measured here)."""
-    if renderer._gl_context is not None:
-        renderer._gl_context.make_current()
-    renderer.close()
+    renderer's is current left that other renderer drawing garbage (Mesa, measured here). At a
+    pool worker's exit the EGL display can be terminated first; then there is nothing left to free."""
+    try:
+        if renderer._gl_context is not None:
+            renderer._gl_context.make_current()
+        renderer.close()
+    except Exception as err:  # PyOpenGL's EGLError (importing it here would load a GL platform)
+        if getattr(err, "err", None) != EGL_NOT_INITIALIZED:
+            raise
 
 
 @dataclass
