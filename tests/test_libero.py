@@ -45,6 +45,7 @@ else:  # names for parametrize only
 BOWL = "libero_goal/put_the_bowl_on_the_plate"
 DRAWER = "libero_goal/open_the_middle_drawer_of_the_cabinet"
 PUSH = "libero_goal/push_the_plate_to_the_front_of_the_stove"
+SOUP = "libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 
 
 @lru_cache(maxsize=None)
@@ -229,6 +230,29 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
     assert 0.0 <= summary["success"]["base"] <= 1.0
     report = (tmp_path / "report.md").read_text()  # Table III in LIBERO's units: the EEF, the OSC deltas
     assert "Acceleration RMS (m/s²)" in report and "six OSC arm commands" in report and "rad/s" not in report
+
+
+def test_a_libero_10_task_end_to_end(tmp_path, capsys):
+    """collect -> label -> eval on a two-object LIBERO-10 task, its 520-tick cap, through the CLIs."""
+    import polars as pl
+
+    from cerevla_data.cli import main as data_main
+    from cerevla_deploy.evaluation.cli import main as eval_main
+
+    d = tmp_path / "soup"
+    assert data_main(["collect", "--task", SOUP, "--mode", "frr", "--residual.type=noisy_expert", "--episodes", "1",
+                      "--seed", "0", "--out", str(d / "frr"), "--json"]) == 0
+    info = json.loads((d / "frr/meta/info.json").read_text())
+    assert info["robot_type"] == "panda" and info["total_frames"] <= 520
+    assert data_main(["label", str(d / "frr"), "--task", SOUP, "--out", str(d / "labels.parquet"), "--per_episode", "8",
+                      "--audit", "2", "--json"]) == 0
+    labels = pl.read_parquet(d / "labels.parquet")
+    assert labels.height == 8 and set(labels["label"].unique().to_list()) <= {-1, 0, 1}
+    capsys.readouterr()
+    assert eval_main(["--task", SOUP, "--modes", "base", "--episodes", "1", "--seed", "0", "--out", str(d / "eval"),
+                      "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["modes"]["base"]["n"] == 1 and 0.0 <= summary["success"]["base"] <= 1.0
 
 
 # -- the comparison modes (VLA-Corrector, FutureRTC, RTC) ----------------------------------------
