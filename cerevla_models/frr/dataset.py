@@ -31,7 +31,7 @@ class Context(NamedTuple):
     """Raw (unnormalized) FRR context; the model normalizes with the stats in its checkpoint."""
 
     history: torch.Tensor  # (B, H, state_dim) s_{t-H+1:t}
-    joints: torch.Tensor  # (B, action_dim) q_t, follower units: the plan relative to it
+    joints: torch.Tensor  # (B, action_dim) what the plan is taken relative to: q_t (follower units); zero for deltas
     plan: torch.Tensor  # (B, chunk, action_dim) shifted, zero-padded nominal plan
     valid: torch.Tensor  # (B, chunk) bool: rows of the plan that are not padding
     task: torch.Tensor  # (B,) long

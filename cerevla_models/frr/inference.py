@@ -102,8 +102,9 @@ class FRRResidual:
 
     def step(self, joints: np.ndarray, nominal_chunk: np.ndarray, plan_age: int,
              perception: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """(delta, alpha) for this tick: joints (6,) in follower units, the whole cached nominal
-        chunk (shifted here by `plan_age`), and the perception vector (9,) if the model reads it."""
+        """(delta, alpha) for this tick: the state reading (the SO-101's 6 joints in follower units;
+        LIBERO's 8 values), the whole cached nominal chunk (shifted here by `plan_age`), and the
+        visual context if the model reads one."""
         ctx = self.context(joints, nominal_chunk, plan_age, perception)
         self.last = self.backend(ctx, draw_noise(self.cfg, 1, self.generator))
         alpha = 1.0 if self.variant == "frr" else float(self.last.alpha[0])
