@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 
 PERCEPTION_COLUMN = "perception"
+ENV_STATE_COLUMN = "env_state"  # the perceived object (and goal) a frames table records beside it
 PERCEPTION_FIELDS = ("front.x", "front.y", "front.z", "front.conf",
                      "wrist.x", "wrist.y", "wrist.z", "wrist.conf", "held")
 PERCEPTION_DIM = len(PERCEPTION_FIELDS)
@@ -22,6 +23,11 @@ DERIVED_DIM = 10  # orange - grasp point per camera (2 x 3), fused (3), its dist
 
 class VisualContext:
     """For a model config with `visual_column` and `visual_dim` (FRR's z_vis, the RSSM's visual input)."""
+
+    def visual_reading(self, obs):
+        """What the robot gives at run time for the frames column the model was trained on: the
+        perception vector, or for `env_state` the observation's (on LIBERO the `truth` stand-in)."""
+        return obs.env_state if self.visual_column == ENV_STATE_COLUMN else obs.perception
 
     @property
     def perception(self) -> bool:

@@ -112,7 +112,5 @@ class FRRResidual:
 
     def propose(self, obs: RobotObs, nominal_chunk: np.ndarray, plan_age: int) -> tuple[np.ndarray, float]:
         """The tick step's residual protocol: the robot's joints and its perception features
-        (`RobotObs.perception`), never the simulator's state. A model whose visual context is the
-        `env_state` column reads the observation's (on LIBERO: the `truth` stand-in, named as such)."""
-        visual = obs.env_state if self.cfg.visual_column == "env_state" else obs.perception
-        return self.step(obs.state, nominal_chunk, plan_age, visual)
+        (`VisualContext.visual_reading`), never the simulator's state."""
+        return self.step(obs.state, nominal_chunk, plan_age, self.cfg.visual_reading(obs))
