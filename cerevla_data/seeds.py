@@ -27,6 +27,23 @@ def ranges(seeds: Iterable[int]) -> list[list[int]]:
     return out
 
 
+def parse(items: Iterable[str], what: str = "--seeds") -> list[int]:
+    """Seeds from `A-B` (inclusive) or `A` items, in order; InputError on anything else or a repeat."""
+    out: list[int] = []
+    for item in items:
+        first, dash, last = str(item).strip().partition("-")
+        try:
+            a, b = int(first), int(last) if dash else int(first)
+        except ValueError:
+            raise InputError(None, f"{what}: {item!r} is not a seed or an inclusive range A-B") from None
+        if b < a:
+            raise InputError(None, f"{what}: {item!r} runs backwards")
+        out += range(a, b + 1)
+    if len(set(out)) != len(out):
+        raise InputError(None, f"{what}: a seed is listed twice")
+    return out
+
+
 def expand(stored) -> set[int] | None:
     """The seeds of stored ranges (None when unknown or malformed)."""
     try:
@@ -45,7 +62,8 @@ def frames_seeds(frames: pl.DataFrame | pl.LazyFrame | str | Path) -> list[list[
     return ranges(seeds) if seeds else None
 
 
-def _show(seeds: set[int]) -> str:
+def show(seeds: Iterable[int]) -> str:
+    """`30-49, 80-99` (the first four ranges)."""
     r = ranges(seeds)
     return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in r[:4]) + (" ..." if len(r) > 4 else "")
 
@@ -58,5 +76,5 @@ def refuse_overlap(path: str | Path | None, what: str, seeds, other: str, other_
         return
     common = a & b
     if common:
-        raise InputError(path, f"{what} share {len(common)} episode seed(s) with {other} ({_show(common)}): "
+        raise InputError(path, f"{what} share {len(common)} episode seed(s) with {other} ({show(common)}): "
                                "these stages must run on disjoint seeds")

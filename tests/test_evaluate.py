@@ -6,6 +6,7 @@ from pathlib import Path
 
 import polars as pl
 import pytest
+from lerobot_fixtures import last_json
 
 from cerevla_data.cli import main as data_main
 from cerevla_data.config.parse import parse
@@ -104,6 +105,19 @@ def test_two_workers_give_the_one_worker_episodes_table(artifacts, run, tmp_path
     assert "BR / HR / veto precision omitted" in (out / "report.md").read_text()
 
 
+def test_a_seed_list_runs_those_seeds_as_one_paired_table(run, tmp_path, capsys):
+    out = tmp_path / "list"
+    argv = ["--modes", "base,frr", "--residual.type=noisy_expert", "--perception.source", "truth", "--seeds", "2,0",
+            "--out", str(out), "--json"]
+    assert main(argv) == 0
+    summary = last_json(capsys.readouterr().out)
+    assert summary["seed_ranges"] == [[0, 0], [2, 2]] and summary["seeds"] == [0, 2]
+    timing = ["overhead_ms", "overhead_p50_ms"]
+    listed = pl.read_parquet(out / "episodes.parquet").drop(timing)
+    assert listed.equals(run["episodes"].filter(pl.col("mode").is_in(["base", "frr"]) & pl.col("seed").is_in([0, 2])).drop(timing))
+    assert "seeds 0, 2 (2 paired episodes per mode)" in (out / "report.md").read_text()
+
+
 def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
     """Ctrl-C after 3 of 6 episodes keeps those 3; `--resume` runs only the other 3, and the table
     is the uninterrupted run's. Other flags refuse the partial table in one line."""
@@ -150,6 +164,9 @@ def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, monkeypatch, caps
     (["--modes", "base", "--labels", "x.parquet"], "add cerevla"),
     (["--modes", "base,frr", "--residual.type=frr", "--residual.path=/no/such/ckpt"], "no such FRR checkpoint folder"),
     (["--modes", "base,frr", "--residual.type=magic"], "choose from 'none', 'frr', 'noisy_expert'"),
+    (["--modes", "base", "--seeds", "3-x"], "is not a seed or an inclusive range"),
+    (["--modes", "base", "--seeds", "5-3"], "runs backwards"),
+    (["--modes", "base", "--seeds", "1-3,2"], "listed twice"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, problem):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2

@@ -120,6 +120,37 @@ def test_inference_deterministic_under_seed(twin, trained):
     assert not np.array_equal(a, other)
 
 
+def test_a_multi_task_frr_finds_its_task_by_the_instruction(twin, split, tmp_path):
+    """Frames of two tasks (a suite's, after `cerevla-data merge`): the config names each
+    task_index's instruction, the running task's instruction picks the task embedding, and a
+    task the model never saw is refused in one line."""
+    from cerevla_data.errors import InputError
+
+    train_frames, _ = split
+    other = "Put the orange back"
+    second = train_frames.filter(pl.col("episode_index") < 2).with_columns(
+        task_index=pl.lit(1, pl.Int64), task=pl.lit(other), episode_index=pl.col("episode_index") + 100)
+    two = pl.concat([train_frames, second])
+    cfg = config_for_frames(two, **TINY)
+    assert (cfg.n_tasks, cfg.tasks) == (2, (twin.task.instruction, other))
+    model = train(frames_to_data(two, cfg), cfg, FRRTrainConfig(steps=30, batch_size=64, seed=0), progress=False).model
+    model.save_pretrained(tmp_path / "two")
+    runner = Runner(twin, f"frr:{tmp_path / 'two'}")  # the twin's instruction is task 0
+    assert int(runner.residual.model.task[0]) == 0
+    ticks = _ticks(twin, 6)
+    own, moved = FRRResidual(model), FRRResidual(model)
+    moved.select_task(other)
+    assert int(moved.task[0]) == 1 and not np.array_equal(_run(own, ticks, 3), _run(moved, ticks, 3))
+    unseen = two.with_columns(task=pl.format("{} (elsewhere)", pl.col("task")))
+    model = train(frames_to_data(unseen, cfg := config_for_frames(unseen, **TINY)), cfg,
+                  FRRTrainConfig(steps=2, batch_size=64, seed=0), progress=False).model
+    model.save_pretrained(tmp_path / "unseen")
+    with pytest.raises(InputError, match="learned the tasks .* not 'Grab the orange to basket'"):
+        Runner(twin, f"frr:{tmp_path / 'unseen'}")
+    with pytest.raises(InputError, match="do not pair one to one"):
+        config_for_frames(pl.concat([train_frames, second.with_columns(task_index=pl.lit(0, pl.Int64))]))
+
+
 def test_variants_alpha(twin, trained):
     ticks = _ticks(twin, 6)
     plain, mod = FRRResidual(trained.model, "frr"), FRRResidual(trained.model, "frr_mod")

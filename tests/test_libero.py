@@ -255,6 +255,39 @@ def test_a_libero_10_task_end_to_end(tmp_path, capsys):
     assert summary["modes"]["base"]["n"] == 1 and 0.0 <= summary["success"]["base"] <= 1.0
 
 
+
+def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unseen_states(tmp_path):
+    """`scripts/libero_table.sh --quick`, smaller still: base episodes -> FRR -> a round collected
+    under that FRR and merged -> FRR again -> frr_mod labels -> H5 -> thresholds -> one paired
+    evaluation on init states no training seed used; a rerun skips the finished stages and evaluates
+    to the same table."""
+    import subprocess
+    from pathlib import Path
+
+    import polars as pl
+    import pyarrow.parquet as pq
+
+    root, out = Path(__file__).resolve().parents[1], tmp_path / "drawer"
+    env = {**os.environ, "N_TRAIN": "3", "N_AGG": "3", "N_EVAL": "2", "FRR_STEPS": "100", "PYTHONPATH": str(root)}
+
+    def run():
+        done = subprocess.run(["bash", "scripts/libero_table.sh", "--task", DRAWER, "--quick", "--out", str(out)], cwd=root,
+                              env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    summary = run()
+    merged = json.loads(pq.read_schema(out / "frames_r1.parquet").metadata[b"cerevla.merged"])
+    assert [(m["mode"], m["episodes"], m["episode_offset"]) for m in merged] == [("base", 3, 0), ("frr", 3, 3)]
+    assert json.loads(pq.read_schema(out / "agg_r1.parquet").metadata[b"cerevla.residual"])["source"] == f"frr:{out}/frr_r0"
+    assert json.loads((out / "frr_r1/training.json").read_text())["seeds"] == [[1000, 1002], [4000, 4002]]
+    assert summary["residual"] == f"frr:{out}/frr_r1" and summary["seed_ranges"] == [[30, 31]]
+    assert {m: summary["modes"][m]["n"] for m in ("base", "frr", "frr_mod", "cerevla")} == dict.fromkeys(
+        ("base", "frr", "frr_mod", "cerevla"), 2)
+    first = pl.read_parquet(out / "eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms")
+    assert run()["success"] == summary["success"]
+    assert pl.read_parquet(out / "eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms").equals(first)
+
 # -- the comparison modes (VLA-Corrector, FutureRTC, RTC) ----------------------------------------
 @pytest.fixture(scope="module")
 def drawer_peer_models(tmp_path_factory):

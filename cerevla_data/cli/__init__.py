@@ -7,7 +7,7 @@ from cerevla_data.config.command import Command, Tool
 # Subcommands in data-flow order.
 TOOL = Tool("cerevla-data", "LeRobot episodes -> labelled Parquet tables, and the simulators that make them.", tuple(
     Command(name.replace("_", "-"), f"cerevla_data.cli.{name}")
-    for name in ("info", "convert", "collect", "perceive", "calibrate_error_model", "anchors", "label", "twin_check")))
+    for name in ("info", "convert", "merge", "collect", "perceive", "calibrate_error_model", "anchors", "label", "twin_check")))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@ sections (`--residual.type=frr --residual.path=DIR`, `--governor.tau_k=0.3`); `-
 the flag repeated, `--config_path=FILE` reads a YAML/JSON file of the same fields (flags win), and
 `--SECTION.path` without `--SECTION.type` picks the one choice of that section that has a path.
 A command names its positional arguments (`cerevla-data convert DIR`) in `POSITIONAL`; each is
-also a flag (`--dataset=DIR`). Old spellings (`--min-br`, `--residual frr:DIR`, ...) still parse
+also a flag (`--dataset=DIR`), and a list one takes every bare token after it (`merge A B`). Old spellings (`--min-br`, `--residual frr:DIR`, ...) still parse
 for one release, each with a deprecation line on stderr. Anything draccus refuses is one
 `InputError` line.
 """
@@ -107,7 +107,8 @@ def normalize(cls, argv: list[str], prog: str) -> tuple[list[str], str | None]:
         if not token.startswith("--"):
             if not positional:
                 raise InputError(None, f"unexpected argument {token!r}")
-            out.append((positional.pop(0), token))
+            # A list field takes every bare token from here on (`merge A.parquet B.parquet`).
+            out.append((positional[0] if positional[0] in flags.sequences else positional.pop(0), token))
             continue
         name, eq, value = token[2:].partition("=")
         if name not in flags.names and name not in cls.LEGACY and "-" in name:

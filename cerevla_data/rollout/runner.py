@@ -15,7 +15,7 @@ import numpy as np
 
 from cerevla_data.runtime.modes import get_mode
 from cerevla_data.runtime.safety import SafetyLayer
-from cerevla_data.runtime.sources import check_robot, make_residual
+from cerevla_data.runtime.sources import bind, make_residual
 from cerevla_data.runtime.tick import Evaluator, ResidualSource, Tick, TickStep, shifted_plan
 from cerevla_data.sim.backends import parts
 from cerevla_data.sim.policies import ChunkPolicy
@@ -66,7 +66,7 @@ class Runner:
         self.nominal = nominal or default.nominal
         self.residual = make_residual(residual, self.expert) if isinstance(residual, str) else residual
         if self.residual is not None:
-            check_robot(self.residual, getattr(twin, "robot_type", ROBOT_TYPE))
+            bind(self.residual, getattr(twin, "robot_type", ROBOT_TYPE), twin.task.instruction)
         self.evaluator = evaluator
         self.safety = safety or default.safety
         self.view = view or default.view

@@ -36,12 +36,16 @@ def make_residual(spec: str, expert=None, **options) -> ResidualSource:
     return factory(arg, **options)
 
 
-def check_robot(source: ResidualSource, robot_type: str) -> None:
-    """Refuse a learned residual trained on another robot's frames: its actions would not fit."""
+def bind(source: ResidualSource, robot_type: str, instruction: str) -> None:
+    """Fit a learned residual to the robot and task it runs on: refuse one trained on another
+    robot's frames (its actions would not fit), and point one trained on several tasks at this
+    task's instruction (`select_task`, which refuses a task it never saw)."""
     trained = getattr(source, "robot_type", None)
     if trained is not None and trained != robot_type:
         raise InputError(getattr(source, "path", None), f"the residual was trained on {trained} frames, "
                                                          f"but the robot here is {robot_type}")
+    if hasattr(source, "select_task"):
+        source.select_task(instruction)
 
 
 def describe(source: ResidualSource | None) -> dict | None:

@@ -11,9 +11,10 @@ from __future__ import annotations
 from typing import Any
 
 from cerevla_data.errors import InputError
-from cerevla_data.runtime.sources import check_robot, make_residual as from_spec
+from cerevla_data.runtime.sources import bind, make_residual as from_spec
 from cerevla_data.sim.policies import Expert, NominalConfig, ScriptedNominal
 from cerevla_data.sim.policies.noisy_expert import NoisyExpertConfig, NoisyExpertResidual
+from cerevla_data.sim.tasks import make_task
 from cerevla_data.sim.units import ROBOT_TYPE
 
 
@@ -45,5 +46,6 @@ def make_residual(cfg, robot, nominal=None) -> Any | None:
         expert = nominal if isinstance(nominal, Expert) else Expert(robot.twin)
         return NoisyExpertResidual(expert, NoisyExpertConfig(r.bias_std, r.noise_std, r.max_delta, r.alpha))
     source = from_spec(r.spec, device=r.device)
-    check_robot(source, ROBOT_TYPE)  # the deploy loop drives the SO-101 (or its twin)
+    # the deploy loop drives the SO-101; a VLA's instruction (--policy.task) names the task, else the twin task's
+    bind(source, ROBOT_TYPE, getattr(cfg.policy, "task", None) or make_task(cfg.task).instruction)
     return source

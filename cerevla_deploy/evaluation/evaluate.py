@@ -19,6 +19,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Sequence
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -39,8 +40,8 @@ from cerevla_data.rollout.pool import Retries, run_episodes
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.runtime.modes import GATES, MODES, get_mode
 from cerevla_data.runtime.planners import PlanningConfig, check_models, make_planner
-from cerevla_data.runtime.sources import STAND_IN, check_robot, describe, make_residual
-from cerevla_data.seeds import ranges, refuse_overlap
+from cerevla_data.runtime.sources import STAND_IN, bind, describe, make_residual
+from cerevla_data.seeds import parse, ranges, refuse_overlap, show
 from cerevla_data.sim.backends import check_task, make_env, parts, robot_type_of
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.policies.base import REPLAN_EVERY
@@ -186,7 +187,7 @@ def finished_episodes(path: Path, key: str) -> pl.DataFrame:
     return table
 
 
-def evaluate(cfg: EvalConfig, modes: list[str], seeds: range, workers: int = 1,
+def evaluate(cfg: EvalConfig, modes: list[str], seeds: Sequence[int], workers: int = 1,
              partial: Path | None = None, done: pl.DataFrame | None = None, executor: str = "local",
              address: str | None = None, retries: Retries | None = None) -> pl.DataFrame:
     """Per-episode outcomes of every (mode, seed), sorted by mode and seed. Episodes in `done` are
@@ -235,7 +236,7 @@ def anchor_metrics(labels_path: Path, h5: str, config: GovernorConfig, threshold
     return local_decision_metrics(labels.label, veto, labels.table.get_column("episode_index").to_numpy())
 
 
-def _refuse_trained_on(seeds: range, cfg: EvalConfig, contract: dict | None, thresholds: ThresholdsFile | None,
+def _refuse_trained_on(seeds: Sequence[int], cfg: EvalConfig, contract: dict | None, thresholds: ThresholdsFile | None,
                        labels: Path | None) -> None:
     """One line, before any episode runs, when an artifact came from episodes of the evaluation's
     seeds: the H5's labels, the thresholds' anchors, the held-out labels, FRR's or the RSSM's
@@ -256,7 +257,7 @@ def _refuse_trained_on(seeds: range, cfg: EvalConfig, contract: dict | None, thr
                 trained = None
             checks.append((Path(folder) / "training.json", f"the {kind.upper()}'s training frames", trained))
     for path, what, other in checks:
-        refuse_overlap(path, what, other, f"this evaluation (seeds {seeds.start}..{seeds.stop - 1})", own)
+        refuse_overlap(path, what, other, f"this evaluation (seeds {show(seeds)})", own)
 
 
 def _h5_sources(contract: dict) -> str:
@@ -321,8 +322,9 @@ def prepare(args: EvaluateConfig, modes: list[str]) -> Prepared:
         if args.residual.spec is None:
             raise InputError(None, f"--modes {','.join(modes)} need a residual: --residual.type=frr --residual.path=DIR "
                                    f"(a trained FRR) or --residual.type={STAND_IN} (the stand-in)")
-        source = make_residual(args.residual.spec, parts(make_env(args.task)).expert)  # one line here, not in a worker
-        check_robot(source, robot_type_of(args.task))
+        env = make_env(args.task)
+        source = make_residual(args.residual.spec, parts(env).expert)  # one line here, not in a worker
+        bind(source, robot_type_of(args.task), env.task.instruction)
         residual = describe(source)
     h5 = args.h5 / "h5.json" if args.h5 is not None and args.h5.is_dir() else args.h5
     governed = [m for m in modes if MODES[m.partition("@")[0]].governed]
@@ -349,12 +351,12 @@ def prepare(args: EvaluateConfig, modes: list[str]) -> Prepared:
     return Prepared(cfg, modes, governed, residual, contract, thresholds, strategies)
 
 
-def _setup(args: EvaluateConfig, cfg: EvalConfig, seeds: range, residual: dict | None, contract: dict | None,
+def _setup(args: EvaluateConfig, cfg: EvalConfig, seeds: Sequence[int], residual: dict | None, contract: dict | None,
            governed: list[str], strategies: dict, retries: Retries) -> list[str]:
     """The report's description of the run: task, seeds, nominal, perception, residual, governor, peers."""
     config = cfg.governor
     setup = [
-        f"task `{args.task}`, seeds {seeds.start}..{seeds.stop - 1} ({args.episodes} paired episodes per mode)",
+        f"task `{args.task}`, seeds {show(seeds)} ({len(seeds)} paired episodes per mode)",
         f"nominal: LeRobot policy `{cfg.policy}`" if cfg.policy else
         "nominal: the scripted VLA stand-in (stale, biased, noisy object estimate; chunks of 50, R = 5), planning from "
         "the robot's view",
@@ -389,7 +391,7 @@ def handle(args: EvaluateConfig) -> dict:
                      for m in governed} if args.labels is not None else {}
     local = local_by_mode.get(GOVERNED)
 
-    seeds = range(args.seed, args.seed + args.episodes)
+    seeds = args.seed_list()
     _refuse_trained_on(seeds, cfg, contract, thresholds, args.labels)
     partial = args.out / PARTIAL
     done = finished_episodes(partial, run_key(cfg, modes)) if args.resume and partial.is_file() else None
@@ -403,7 +405,7 @@ def handle(args: EvaluateConfig) -> dict:
                            local_by_mode=local_by_mode)
     rates = episodes.group_by("mode").agg(pl.col("success").mean()).sort("mode")
     summary.update(success=dict(rates.iter_rows()))  # per mode, 0-1 (the Table I columns are percent)
-    summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[seeds.start, seeds.stop - 1],
+    summary.update(out=str(args.out), episodes=str(args.out / "episodes.parquet"), seeds=[min(seeds), max(seeds)], seed_ranges=ranges(seeds),
                    governor=asdict(config) if cfg.h5 else None,
                    governors={m: asdict(cfg.governor_for(m)) for m in governed} if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
@@ -424,6 +426,8 @@ class EvaluateConfig(Planning, Executor, CommandConfig):
     modes: str = "base,frequent,frr,frr_mod,cerevla"
     episodes: int = 20  # paired episodes per mode
     seed: int = 0  # first seed; episodes use seeds S..S+N-1
+    # seed ranges A-B (inclusive) in place of --seed/--episodes, e.g. 30-49,80-99 (LIBERO: seed i is init state i mod 50)
+    seeds: list[str] = field(default_factory=list)
     h5: Path | None = None  # h5.json (or its folder) from `cerevla-models fit-h5`; needed by the governed modes
     residual: ResidualConfig = field(default_factory=ResidualConfig.get_choice_class("none"))  # frr modes and cerevla
     perception: PerceptionSection = field(default_factory=PerceptionSection)  # the twin's view (LIBERO's is the truth)
@@ -436,7 +440,11 @@ class EvaluateConfig(Planning, Executor, CommandConfig):
 
     def validate(self) -> "EvaluateConfig":
         self.check_executor()
+        self.seed_list()
         return self
+
+    def seed_list(self) -> list[int]:
+        return parse(self.seeds) if self.seeds else list(range(self.seed, self.seed + self.episodes))
 
 
 CONFIG = EvaluateConfig

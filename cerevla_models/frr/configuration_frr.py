@@ -34,6 +34,7 @@ class FRRConfig(VisualContext, PretrainedConfig):
     state_dim: int = 9  # 9 for "joints", 8 for "paper" (and LIBERO's observed state)
     history: int = 8  # s_{t-7:t}
     n_tasks: int = 1
+    tasks: tuple[str, ...] = ()  # the instruction of each task_index (LeRobot's `task`), when the frames name them
     visual_dim: int = 0  # z_vis width: 9 for the `perception` column, 0 without visual context
     visual_column: str | None = None  # frames column read as z_vis ("perception"), if any
     replan_every: int = REPLAN_EVERY  # R: plan age is divided by R - 1

@@ -168,6 +168,11 @@ def config_for_frames(frames: pl.DataFrame, path: Path | None = None, visual_col
                visual_dim=width(visual_column) if visual_column else 0)
     if "task_index" in frames.columns:
         cfg["n_tasks"] = int(frames.get_column("task_index").max()) + 1
+        if "task" in frames.columns:  # a multi-task FRR finds its task by the instruction at run time
+            named = frames.select("task_index", "task").unique().sort("task_index")
+            if named.height != named.get_column("task_index").n_unique() or named.height != cfg["n_tasks"]:
+                raise InputError(path, "task_index and task do not pair one to one over 0..n_tasks - 1")
+            cfg["tasks"] = tuple(named.get_column("task").to_list())
     return FRRConfig(**{**cfg, **overrides})
 
 

@@ -71,6 +71,15 @@ class FRRResidual:
             return cls(None, variant, task_index, device, export.OnnxBackend.load(path, threads), cfg)
         return cls(FRRModel.from_pretrained(path, device), variant, task_index, device)
 
+    def select_task(self, instruction: str) -> None:
+        """Condition on the task with this instruction; a single-task model keeps its one task
+        (whatever the instruction is worded as), a multi-task one refuses a task it never saw."""
+        if self.cfg.n_tasks == 1:
+            return
+        if instruction not in self.cfg.tasks:
+            raise ValueError(f"this FRR learned the tasks {list(self.cfg.tasks)}, not {instruction!r}")
+        self.task = torch.tensor([self.cfg.tasks.index(instruction)], device=self.device)
+
     def reset(self, seed: int) -> None:
         self.generator.manual_seed(seed)
         self.history.clear()

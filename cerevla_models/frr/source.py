@@ -38,6 +38,12 @@ class FRRSource:
                                    f"{' '.join(str(err).split())[:200]})") from None
         return cls(model, str(path))
 
+    def select_task(self, instruction: str) -> None:
+        try:
+            self.model.select_task(instruction)
+        except ValueError as err:
+            raise InputError(self.path, str(err)) from None
+
     def describe(self) -> dict:
         return {"source": self.spec, "stand_in": False, "params": self.model.cfg.to_dict()}
 

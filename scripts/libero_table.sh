@@ -1,0 +1,101 @@
+#!/usr/bin/env bash
+# The learned FRR and the governor on LIBERO tasks, from nothing, in .venv-libero (`make libero`):
+#
+#   1. FRR: base episodes with the expert's chunks -> train-frr; then FRR_ROUNDS rounds of dataset
+#      aggregation: episodes under `frr` with the round before's FRR (the expert labels the states the
+#      corrections reach: in OSC deltas a correction repeated every tick moves the hand where no base
+#      episode went) -> `cerevla-data merge` with everything before -> train-frr
+#   2. the governor's labels from `frr_mod` episodes of the last FRR (state-restore replays, geometric
+#      H1) -> fit-h5; threshold anchors from more -> choose-thresholds (row cerevla)
+#   3. the paired evaluation (MODES) on init states no training seed used, one table (report.md, JSON)
+#
+# LIBERO's seed i starts from init state i mod 50. Every training stage draws its seeds from
+# init states 0-29 (at most 30 episodes each, seeds S..S+N-1 with S a multiple of 50); the
+# evaluation runs init states 30-49 under EVAL_REPEATS fixture seeds (30, 80, 130, ...). Perception
+# is the `truth` stand-in (the object and goal points: the only perception LIBERO runs with).
+#
+#   scripts/libero_table.sh --task libero_goal/open_the_middle_drawer_of_the_cabinet [--out DIR] [--quick]
+#
+# One task, defaults: about 25 min on 2 cores (--quick: about 5 min). Finished stages are skipped on
+# a rerun, the evaluation resumes. The last stdout line is the evaluation's JSON summary.
+set -euo pipefail
+TASK="" OUT="" QUICK=0
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --task) TASK="$2"; shift ;;
+    --task=*) TASK="${1#--task=}" ;;
+    --out) OUT="$2"; shift ;;
+    --out=*) OUT="${1#--out=}" ;;
+    --quick) QUICK=1 ;;
+    *) echo "libero_table.sh: unknown argument $1 (use --task T, --out DIR, --quick)" >&2; exit 2 ;;
+  esac
+  shift
+done
+[ -n "$TASK" ] || { echo "libero_table.sh: --task libero_goal/<task> is required" >&2; exit 2; }
+OUT=${OUT:-out/libero_table/${TASK//\//__}}
+if [ "$QUICK" = 1 ]; then
+  defaults=(N_TRAIN=6 N_AGG=6 FRR_ROUNDS=1 N_SRC=4 N_THR=3 N_EVAL=4 EVAL_REPEATS=1 FRR_STEPS=200 PER_EPISODE=10 WORKERS=2)
+else
+  defaults=(N_TRAIN=30 N_AGG=30 FRR_ROUNDS=3 N_SRC=20 N_THR=10 N_EVAL=20 EVAL_REPEATS=3 FRR_STEPS=1500 PER_EPISODE=30 WORKERS=2)
+fi
+for kv in "${defaults[@]}"; do
+  name=${kv%%=*}
+  [ -n "${!name:-}" ] || declare "$kv"
+done
+MODES=${MODES:-base,frr,frr_mod,cerevla}
+for n in N_TRAIN N_AGG N_SRC N_THR; do
+  [ "${!n}" -le 30 ] || { echo "libero_table.sh: $n=${!n}: a training stage takes at most 30 episodes (init states 0-29)" >&2; exit 2; }
+done
+[ "$N_EVAL" -le 20 ] || { echo "libero_table.sh: N_EVAL=$N_EVAL: the evaluation has 20 init states (30-49) per repeat" >&2; exit 2; }
+# Seeds: training stages at multiples of 50 (init states 0..N-1); aggregation round r at S_AGG + 50 (r - 1).
+S_TRAIN=1000 S_AGG=4000 S_SRC=2000 S_THR=3000
+export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$OUT"
+log() { echo "[libero-table] $*" >&2; }
+q() { "$@" --json > "$OUT/.last.json" || { log "failed: $*"; exit 1; }; }
+log "$TASK -> $OUT; seeds: FRR training $S_TRAIN.. ($N_TRAIN), aggregation rounds 1..$FRR_ROUNDS at $S_AGG + 50 (r - 1).. ($N_AGG)," \
+    "source $S_SRC.. ($N_SRC), thresholds $S_THR.. ($N_THR), evaluation init states 30..$((29 + N_EVAL)) x $EVAL_REPEATS"
+
+collect() {  # NAME MODE SEED N [extra]: a collect folder and its frames table
+  local name=$1 mode=$2 seed=$3 n=$4; shift 4
+  [ -f "$OUT/$name/meta/cerevla.json" ] && [ -f "$OUT/$name.parquet" ] && return
+  rm -rf "$OUT/$name"
+  q cerevla-data collect --task "$TASK" --mode "$mode" --episodes "$n" --seed "$seed" --out "$OUT/$name" --workers "$WORKERS" "$@"
+  q cerevla-data convert "$OUT/$name" --out "$OUT/$name.parquet"
+}
+train() {  # FRAMES FRR_DIR
+  [ -f "$OUT/$2/model.safetensors" ] || q cerevla-models train-frr "$OUT/$1.parquet" --out "$OUT/$2" --steps "$FRR_STEPS" \
+    --visual_column env_state
+  q cerevla-models export "$OUT/$2"
+}
+
+# 1. FRR, then rounds of aggregation under the FRR itself
+collect train base "$S_TRAIN" "$N_TRAIN"
+train train frr_r0
+tables=("$OUT/train.parquet")
+for r in $(seq 1 "$FRR_ROUNDS"); do
+  collect "agg_r$r" frr $((S_AGG + 50 * (r - 1))) "$N_AGG" --residual.type=frr --residual.path="$OUT/frr_r$((r - 1))"
+  tables+=("$OUT/agg_r$r.parquet")
+  [ -f "$OUT/frames_r$r.parquet" ] || q cerevla-data merge "${tables[@]}" --out "$OUT/frames_r$r.parquet"
+  train "frames_r$r" "frr_r$r"
+done
+FRR=(--residual.type=frr --residual.path="$OUT/frr_r$FRR_ROUNDS")
+log "FRR: $OUT/frr_r$FRR_ROUNDS (${#tables[@]} tables of episodes)"
+
+# 2. the governor's labels, H5 and thresholds, from frr_mod episodes of that FRR
+collect src frr_mod "$S_SRC" "$N_SRC" "${FRR[@]}"
+[ -f "$OUT/src_labels.parquet" ] || q cerevla-data label "$OUT/src" --task "$TASK" --out "$OUT/src_labels.parquet" \
+  --per_episode "$PER_EPISODE" --workers "$WORKERS"
+[ -f "$OUT/h5/h5.json" ] || q cerevla-models fit-h5 "$OUT/src_labels.parquet" --out "$OUT/h5"
+collect thr frr_mod "$S_THR" "$N_THR" "${FRR[@]}"
+[ -f "$OUT/thr_labels.parquet" ] || q cerevla-data label "$OUT/thr" --task "$TASK" --out "$OUT/thr_labels.parquet" \
+  --per_episode "$PER_EPISODE" --workers "$WORKERS"
+[ -f "$OUT/thresholds.json" ] || q cerevla-models choose-thresholds "$OUT/thr_labels.parquet" --h5 "$OUT/h5/h5.json" \
+  --min_br 0.9 --rows cerevla --out "$OUT/thresholds.json"
+
+# 3. the paired evaluation on init states 30-49, under EVAL_REPEATS fixture seeds, as one paired table
+SEEDS=$(for i in $(seq 0 $((EVAL_REPEATS - 1))); do echo -n "$((30 + 50 * i))-$((29 + N_EVAL + 50 * i)),"; done)
+log "evaluation: seeds ${SEEDS%,} (init states 30..$((29 + N_EVAL)))"
+q cerevla-eval --task "$TASK" --modes "$MODES" "${FRR[@]}" --h5 "$OUT/h5/h5.json" --governor.thresholds "$OUT/thresholds.json" \
+  --seeds "${SEEDS%,}" --workers "$WORKERS" --resume --out "$OUT/eval"
+cat "$OUT/.last.json"
