@@ -16,8 +16,9 @@
 #
 #   scripts/libero_table.sh --task libero_goal/open_the_middle_drawer_of_the_cabinet [--out DIR] [--quick]
 #
-# One task, defaults: about 25 min on 2 cores (--quick: about 5 min). Finished stages are skipped on
-# a rerun, the evaluation resumes. The last stdout line is the evaluation's JSON summary.
+# One task, defaults: about 25 min on 2 cores (--quick: about 3 min). Finished stages are skipped on a
+# rerun (more FRR_ROUNDS add rounds; the governor's stages are per FRR round, in governor_rN/), an
+# interrupted evaluation resumes. The last stdout line is the evaluation's JSON summary.
 set -euo pipefail
 TASK="" OUT="" QUICK=0
 while [ $# -gt 0 ]; do
@@ -82,20 +83,25 @@ done
 FRR=(--residual.type=frr --residual.path="$OUT/frr_r$FRR_ROUNDS")
 log "FRR: $OUT/frr_r$FRR_ROUNDS (${#tables[@]} tables of episodes)"
 
-# 2. the governor's labels, H5 and thresholds, from frr_mod episodes of that FRR
-collect src frr_mod "$S_SRC" "$N_SRC" "${FRR[@]}"
-[ -f "$OUT/src_labels.parquet" ] || q cerevla-data label "$OUT/src" --task "$TASK" --out "$OUT/src_labels.parquet" \
+# 2. the governor's labels, H5 and thresholds, from frr_mod episodes of that FRR (a folder per FRR round,
+#    so a rerun with more rounds does not reuse labels of an earlier FRR)
+G=governor_r$FRR_ROUNDS
+collect "$G/src" frr_mod "$S_SRC" "$N_SRC" "${FRR[@]}"
+[ -f "$OUT/$G/src_labels.parquet" ] || q cerevla-data label "$OUT/$G/src" --task "$TASK" --out "$OUT/$G/src_labels.parquet" \
   --per_episode "$PER_EPISODE" --workers "$WORKERS"
-[ -f "$OUT/h5/h5.json" ] || q cerevla-models fit-h5 "$OUT/src_labels.parquet" --out "$OUT/h5"
-collect thr frr_mod "$S_THR" "$N_THR" "${FRR[@]}"
-[ -f "$OUT/thr_labels.parquet" ] || q cerevla-data label "$OUT/thr" --task "$TASK" --out "$OUT/thr_labels.parquet" \
+[ -f "$OUT/$G/h5/h5.json" ] || q cerevla-models fit-h5 "$OUT/$G/src_labels.parquet" --out "$OUT/$G/h5"
+collect "$G/thr" frr_mod "$S_THR" "$N_THR" "${FRR[@]}"
+[ -f "$OUT/$G/thr_labels.parquet" ] || q cerevla-data label "$OUT/$G/thr" --task "$TASK" --out "$OUT/$G/thr_labels.parquet" \
   --per_episode "$PER_EPISODE" --workers "$WORKERS"
-[ -f "$OUT/thresholds.json" ] || q cerevla-models choose-thresholds "$OUT/thr_labels.parquet" --h5 "$OUT/h5/h5.json" \
-  --min_br 0.9 --rows cerevla --out "$OUT/thresholds.json"
+[ -f "$OUT/$G/thresholds.json" ] || q cerevla-models choose-thresholds "$OUT/$G/thr_labels.parquet" --h5 "$OUT/$G/h5/h5.json" \
+  --min_br 0.9 --rows cerevla --out "$OUT/$G/thresholds.json"
 
 # 3. the paired evaluation on init states 30-49, under EVAL_REPEATS fixture seeds, as one paired table
 SEEDS=$(for i in $(seq 0 $((EVAL_REPEATS - 1))); do echo -n "$((30 + 50 * i))-$((29 + N_EVAL + 50 * i)),"; done)
 log "evaluation: seeds ${SEEDS%,} (init states 30..$((29 + N_EVAL)))"
-q cerevla-eval --task "$TASK" --modes "$MODES" "${FRR[@]}" --h5 "$OUT/h5/h5.json" --governor.thresholds "$OUT/thresholds.json" \
-  --seeds "${SEEDS%,}" --workers "$WORKERS" --resume --out "$OUT/eval"
-cat "$OUT/.last.json"
+if [ ! -f "$OUT/$G/eval/summary.json" ]; then
+  q cerevla-eval --task "$TASK" --modes "$MODES" "${FRR[@]}" --h5 "$OUT/$G/h5/h5.json" --governor.thresholds "$OUT/$G/thresholds.json" \
+    --seeds "${SEEDS%,}" --workers "$WORKERS" --resume --out "$OUT/$G/eval"
+  cp "$OUT/.last.json" "$OUT/$G/eval/summary.json"
+fi
+cat "$OUT/$G/eval/summary.json"

@@ -261,6 +261,7 @@ def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unse
     under that FRR and merged -> FRR again -> frr_mod labels -> H5 -> thresholds -> one paired
     evaluation on init states no training seed used; a rerun skips the finished stages and evaluates
     to the same table."""
+    import shutil
     import subprocess
     from pathlib import Path
 
@@ -284,9 +285,10 @@ def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unse
     assert summary["residual"] == f"frr:{out}/frr_r1" and summary["seed_ranges"] == [[30, 31]]
     assert {m: summary["modes"][m]["n"] for m in ("base", "frr", "frr_mod", "cerevla")} == dict.fromkeys(
         ("base", "frr", "frr_mod", "cerevla"), 2)
-    first = pl.read_parquet(out / "eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms")
-    assert run()["success"] == summary["success"]
-    assert pl.read_parquet(out / "eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms").equals(first)
+    first = pl.read_parquet(out / "governor_r1/eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms")
+    shutil.rmtree(out / "governor_r1/eval")
+    assert run()["success"] == summary["success"]  # every stage before it skipped, the evaluation run again
+    assert pl.read_parquet(out / "governor_r1/eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms").equals(first)
 
 # -- the comparison modes (VLA-Corrector, FutureRTC, RTC) ----------------------------------------
 @pytest.fixture(scope="module")

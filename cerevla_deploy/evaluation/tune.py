@@ -20,7 +20,7 @@ import polars as pl
 
 from cerevla_data.atomic import write_json, write_parquet
 from cerevla_data.errors import InputError
-from cerevla_data.seeds import ranges
+from cerevla_data.seeds import ranges, show
 from cerevla_deploy.evaluation.evaluate import (PARTIAL, EvaluateConfig, _modes, _refuse_trained_on, evaluate,
                                                 finished_episodes, prepare, run_key)
 from cerevla_deploy.evaluation.report import GOVERNOR_REFERENCE
@@ -58,7 +58,7 @@ def handle(args: TuneConfig) -> dict:
     variants = {f"{r}{CANDIDATE}{i}": GovernorConfig(**c["governor"]) for r in rows for i, c in enumerate(cands[r])}
     cfg = replace(prep.cfg, rows=variants)
     modes = [GOVERNOR_REFERENCE, *variants]
-    seeds = range(args.seed, args.seed + args.episodes)
+    seeds = args.seed_list()
     _refuse_trained_on(seeds, cfg, prep.contract, prep.thresholds, None)
     args.out.mkdir(parents=True, exist_ok=True)
     partial = args.out / PARTIAL
@@ -82,17 +82,17 @@ def handle(args: TuneConfig) -> dict:
         doc["rows"][r]["governor"] = cands[r][best]["governor"]
         doc["rows"][r]["metrics"] = cands[r][best]["metrics"]  # the anchors' figures of the one chosen
         doc["rows"][r]["selected_by"] = (f"closed loop: the highest paired Net vs {GOVERNOR_REFERENCE} over seeds "
-                                         f"{seeds.start}..{seeds.stop - 1} among {len(tests)} candidate(s)")
+                                         f"{show(seeds)} among {len(tests)} candidate(s)")
         chosen[r] = {"candidate": best, "net": tests[best], "nets": tests, "governor": cands[r][best]["governor"]}
     if "cerevla" in chosen:
         doc["governor"] = chosen["cerevla"]["governor"]
         doc["metrics"] = cands["cerevla"][chosen["cerevla"]["candidate"]]["metrics"]
-    doc["tune"] = {"seeds": ranges(seeds), "episodes": args.episodes, "reference": GOVERNOR_REFERENCE,
+    doc["tune"] = {"seeds": ranges(seeds), "episodes": len(seeds), "reference": GOVERNOR_REFERENCE,
                    "reference_success": float(ref["success"].mean()), "perception": cfg.perception,
                    "residual": cfg.residual, "h5": cfg.h5, "h1": cfg.h1}
     write_json(doc, args.out / "thresholds.json")
     summary = {"out": str(args.out / "thresholds.json"), "episodes": str(args.out / "episodes.parquet"),
-               "seeds": [seeds.start, seeds.stop - 1], "rows": chosen,
+               "seeds": [min(seeds), max(seeds)], "rows": chosen,
                "reference_success": doc["tune"]["reference_success"]}
     if not args.json:
         for r, c in chosen.items():
