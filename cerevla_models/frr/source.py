@@ -23,7 +23,7 @@ class FRRSource:
     def __init__(self, model: FRRResidual, path: str):
         self.model, self.path = model, path
         self.spec = f"frr:{path}"
-        self.robot_type = model.cfg.robot_type  # the frames it learned from (`sources.check_robot`)
+        self.robot_type = model.cfg.robot_type  # the frames it learned from (`sources.bind`)
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> "FRRSource":
