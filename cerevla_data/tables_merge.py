@@ -50,6 +50,10 @@ def merge_frames(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
         raise InputError(None, "merge takes at least one frames table")
     if any(p.resolve() == out.resolve() for p in paths):
         raise InputError(out, "is one of the inputs; write the merge to a new file")
+    resolved = [p.resolve() for p in paths]
+    for i, p in enumerate(resolved):
+        if p in resolved[:i]:
+            raise InputError(paths[i], "is listed twice (its episodes would be counted twice)")
     first, first_meta = _read(paths[0])
     tables, metas, tasks, merged, offset = [], [], {}, [], 0
     for path in paths:

@@ -65,7 +65,7 @@ def test_episodes_renumbered_tasks_united_columns_carried(tmp_path, capsys):
     assert again.read_bytes() == out.read_bytes()
 
 
-@pytest.mark.parametrize("problem", ["labels", "robot", "columns", "self", "missing"])
+@pytest.mark.parametrize("problem", ["labels", "robot", "columns", "self", "twice", "missing"])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, problem):
     a = _frames(tmp_path, "a", [5, 7], 0, capsys)
     out = tmp_path / "m.parquet"
@@ -85,6 +85,9 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, problem):
     elif problem == "self":
         bad, out = a, a
         expected = "is one of the inputs"
+    elif problem == "twice":
+        bad = a
+        expected = "is listed twice"
     else:
         bad = tmp_path / "nowhere.parquet"
         expected = "nowhere.parquet"
