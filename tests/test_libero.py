@@ -263,13 +263,15 @@ def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unse
     to the same table."""
     import shutil
     import subprocess
+    import sys
     from pathlib import Path
 
     import polars as pl
     import pyarrow.parquet as pq
 
     root, out = Path(__file__).resolve().parents[1], tmp_path / "drawer"
-    env = {**os.environ, "N_TRAIN": "3", "N_AGG": "3", "N_EVAL": "2", "FRR_STEPS": "100", "PYTHONPATH": str(root)}
+    env = {**os.environ, "N_TRAIN": "3", "N_AGG": "3", "N_EVAL": "2", "FRR_STEPS": "100", "PYTHONPATH": str(root),
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}  # this venv's tools, activated or not
 
     def run():
         done = subprocess.run(["bash", "scripts/libero_table.sh", "--task", DRAWER, "--quick", "--out", str(out)], cwd=root,
