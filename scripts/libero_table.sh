@@ -67,7 +67,7 @@ collect() {  # NAME MODE SEED N [extra]: a collect folder and its frames table
 train() {  # FRAMES FRR_DIR
   [ -f "$OUT/$2/model.safetensors" ] || q cerevla-models train-frr "$OUT/$1.parquet" --out "$OUT/$2" --steps "$FRR_STEPS" \
     --visual_column env_state
-  q cerevla-models export "$OUT/$2"
+  [ -f "$OUT/$2/frr.onnx" ] || q cerevla-models export "$OUT/$2"
 }
 
 # 1. FRR, then rounds of aggregation under the FRR itself

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from cerevla_data.cli import main as data_main
+from cerevla_data.errors import InputError
 from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.sim.twin import Twin
@@ -124,8 +125,6 @@ def test_a_multi_task_frr_finds_its_task_by_the_instruction(twin, split, tmp_pat
     """Frames of two tasks (a suite's, after `cerevla-data merge`): the config names each
     task_index's instruction, the running task's instruction picks the task embedding, and a
     task the model never saw is refused in one line."""
-    from cerevla_data.errors import InputError
-
     train_frames, _ = split
     other = "Put the orange back"
     second = train_frames.filter(pl.col("episode_index") < 2).with_columns(

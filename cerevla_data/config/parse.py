@@ -6,8 +6,9 @@ sections (`--residual.type=frr --residual.path=DIR`, `--governor.tau_k=0.3`); `-
 the flag repeated, `--config_path=FILE` reads a YAML/JSON file of the same fields (flags win), and
 `--SECTION.path` without `--SECTION.type` picks the one choice of that section that has a path.
 A command names its positional arguments (`cerevla-data convert DIR`) in `POSITIONAL`; each is
-also a flag (`--dataset=DIR`), and a list one takes every bare token after it (`merge A B`). Old spellings (`--min-br`, `--residual frr:DIR`, ...) still parse
-for one release, each with a deprecation line on stderr. Anything draccus refuses is one
+also a flag (`--dataset=DIR`), and a list one takes every bare token after it (`merge A B`).
+Old spellings (`--min-br`, `--residual frr:DIR`, ...) still parse for one release, each with a
+deprecation line on stderr. Anything draccus refuses is one
 `InputError` line.
 """
 
