@@ -6,7 +6,9 @@
 #      corrections reach: in OSC deltas a correction repeated every tick moves the hand where no base
 #      episode went) -> `cerevla-data merge` with everything before -> train-frr
 #   2. the governor's labels from `frr_mod` episodes of the last FRR (state-restore replays, geometric
-#      H1) -> fit-h5; threshold anchors from more -> choose-thresholds (row cerevla)
+#      H1) -> fit-h5; threshold anchors from more -> choose-thresholds (row cerevla); with N_TUNE > 0,
+#      `cerevla-eval tune` keeps the candidate with the best paired Net against frr_mod on tune seeds
+#      (the anchors' BR / HR do not rank candidates as episodes do)
 #   3. the paired evaluation (MODES) on init states no training seed used, one table (report.md, JSON)
 #
 # LIBERO's seed i starts from init state i mod 50. Every training stage draws its seeds from
@@ -15,12 +17,19 @@
 # is the `truth` stand-in (the object and goal points: the only perception LIBERO runs with).
 #
 #   scripts/libero_table.sh --task libero_goal/open_the_middle_drawer_of_the_cabinet [--out DIR] [--quick]
+#                           [--policy DIR | --act]
+#
+# The nominal is the scripted stand-in unless --policy DIR names a LeRobot policy folder (SmolVLA, pi0.5,
+# ACT: `save_pretrained` layout; it reads the cameras it was trained on, which LIBERO renders for it) or
+# --act trains one first: N_DEMOS expert episodes with both cameras at IMAGE pixels (init states 0..,
+# seeds 6000..) -> `cerevla-models train-nominal` (ACT_STEPS steps) -> $OUT/act, the nominal of every
+# stage after it.
 #
 # One task, defaults: about 25 min on 2 cores (--quick: about 3 min). Finished stages are skipped on a
 # rerun (more FRR_ROUNDS add rounds; the governor's stages are per FRR round, in governor_rN/), an
 # interrupted evaluation resumes. The last stdout line is the evaluation's JSON summary.
 set -euo pipefail
-TASK="" OUT="" QUICK=0
+TASK="" OUT="" QUICK=0 POLICY="" ACT=0 NOMINAL=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) TASK="$2"; shift ;;
@@ -28,40 +37,50 @@ while [ $# -gt 0 ]; do
     --out) OUT="$2"; shift ;;
     --out=*) OUT="${1#--out=}" ;;
     --quick) QUICK=1 ;;
-    *) echo "libero_table.sh: unknown argument $1 (use --task T, --out DIR, --quick)" >&2; exit 2 ;;
+    --policy) POLICY="$2"; shift ;;
+    --policy=*) POLICY="${1#--policy=}" ;;
+    --act) ACT=1 ;;
+    *) echo "libero_table.sh: unknown argument $1 (use --task T, --out DIR, --quick, --policy DIR, --act)" >&2; exit 2 ;;
   esac
   shift
 done
 [ -n "$TASK" ] || { echo "libero_table.sh: --task libero_goal/<task> is required" >&2; exit 2; }
+[ -z "$POLICY" ] || [ "$ACT" = 0 ] || { echo "libero_table.sh: --policy DIR or --act, not both" >&2; exit 2; }
+[ -z "$POLICY" ] || [ -f "$POLICY/config.json" ] || { echo "libero_table.sh: --policy $POLICY: no config.json (not a LeRobot policy folder)" >&2; exit 2; }
 OUT=${OUT:-out/libero_table/${TASK//\//__}}
 if [ "$QUICK" = 1 ]; then
-  defaults=(N_TRAIN=6 N_AGG=6 FRR_ROUNDS=1 N_SRC=4 N_THR=3 N_EVAL=4 EVAL_REPEATS=1 FRR_STEPS=200 PER_EPISODE=10 WORKERS=2)
+  defaults=(N_TRAIN=6 N_AGG=6 FRR_ROUNDS=1 N_SRC=4 N_THR=3 N_TUNE=2 N_EVAL=4 EVAL_REPEATS=1 FRR_STEPS=200 PER_EPISODE=10 WORKERS=2
+            N_DEMOS=2 ACT_STEPS=20 IMAGE=32)
 else
-  defaults=(N_TRAIN=30 N_AGG=30 FRR_ROUNDS=3 N_SRC=20 N_THR=10 N_EVAL=20 EVAL_REPEATS=3 FRR_STEPS=1500 PER_EPISODE=30 WORKERS=2)
+  defaults=(N_TRAIN=30 N_AGG=30 FRR_ROUNDS=3 N_SRC=20 N_THR=10 N_TUNE=20 N_EVAL=20 EVAL_REPEATS=3 FRR_STEPS=1500 PER_EPISODE=30 WORKERS=2
+            N_DEMOS=30 ACT_STEPS=3000 IMAGE=64)
 fi
 for kv in "${defaults[@]}"; do
   name=${kv%%=*}
   [ -n "${!name:-}" ] || declare "$kv"
 done
 MODES=${MODES:-base,frr,frr_mod,cerevla}
-for n in N_TRAIN N_AGG N_SRC N_THR; do
+for n in N_TRAIN N_AGG N_SRC N_THR N_TUNE N_DEMOS; do
   [ "${!n}" -le 30 ] || { echo "libero_table.sh: $n=${!n}: a training stage takes at most 30 episodes (init states 0-29)" >&2; exit 2; }
 done
 [ "$N_EVAL" -le 20 ] || { echo "libero_table.sh: N_EVAL=$N_EVAL: the evaluation has 20 init states (30-49) per repeat" >&2; exit 2; }
 # Seeds: training stages at multiples of 50 (init states 0..N-1); aggregation round r at S_AGG + 50 (r - 1).
-S_TRAIN=1000 S_AGG=4000 S_SRC=2000 S_THR=3000
+S_TRAIN=1000 S_AGG=4000 S_SRC=2000 S_THR=3000 S_TUNE=5000 S_DEMOS=6000
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$OUT"
 log() { echo "[libero-table] $*" >&2; }
 q() { "$@" --json > "$OUT/.last.json" || { log "failed: $*"; exit 1; }; }
 log "$TASK -> $OUT; seeds: FRR training $S_TRAIN.. ($N_TRAIN), aggregation rounds 1..$FRR_ROUNDS at $S_AGG + 50 (r - 1).. ($N_AGG)," \
-    "source $S_SRC.. ($N_SRC), thresholds $S_THR.. ($N_THR), evaluation init states 30..$((29 + N_EVAL)) x $EVAL_REPEATS"
+    "source $S_SRC.. ($N_SRC), thresholds $S_THR.. ($N_THR), tune $S_TUNE.. ($N_TUNE), evaluation init states 30..$((29 + N_EVAL)) x $EVAL_REPEATS"
 
 collect() {  # NAME MODE SEED N [extra]: a collect folder and its frames table
   local name=$1 mode=$2 seed=$3 n=$4; shift 4
   [ -f "$OUT/$name/meta/cerevla.json" ] && [ -f "$OUT/$name.parquet" ] && return
   rm -rf "$OUT/$name"
-  q cerevla-data collect --task "$TASK" --mode "$mode" --episodes "$n" --seed "$seed" --out "$OUT/$name" --workers "$WORKERS" "$@"
+  local nominal=("${NOMINAL[@]}")
+  [ "$mode" != expert ] || nominal=()  # the demos' policy is the expert
+  q cerevla-data collect --task "$TASK" --mode "$mode" --episodes "$n" --seed "$seed" --out "$OUT/$name" --workers "$WORKERS" \
+    "${nominal[@]}" "$@"
   q cerevla-data convert "$OUT/$name" --out "$OUT/$name.parquet"
 }
 train() {  # FRAMES FRR_DIR
@@ -69,6 +88,15 @@ train() {  # FRAMES FRR_DIR
     --visual_column env_state
   [ -f "$OUT/$2/frr.onnx" ] || q cerevla-models export "$OUT/$2"
 }
+
+# 0. the nominal: the scripted stand-in, a given policy folder, or ACT trained here on the expert's demos
+if [ "$ACT" = 1 ]; then
+  collect demos expert "$S_DEMOS" "$N_DEMOS" --cameras agentview,eye_in_hand --image_size "${IMAGE}x$IMAGE"
+  [ -f "$OUT/act/model.safetensors" ] || q cerevla-models train-nominal "$OUT/demos" --out "$OUT/act" --steps "$ACT_STEPS" \
+    --batch_size 8
+  POLICY=$OUT/act
+fi
+[ -z "$POLICY" ] || { NOMINAL=(--policy.path "$POLICY"); log "nominal: LeRobot policy $POLICY"; }
 
 # 1. FRR, then rounds of aggregation under the FRR itself
 collect train base "$S_TRAIN" "$N_TRAIN"
@@ -95,13 +123,19 @@ collect "$G/thr" frr_mod "$S_THR" "$N_THR" "${FRR[@]}"
   --per_episode "$PER_EPISODE" --workers "$WORKERS"
 [ -f "$OUT/$G/thresholds.json" ] || q cerevla-models choose-thresholds "$OUT/$G/thr_labels.parquet" --h5 "$OUT/$G/h5/h5.json" \
   --min_br 0.9 --rows cerevla --out "$OUT/$G/thresholds.json"
+THR=$OUT/$G/thresholds.json EVAL=$G/eval_anchors
+if [ "$N_TUNE" -gt 0 ]; then
+  [ -f "$OUT/$G/tune/thresholds.json" ] || q cerevla-eval tune --task "$TASK" --modes cerevla "${FRR[@]}" "${NOMINAL[@]}" --h5 "$OUT/$G/h5/h5.json" \
+    --governor.thresholds "$THR" --seed "$S_TUNE" --episodes "$N_TUNE" --workers "$WORKERS" --resume --out "$OUT/$G/tune"
+  THR=$OUT/$G/tune/thresholds.json EVAL=$G/eval
+fi
 
 # 3. the paired evaluation on init states 30-49, under EVAL_REPEATS fixture seeds, as one paired table
 SEEDS=$(for i in $(seq 0 $((EVAL_REPEATS - 1))); do echo -n "$((30 + 50 * i))-$((29 + N_EVAL + 50 * i)),"; done)
 log "evaluation: seeds ${SEEDS%,} (init states 30..$((29 + N_EVAL)))"
-if [ ! -f "$OUT/$G/eval/summary.json" ]; then
-  q cerevla-eval --task "$TASK" --modes "$MODES" "${FRR[@]}" --h5 "$OUT/$G/h5/h5.json" --governor.thresholds "$OUT/$G/thresholds.json" \
-    --seeds "${SEEDS%,}" --workers "$WORKERS" --resume --out "$OUT/$G/eval"
-  cp "$OUT/.last.json" "$OUT/$G/eval/summary.json"
+if [ ! -f "$OUT/$EVAL/summary.json" ]; then
+  q cerevla-eval --task "$TASK" --modes "$MODES" "${FRR[@]}" "${NOMINAL[@]}" --h5 "$OUT/$G/h5/h5.json" --governor.thresholds "$THR" \
+    --seeds "${SEEDS%,}" --workers "$WORKERS" --resume --out "$OUT/$EVAL"
+  cp "$OUT/.last.json" "$OUT/$EVAL/summary.json"
 fi
-cat "$OUT/$G/eval/summary.json"
+cat "$OUT/$EVAL/summary.json"

@@ -258,7 +258,7 @@ def test_a_libero_10_task_end_to_end(tmp_path, capsys):
 
 def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unseen_states(tmp_path):
     """`scripts/libero_table.sh --quick`, smaller still: base episodes -> FRR -> a round collected
-    under that FRR and merged -> FRR again -> frr_mod labels -> H5 -> thresholds -> one paired
+    under that FRR and merged -> FRR again -> frr_mod labels -> H5 -> thresholds -> tune -> one paired
     evaluation on init states no training seed used; a rerun skips the finished stages and evaluates
     to the same table."""
     import shutil
@@ -287,6 +287,8 @@ def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unse
     assert summary["residual"] == f"frr:{out}/frr_r1" and summary["seed_ranges"] == [[30, 31]]
     assert {m: summary["modes"][m]["n"] for m in ("base", "frr", "frr_mod", "cerevla")} == dict.fromkeys(
         ("base", "frr", "frr_mod", "cerevla"), 2)
+    tuned = json.loads((out / "governor_r1/tune/thresholds.json").read_text())  # chosen in closed loop, then evaluated
+    assert tuned["tune"]["seeds"] == [[5000, 5001]] and summary["governor"] == tuned["governor"]
     first = pl.read_parquet(out / "governor_r1/eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms")
     shutil.rmtree(out / "governor_r1/eval")
     assert run()["success"] == summary["success"]  # every stage before it skipped, the evaluation run again
@@ -458,7 +460,7 @@ def _tiny_libero_policy(root, size: int = 64):
 def test_lerobot_policy_drives_libero(tmp_path):
     from cerevla_data.sim.backends import make_env
     from cerevla_data.rollout.runner import Runner
-    from cerevla_deploy.evaluation.evaluate import policy_env_options
+    from cerevla_data.runtime.sources import policy_env_options
     from cerevla_models.nominal import LeRobotChunkPolicy
 
     path = _tiny_libero_policy(tmp_path)
@@ -486,3 +488,68 @@ def test_policy_with_the_wrong_action_is_one_line(tmp_path):
     path = _tiny_libero_policy(tmp_path)
     with pytest.raises((InputError, ValueError), match=r"\(6,\) action"):
         LeRobotChunkPolicy.from_pretrained(path, 5, "", action_dim=6)
+
+
+def test_camera_frames_render_when_read_and_a_kept_observation_keeps_its_own(tmp_path):
+    """The view's frames are rendered on first read (a policy plans one tick in R); read after the
+    scene moved on they are refused, and the delay line keeps the frames of the tick it saw."""
+    from cerevla_data.runtime.planning import DelayLine
+    from cerevla_data.sim.backends import make_env
+    from cerevla_data.sim.libero.view import LiberoView
+
+    env = make_env(DRAWER, cameras=("agentview",), image_size=32)
+    env.reset(3)
+    see = LiberoView(env)
+    unread, kept = see(env.observe()), see(env.observe())
+    now = kept.raw["pixels"]["image"].copy()
+    line = DelayLine(1)
+    line.push(kept)
+    env.step(np.array([0.8, 0.0, 0.5, 0.0, 0.0, 0.0, -1.0]))
+    with pytest.raises(RuntimeError, match="after the scene moved on"):
+        unread.raw["pixels"]["image"]
+    assert np.array_equal(line.stale().raw["pixels"]["image"], now)
+    assert not np.array_equal(see(env.observe()).raw["pixels"]["image"], now)
+
+
+def test_act_trained_on_libero_camera_demos_is_the_nominal_of_collect_and_eval(tmp_path, capsys):
+    """train-nominal on a LIBERO expert dataset with its cameras: ACT reads the 8-d state and both
+    cameras under the names LeRobot's LIBERO policies use and outputs the 7-d OSC action; the
+    folder is then the nominal of `collect` (recorded in its metadata, cameras rendered for the
+    policy but not recorded) and of `cerevla-eval`."""
+    import polars as pl
+
+    from cerevla_data.cli import main as data_main
+    from cerevla_deploy.evaluation.cli import main as eval_main
+    from cerevla_models.cli import main as models_main
+
+    demos, act = tmp_path / "demos", tmp_path / "act"
+    assert data_main(["collect", "--task", DRAWER, "--mode", "expert", "--episodes", "1", "--seed", "0", "--cameras",
+                      "agentview,eye_in_hand", "--image_size", "32x32", "--out", str(demos), "--json"]) == 0
+    assert models_main(["train-nominal", str(demos), "--out", str(act), "--steps", "3", "--batch_size", "4",
+                        "--dim_model", "32", "--dim_feedforward", "64", "--json"]) == 0
+    config = json.loads((act / "config.json").read_text())
+    assert {k: v["shape"] for k, v in config["input_features"].items()} == {
+        "observation.state": [8], "observation.images.image": [3, 32, 32], "observation.images.image2": [3, 32, 32]}
+    assert config["output_features"]["action"]["shape"] == [7]
+    capsys.readouterr()
+    out = tmp_path / "under_act"
+    assert data_main(["collect", "--task", DRAWER, "--mode", "base", "--episodes", "1", "--seed", "1000",
+                      "--policy.path", str(act), "--out", str(out), "--json"]) == 0
+    sidecar = json.loads((out / "meta/cerevla.json").read_text())
+    assert sidecar["policy"] == str(act) and "cameras" not in sidecar and not (out / "videos").exists()
+    # the first recorded plan is the policy's chunk of the episode's first observation
+    from cerevla_data.rollout.runner import Runner
+    from cerevla_data.runtime.sources import make_nominal, policy_env_options
+    from cerevla_data.sim.backends import make_env
+
+    env = make_env(DRAWER, **policy_env_options(str(act), DRAWER))
+    policy = make_nominal(str(act), env)
+    env.reset(1000)
+    policy.reset(1000)
+    first = policy.chunk(Runner(env, nominal=policy).view(env.observe()))
+    recorded = pl.read_parquet(out / "data/chunk-000/file-000.parquet")["nominal_chunk"][0].to_numpy()
+    np.testing.assert_allclose(recorded.reshape(-1, 7), first.astype(np.float32), atol=1e-6)
+    assert eval_main(["--task", DRAWER, "--modes", "base", "--policy.path", str(act), "--seed", "30", "--episodes", "1",
+                      "--out", str(tmp_path / "eval"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["policy"] == str(act) and summary["modes"]["base"]["n"] == 1

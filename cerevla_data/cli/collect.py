@@ -14,10 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from cerevla_data.config.parse import CommandConfig
-from cerevla_data.config.sections import (LEGACY, Executor, GovernorSection, PerceptionSection, ResidualConfig,
-                                          image_size_flags)
+from cerevla_data.config.sections import (LEGACY, Executor, GovernorSection, PerceptionSection, PolicySection,
+                                          ResidualConfig, image_size_flags)
 from cerevla_data.errors import InputError
-from cerevla_data.sim.layout import RECORD_IMAGE_SIZE
 from cerevla_data.sim.tasks import DEFAULT_TASK
 
 
@@ -37,7 +36,9 @@ class CollectConfig(Executor, CommandConfig):
     commit_every: int = 50  # finalize and commit the dataset every K episodes (what a killed run keeps)
     # record these cameras as videos: the twin's front,wrist (rendered at image_size); LIBERO's agentview,eye_in_hand
     cameras: tuple[str, ...] = ()
-    image_size: list[int] = field(default_factory=lambda: list(RECORD_IMAGE_SIZE))  # the twin's camera [width, height]
+    # the recorded frames' [width, height]; default: the twin's 640x480, LIBERO's 128x128 (square there)
+    image_size: list[int] | None = None
+    policy: PolicySection = field(default_factory=PolicySection)  # a LeRobot policy folder as the nominal
 
     LEGACY = {**LEGACY["residual"], **LEGACY["perception"], **LEGACY["governor"],
               "image_size": image_size_flags("image_size")}
@@ -45,7 +46,7 @@ class CollectConfig(Executor, CommandConfig):
     def validate(self) -> "CollectConfig":
         self.check_executor()
         self.perception.check()
-        if len(self.image_size) != 2 or min(self.image_size) < 16:
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 16):
             raise InputError(None, f"--image_size must be [width, height] of at least 16, got {self.image_size}")
         return self
 
@@ -57,8 +58,9 @@ def handle(args: CollectConfig) -> dict[str, Any]:
     from cerevla_data.collect import collect  # keeps `cerevla-data --help` free of the sim import cost
 
     s = collect(args.task, args.mode, args.episodes, args.seed, args.out, args.resume, args.commit_every,
-                args.residual.spec, args.cameras, tuple(args.image_size), args.perception.source, args.h5,
-                args.governor.thresholds, args.workers, args.executor, args.address)
+                args.residual.spec, args.cameras, args.image_size and tuple(args.image_size), args.perception.source,
+                args.h5, args.governor.thresholds, args.workers, args.executor, args.address, args.policy.path,
+                args.policy.device)
     if not args.json:
         print(f"wrote {s['out']}: {s['episodes']} episodes ({s['new_episodes']} new), {s['frames']} frames, "
               f"success {s['success_rate']:.0%} ({s['mode']}, {s['seconds']:.1f} s, {s['frames_per_s']:.0f} frames/s)")

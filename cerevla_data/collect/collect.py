@@ -33,7 +33,7 @@ from cerevla_data.errors import InputError
 from cerevla_data.rollout.pool import Retries, run_episodes
 from cerevla_data.rollout.runner import EpisodeResult, Runner
 from cerevla_data.runtime.modes import COLLECT_MODES, GOVERNED_MODES, MODES
-from cerevla_data.runtime.sources import describe, governed_evaluator
+from cerevla_data.runtime.sources import describe, governed_evaluator, make_nominal, policy_env_options
 from cerevla_data.sim.backends import check_task, make_env
 from cerevla_data.sim.libero.suites import is_libero_name
 from cerevla_data.sim.policies.base import CHUNK
@@ -42,7 +42,7 @@ from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
 SIDECAR = "meta/cerevla.json"
 FORMAT = "cerevla.collect/1"
 # What a resumed dataset must share with the run that continues it.
-SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras", "governor")
+SPEC_KEYS = ("format", "task", "mode", "seed", "residual", "perception", "cameras", "governor", "policy")
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,29 @@ class CollectConfig:
     h5: str | None
     thresholds: str | None
     mode: str
+    policy: str | None = None  # a LeRobot policy folder as the nominal (else the scripted stand-in)
+    device: str = "cpu"
+    image_size: int | None = None  # LIBERO's camera frames (square; None: the env's default)
+
+
+def env_options(cfg: CollectConfig) -> dict:
+    """What a LIBERO env renders: the recorded cameras and the policy's (the twin renders afterwards)."""
+    if not is_libero_name(cfg.task):
+        return {}
+    wanted = policy_env_options(cfg.policy, cfg.task)
+    if cfg.cameras and wanted.get("cameras", tuple(cfg.cameras)) != tuple(cfg.cameras):
+        raise InputError(cfg.policy, f"the policy reads cameras {', '.join(wanted['cameras'])}; --cameras "
+                                     f"{','.join(cfg.cameras)} would record others")
+    if cfg.image_size is not None and wanted.get("image_size", cfg.image_size) != cfg.image_size:
+        raise InputError(cfg.policy, f"the policy reads {wanted['image_size']}-pixel frames, --image_size says "
+                                     f"{cfg.image_size}")
+    if not (cfg.cameras or wanted):
+        return {}
+    # a policy's cameras are rendered for it, recorded only when --cameras asks
+    options = {"cameras": tuple(cfg.cameras), **wanted, "record": tuple(cfg.cameras)}
+    if cfg.image_size is not None:
+        options.setdefault("image_size", cfg.image_size)
+    return options
 
 
 class Episodes:
@@ -64,13 +87,14 @@ class Episodes:
 
     def __init__(self, cfg: CollectConfig):
         libero = is_libero_name(cfg.task)
-        self.env = make_env(cfg.task, **({"cameras": cfg.cameras} if cfg.cameras and libero else {}))
+        self.env = make_env(cfg.task, **env_options(cfg))
         self.view = None if libero else TwinView(self.env, cfg.perception)
+        nominal = make_nominal(cfg.policy, self.env, cfg.device) if cfg.policy else None
         source = getattr(self.view, "source", "truth")
         self.evaluator, self.governor = (governed_evaluator(cfg.h5, cfg.thresholds, cfg.mode, source, cfg.task)
                                          if cfg.h5 else (None, None))
         self.runner = Runner(self.env, cfg.residual if MODES[cfg.mode].residual else None, view=self.view,
-                             evaluator=self.evaluator)
+                             evaluator=self.evaluator, nominal=nominal)
 
     def run(self, mode: str, seed: int) -> EpisodeResult:
         return self.runner.run(seed, mode, record=True)
@@ -92,13 +116,16 @@ def _results(local: Episodes, cfg: CollectConfig, seeds: range, workers: int, ex
         yield done.pop(s)
 
 
-def _spec(task: str, mode: str, seed: int, runner: Runner, layout, governor: dict | None) -> dict[str, Any]:
+def _spec(task: str, mode: str, seed: int, runner: Runner, layout, governor: dict | None,
+          policy: str | None) -> dict[str, Any]:
     residual = describe(runner.residual) if MODES[mode].residual else None
     # LIBERO's view reads the simulator's object state: its perception is the truth stand-in.
     spec = {"format": FORMAT, "task": task, "mode": mode, "seed": seed, "residual": residual,
             "perception": getattr(runner.view, "source", "truth")}
     if governor is not None:  # a round of the label loop: what governed it, and which round it is
         spec.update(governor=governor, round=governor["round"])
+    if policy:  # the nominal was this policy folder, not the scripted stand-in
+        spec["policy"] = policy
     if layout.cameras:  # which cameras were recorded, at what size
         spec["cameras"] = {"names": list(layout.cameras), "width": layout.image_size[0], "height": layout.image_size[1]}
     return spec
@@ -206,12 +233,14 @@ def _sidecar(spec: dict[str, Any], repo_id: str, instruction: str, done: list[di
 
 def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, resume: bool = False,
             commit_every: int = 50, residual: str | None = None, cameras: Sequence[str] = (),
-            image_size: tuple[int, int] = RECORD_IMAGE_SIZE, perception: str = PERCEPTION_DEFAULT,
+            image_size: tuple[int, int] | None = None, perception: str = PERCEPTION_DEFAULT,
             h5: str | None = None, thresholds: str | None = None, workers: int = 1, executor: str = "local",
-            address: str | None = None) -> dict[str, Any]:
+            address: str | None = None, policy: str | None = None, device: str = "cpu") -> dict[str, Any]:
     """Collect until `out` holds `episodes` episodes; returns the summary dict. `residual` is a
     residual spec (`frr:DIR`, `noisy_expert`), needed by the frr modes. `cameras` (e.g.
-    ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h).
+    ("front", "wrist")) adds the twin's rendered camera videos at `image_size` (w, h; None: the
+    backend's default; LIBERO renders square frames while it runs). `policy` (a LeRobot policy
+    folder, on `device`) replaces the scripted nominal.
     `perception` is the robot's view of the orange (`cerevla_data.sim.view`). A governed mode
     (`cerevla`, ...) runs the consequence layer of `h5` with that mode's `thresholds`. Episodes
     run on `workers` processes or Ray (`executor`, `address`) and are written in seed order, so
@@ -220,13 +249,16 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
     _check_args(task, mode, episodes, seed, commit_every, residual, h5)
     check_source(perception)
     libero = is_libero_name(task)
-    renderer = None if libero else twin_cameras(cameras, image_size)
+    if libero and image_size is not None and image_size[0] != image_size[1]:
+        raise InputError(None, f"--image_size {image_size[0]}x{image_size[1]}: LIBERO renders square frames")
+    renderer = None if libero else twin_cameras(cameras, image_size or RECORD_IMAGE_SIZE)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     _recover(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
-    cfg = CollectConfig(task, residual, perception, tuple(cameras), h5, thresholds, mode)
+    cfg = CollectConfig(task, residual, perception, tuple(cameras), h5, thresholds, mode, policy, device,
+                        image_size[0] if libero and image_size else None)
     local = Episodes(cfg)
     env, runner = local.env, local.runner
     layout = layout_of(env)
@@ -234,8 +266,8 @@ def collect(task: str, mode: str, episodes: int, seed: int, out: str | Path, res
         if cameras and tuple(cameras) != layout.cameras:
             raise InputError(None, f"--cameras: task {task!r} records {', '.join(layout.cameras) or 'no cameras'}")
     elif cameras:  # the twin's are rendered afterwards from the recorded states
-        layout = replace(layout, cameras=tuple(cameras), image_size=tuple(image_size))
-    spec = _spec(task, mode, seed, runner, layout, local.governor)
+        layout = replace(layout, cameras=tuple(cameras), image_size=tuple(image_size or RECORD_IMAGE_SIZE))
+    spec = _spec(task, mode, seed, runner, layout, local.governor, policy)
     has_dataset = out.is_dir() and any(out.iterdir())
     if has_dataset and not resume:
         raise InputError(out, "exists and is not empty; pass --resume to continue it, or choose another --out")

@@ -70,6 +70,9 @@ class DelayLine:
 
     def push(self, obs: RobotObs) -> None:
         if self.delay > 0:
+            pixels = obs.raw.get("pixels") if isinstance(obs.raw, dict) else None
+            if hasattr(pixels, "keep"):  # LIBERO renders on read: the frames of this tick, not of the later query
+                pixels.keep()
             self._past.append(obs)
 
     def stale(self) -> RobotObs | None:

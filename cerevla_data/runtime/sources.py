@@ -1,19 +1,27 @@
 """Residual sources by spec: `noisy_expert` (the twin's named stand-in) or `KIND:ARG` from a
 package that declares a factory in the entry-point group `cerevla.residuals` (cerevla_models
 declares `frr`, so `frr:DIR` loads a `cerevla-models train-frr` checkpoint without this package
-importing cerevla_models); and the consequence layer of a governed mode, from the group
-`cerevla.evaluators` (cerevla_deploy declares `h5`)."""
+importing cerevla_models); the consequence layer of a governed mode, from the group
+`cerevla.evaluators`; and a policy folder as the frozen nominal, from the group `cerevla.nominals`
+(cerevla_models declares `lerobot`: any LeRobot policy folder)."""
 
 from __future__ import annotations
 
+import json
 from importlib.metadata import entry_points
+from pathlib import Path
 
 from cerevla_data.errors import InputError
 from cerevla_data.runtime.tick import ResidualSource
+from cerevla_data.sim.libero.suites import is_libero_name
+from cerevla_data.sim.policies.base import REPLAN_EVERY, ChunkPolicy
 from cerevla_data.sim.policies.noisy_expert import NoisyExpertResidual
 
 RESIDUAL_GROUP = "cerevla.residuals"
 EVALUATOR_GROUP = "cerevla.evaluators"  # who builds the consequence layer of a governed mode
+NOMINAL_GROUP = "cerevla.nominals"  # who loads a policy folder as the nominal
+# A LeRobot LIBERO policy's camera features -> LIBERO's cameras (lerobot.envs.libero's names).
+POLICY_CAMERAS = {"observation.images.image": "agentview", "observation.images.image2": "eye_in_hand"}
 STAND_IN = "noisy_expert"
 
 
@@ -68,3 +76,29 @@ def governed_evaluator(h5: str, thresholds: str | None, mode: str, perception: s
     except ImportError as err:
         raise InputError(None, f"a governed mode needs the models and deploy extras: {err}") from None
     return factory(h5, thresholds, mode, perception, task)
+
+
+def policy_env_options(policy: str | None, task: str) -> dict:
+    """The cameras (and frame size) a LeRobot policy reads, for a LIBERO env to render: its
+    `observation.images.image` / `image2` features are LIBERO's agentview / wrist cameras."""
+    if not policy or not is_libero_name(task):
+        return {}
+    try:
+        feats = json.loads((Path(policy) / "config.json").read_text())["input_features"]
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(policy, f"not a LeRobot policy folder (config.json: {err})") from None
+    cams = [(POLICY_CAMERAS[k], f["shape"]) for k, f in feats.items() if k in POLICY_CAMERAS]
+    return {"cameras": tuple(c for c, _ in cams), "image_size": int(cams[0][1][-2])} if cams else {}
+
+
+def make_nominal(path: str, env, device: str = "cpu", replan_every: int = REPLAN_EVERY) -> ChunkPolicy:
+    """A policy folder as the frozen nominal of `env` (its instruction and action size), from the
+    package that declares the loader (collect and eval share it; cerevla_data cannot import it)."""
+    found = list(entry_points(group=NOMINAL_GROUP, name="lerobot"))
+    if not found:
+        raise InputError(path, "a policy nominal needs the models extra (pip install -e .[models])")
+    try:
+        load = found[0].load()
+    except ImportError as err:
+        raise InputError(path, f"a policy nominal needs the models extra: {err}") from None
+    return load(path, replan_every, env.task.instruction, device, action_dim=getattr(env, "action_dim", 6))

@@ -40,11 +40,10 @@ from cerevla_data.rollout.pool import Retries, run_episodes
 from cerevla_data.rollout.runner import Runner
 from cerevla_data.runtime.modes import GATES, MODES, get_mode
 from cerevla_data.runtime.planners import PlanningConfig, check_models, make_planner
-from cerevla_data.runtime.sources import STAND_IN, bind, describe, make_residual
+from cerevla_data.runtime.sources import STAND_IN, bind, describe, make_nominal, make_residual, policy_env_options
 from cerevla_data.seeds import parse, ranges, refuse_overlap, show
 from cerevla_data.sim.backends import check_task, make_env, parts, robot_type_of
 from cerevla_data.sim.libero.suites import is_libero_name
-from cerevla_data.sim.policies.base import REPLAN_EVERY
 from cerevla_data.sim.policies.nominal import NominalConfig
 from cerevla_data.sim.tasks import DEFAULT_TASK
 from cerevla_data.sim.view import PERCEPTION_DEFAULT, TwinView, check_source
@@ -92,12 +91,7 @@ class _Worker:
         self.cfg = cfg
         self.twin = make_env(cfg.task, **policy_env_options(cfg.policy, cfg.task))
         self.evaluators: dict[tuple, GovernedEvaluator] = {}
-        nominal = None
-        if cfg.policy:
-            from cerevla_models.nominal import LeRobotChunkPolicy
-
-            nominal = LeRobotChunkPolicy.from_pretrained(cfg.policy, REPLAN_EVERY, self.twin.task.instruction, cfg.device,
-                                                         action_dim=getattr(self.twin, "action_dim", 6))
+        nominal = make_nominal(cfg.policy, self.twin, cfg.device) if cfg.policy else None
         view = None if is_libero_name(cfg.task) else TwinView(self.twin, cfg.perception)
         self.runner = Runner(self.twin, cfg.residual, nominal=nominal, evaluator=self.evaluator(GATES, cfg.governor),
                              view=view)
@@ -140,20 +134,6 @@ class _Worker:
             "overhead_p50_ms": float(np.median(overhead)) if overhead else None,
             "replans": res.counts["replans"], "triggers": res.counts["triggers"],
         }
-
-
-def policy_env_options(policy: str | None, task: str) -> dict:
-    """The cameras (and frame size) a LeRobot policy reads, for a LIBERO env to render: its
-    `observation.images.image` / `image2` features are LIBERO's agentview / wrist cameras."""
-    if not policy or not is_libero_name(task):
-        return {}
-    try:
-        feats = json.loads((Path(policy) / "config.json").read_text())["input_features"]
-    except (OSError, ValueError, KeyError) as err:
-        raise InputError(policy, f"not a LeRobot policy folder (config.json: {err})") from None
-    names = {"observation.images.image": "agentview", "observation.images.image2": "eye_in_hand"}
-    cams = [(names[k], f["shape"]) for k, f in feats.items() if k in names]
-    return {"cameras": tuple(c for c, _ in cams), "image_size": int(cams[0][1][-2])} if cams else {}
 
 
 def _trajectory(env, states: np.ndarray) -> np.ndarray:
@@ -409,7 +389,7 @@ def handle(args: EvaluateConfig) -> dict:
                    governor=asdict(config) if cfg.h5 else None,
                    governors={m: asdict(cfg.governor_for(m)) for m in governed} if cfg.h5 else None, local=None if local is None else local.as_dict(),
                    residual=None if residual is None else residual["source"], residual_stand_in=None if residual is None
-                   else residual["stand_in"], perception=cfg.perception, planning=strategies,
+                   else residual["stand_in"], perception=cfg.perception, policy=cfg.policy, planning=strategies,
                    local_by_mode={m: v.as_dict() for m, v in local_by_mode.items()}, h1=cfg.h1 if cfg.h5 else None,
                    labels_collection=(contract or {}).get("collection"), labels_seeds=(contract or {}).get("seeds"),
                    executor=args.executor, retried=[list(j) for j in retries.jobs])

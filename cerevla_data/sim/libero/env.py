@@ -43,12 +43,15 @@ class LiberoEnv(TaskEnv):
     robot_type = ROBOT_TYPE
     action_low, action_high = -1.0, 1.0
 
-    def __init__(self, task: LiberoTask | str, cameras: tuple[str, ...] = (), image_size: int = 128):
+    def __init__(self, task: LiberoTask | str, cameras: tuple[str, ...] = (), image_size: int = 128,
+                 record: tuple[str, ...] | None = None):
+        """`cameras` are rendered (for a policy's view), `record` of them (default all) recorded."""
         self.task = LiberoTask(task) if isinstance(task, str) else task
-        unknown = [c for c in cameras if c not in CAMERA_NAMES]
+        unknown = [c for c in (*cameras, *(record or ())) if c not in CAMERA_NAMES]
         if unknown:
             raise ValueError(f"unknown camera(s) {', '.join(unknown)}; LIBERO has {', '.join(CAMERA_NAMES)}")
         self.cameras = tuple(cameras)
+        self.recorded = self.cameras if record is None else tuple(c for c in self.cameras if c in record)
         self.physics = LiberoPhysics(self.task.files, cameras=tuple(CAMERA_NAMES[c] for c in cameras),
                                      image_size=image_size)
         self.task.bind(self.physics)
@@ -92,10 +95,10 @@ class LiberoEnv(TaskEnv):
         """What `collect` records for LIBERO (`cerevla_data.sim.layout.Layout`)."""
         return Layout(fps=self.fps, robot_type=ROBOT_TYPE, action_names=ACTION_NAMES, state_names=STATE_NAMES,
                       env_state_names=("object.x", "object.y", "object.z", "goal.x", "goal.y", "goal.z"),
-                      closure=True, perception=False, cameras=self.cameras,
+                      closure=True, perception=False, cameras=self.recorded,
                       image_size=(self.physics.image_size, self.physics.image_size))
 
     def recorded_images(self) -> dict[str, np.ndarray]:
         """This tick's frames as LIBERO's LeRobot datasets store them: robosuite's bottom-up buffer
         turned 180 degrees (what LeRobot's `LiberoProcessorStep` hands a policy)."""
-        return {cam: self.physics.render(CAMERA_NAMES[cam])[:, ::-1].copy() for cam in self.cameras}
+        return {cam: self.physics.render(CAMERA_NAMES[cam])[:, ::-1].copy() for cam in self.recorded}

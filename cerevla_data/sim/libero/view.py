@@ -23,6 +23,47 @@ from cerevla_data.sim.twin import Observation
 LEROBOT_CAMERAS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
 
 
+class Pixels(dict):
+    """LeRobot's `pixels` of the env's cameras, each rendered when first read: a policy reads them
+    on the ticks it plans (one in R), and rendering is most of a tick's cost on a CPU."""
+
+    def __init__(self, physics):
+        super().__init__()
+        self.physics = physics
+        self.names = {LEROBOT_CAMERAS[c]: c for c in physics.cameras}
+        self.tick = (physics.env.timestep, float(physics.data.time))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if not dict.__contains__(self, name):
+            if (self.physics.env.timestep, float(self.physics.data.time)) != self.tick:
+                raise RuntimeError("camera frames read after the scene moved on: keep() an observation held for later")
+            # robosuite's frames are bottom-up; LeRobot's LIBERO processor flips them
+            dict.__setitem__(self, name, self.physics.render(self.names[name])[::-1].copy())
+        return dict.__getitem__(self, name)
+
+    def keep(self) -> None:
+        """Render every frame now (an observation a delayed query reads ticks later)."""
+        self.values()
+
+    def __iter__(self):
+        return iter(self.names)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __contains__(self, name) -> bool:
+        return name in self.names
+
+    def keys(self):
+        return self.names.keys()
+
+    def items(self):
+        return [(k, self[k]) for k in self.names]
+
+    def values(self):
+        return [self[k] for k in self.names]
+
+
 class LiberoView:
     def __init__(self, env):
         self.env = env
@@ -41,8 +82,8 @@ class LiberoView:
             "gripper": {"qpos": d.qpos[fingers].copy(), "qvel": d.qvel[robot._ref_gripper_joint_vel_indexes].copy()},
             "joints": {"pos": d.qpos[robot._ref_joint_pos_indexes].copy(), "vel": d.qvel[robot._ref_joint_vel_indexes].copy()},
         }, "scene": view(self.env)}
-        if p.cameras:  # robosuite's offscreen frames are bottom-up; LeRobot's LIBERO processor flips them
-            out["pixels"] = {LEROBOT_CAMERAS[c]: p.render(c)[::-1].copy() for c in p.cameras}
+        if p.cameras:
+            out["pixels"] = Pixels(p)
         return out
 
     def __call__(self, o: Observation) -> RobotObs:
