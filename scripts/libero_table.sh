@@ -25,6 +25,8 @@
 # seeds 6000..) -> `cerevla-models train-nominal` (ACT_STEPS steps) -> $OUT/act, the nominal of every
 # stage after it.
 #
+# ROWS=h1_only,h5_only,h1_h5,cerevla adds Table II's ablation rows, each with its own thresholds and tune.
+#
 # One task, defaults: about 25 min on 2 cores (--quick: about 3 min). Finished stages are skipped on a
 # rerun (more FRR_ROUNDS add rounds; the governor's stages are per FRR round, in governor_rN/), an
 # interrupted evaluation resumes. The last stdout line is the evaluation's JSON summary.
@@ -60,6 +62,12 @@ for kv in "${defaults[@]}"; do
   [ -n "${!name:-}" ] || declare "$kv"
 done
 MODES=${MODES:-base,frr,frr_mod,cerevla}
+# The governed rows that get thresholds, a tune and an evaluation row (Table II: h1_only,h5_only,h1_h5,cerevla);
+# other than the default, their files carry the suffix _rows beside the cerevla-only ones.
+ROWS=${ROWS:-cerevla} X=""
+[ "$ROWS" = cerevla ] || X=_rows
+EVAL_MODES=$MODES
+for r in ${ROWS//,/ }; do [[ ",$MODES," == *",$r,"* ]] || EVAL_MODES+=",$r"; done
 for n in N_TRAIN N_AGG N_SRC N_THR N_TUNE N_DEMOS; do
   [ "${!n}" -le 30 ] || { echo "libero_table.sh: $n=${!n}: a training stage takes at most 30 episodes (init states 0-29)" >&2; exit 2; }
 done
@@ -121,20 +129,21 @@ collect "$G/src" frr_mod "$S_SRC" "$N_SRC" "${FRR[@]}"
 collect "$G/thr" frr_mod "$S_THR" "$N_THR" "${FRR[@]}"
 [ -f "$OUT/$G/thr_labels.parquet" ] || q cerevla-data label "$OUT/$G/thr" --task "$TASK" --out "$OUT/$G/thr_labels.parquet" \
   --per_episode "$PER_EPISODE" --workers "$WORKERS"
-[ -f "$OUT/$G/thresholds.json" ] || q cerevla-models choose-thresholds "$OUT/$G/thr_labels.parquet" --h5 "$OUT/$G/h5/h5.json" \
-  --min_br 0.9 --rows cerevla --out "$OUT/$G/thresholds.json"
-THR=$OUT/$G/thresholds.json EVAL=$G/eval_anchors
+[ -f "$OUT/$G/thresholds$X.json" ] || q cerevla-models choose-thresholds "$OUT/$G/thr_labels.parquet" --h5 "$OUT/$G/h5/h5.json" \
+  --min_br 0.9 --rows "$ROWS" --out "$OUT/$G/thresholds$X.json"
+THR=$OUT/$G/thresholds$X.json EVAL=$G/eval_anchors$X
 if [ "$N_TUNE" -gt 0 ]; then
-  [ -f "$OUT/$G/tune/thresholds.json" ] || q cerevla-eval tune --task "$TASK" --modes cerevla "${FRR[@]}" "${NOMINAL[@]}" --h5 "$OUT/$G/h5/h5.json" \
-    --governor.thresholds "$THR" --seed "$S_TUNE" --episodes "$N_TUNE" --workers "$WORKERS" --resume --out "$OUT/$G/tune"
-  THR=$OUT/$G/tune/thresholds.json EVAL=$G/eval
+  [ -f "$OUT/$G/tune$X/thresholds.json" ] || q cerevla-eval tune --task "$TASK" --modes "$ROWS" "${FRR[@]}" "${NOMINAL[@]}" \
+    --h5 "$OUT/$G/h5/h5.json" --governor.thresholds "$THR" --seed "$S_TUNE" --episodes "$N_TUNE" --workers "$WORKERS" --resume \
+    --out "$OUT/$G/tune$X"
+  THR=$OUT/$G/tune$X/thresholds.json EVAL=$G/eval$X
 fi
 
 # 3. the paired evaluation on init states 30-49, under EVAL_REPEATS fixture seeds, as one paired table
 SEEDS=$(for i in $(seq 0 $((EVAL_REPEATS - 1))); do echo -n "$((30 + 50 * i))-$((29 + N_EVAL + 50 * i)),"; done)
 log "evaluation: seeds ${SEEDS%,} (init states 30..$((29 + N_EVAL)))"
 if [ ! -f "$OUT/$EVAL/summary.json" ]; then
-  q cerevla-eval --task "$TASK" --modes "$MODES" "${FRR[@]}" "${NOMINAL[@]}" --h5 "$OUT/$G/h5/h5.json" --governor.thresholds "$THR" \
+  q cerevla-eval --task "$TASK" --modes "$EVAL_MODES" "${FRR[@]}" "${NOMINAL[@]}" --h5 "$OUT/$G/h5/h5.json" --governor.thresholds "$THR" \
     --seeds "${SEEDS%,}" --workers "$WORKERS" --resume --out "$OUT/$EVAL"
   cp "$OUT/.last.json" "$OUT/$EVAL/summary.json"
 fi

@@ -1,8 +1,10 @@
-"""`cerevla-models train-nominal DATASET_DIR --out DIR`: train LeRobot's ACT as the twin's frozen nominal VLA.
+"""`cerevla-models train-nominal DATASET_DIR --out DIR`: train LeRobot's ACT as a frozen nominal VLA.
 
-DATASET_DIR is a local LeRobot v3.0 dataset (e.g. `cerevla-data collect --mode expert`). ACT sees
-`observation.state` + `observation.environment_state` (no images, no downloads:
-`pretrained_backbone_weights=None`) and predicts 50-action chunks of `action`. DIR gets
+DATASET_DIR is a local LeRobot v3.0 dataset (e.g. `cerevla-data collect --mode expert`, on LIBERO
+with `--cameras agentview,eye_in_hand`). ACT sees, on the twin, `observation.state` +
+`observation.environment_state`; on LIBERO the 8-d state and the recorded cameras as
+`observation.images.image` / `image2` (LeRobot's LIBERO policy names). Nothing is downloaded
+(`pretrained_backbone_weights=None`); it predicts 50-action chunks of `action`. DIR gets
 `policy.save_pretrained` (config.json + model.safetensors), both processors
 (policy_preprocessor.json / policy_postprocessor.json + safetensors stats) and training.json; it
 reloads with `ACTPolicy.from_pretrained(DIR)` and drives the twin through

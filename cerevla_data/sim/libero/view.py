@@ -25,7 +25,8 @@ LEROBOT_CAMERAS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
 
 class Pixels(dict):
     """LeRobot's `pixels` of the env's cameras, each rendered when first read: a policy reads them
-    on the ticks it plans (one in R), and rendering is most of a tick's cost on a CPU."""
+    on the ticks it plans (one in R), and rendering is most of a tick's cost on a CPU. A dict
+    subclass because LeRobot's `preprocess_observation` asks `isinstance(pixels, dict)`."""
 
     def __init__(self, physics):
         super().__init__()
@@ -53,6 +54,9 @@ class Pixels(dict):
 
     def __contains__(self, name) -> bool:
         return name in self.names
+
+    def get(self, name: str, default=None):
+        return self[name] if name in self.names else default
 
     def keys(self):
         return self.names.keys()
