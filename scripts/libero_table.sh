@@ -46,7 +46,7 @@ while [ $# -gt 0 ]; do
   esac
   shift
 done
-[ -n "$TASK" ] || { echo "libero_table.sh: --task libero_goal/<task> is required" >&2; exit 2; }
+[ -n "$TASK" ] || { echo "libero_table.sh: --task libero_goal/<task> (or libero_10/<task>) is required" >&2; exit 2; }
 [ -z "$POLICY" ] || [ "$ACT" = 0 ] || { echo "libero_table.sh: --policy DIR or --act, not both" >&2; exit 2; }
 [ -z "$POLICY" ] || [ -f "$POLICY/config.json" ] || { echo "libero_table.sh: --policy $POLICY: no config.json (not a LeRobot policy folder)" >&2; exit 2; }
 OUT=${OUT:-out/libero_table/${TASK//\//__}}

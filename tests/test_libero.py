@@ -232,6 +232,14 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
     assert "Acceleration RMS (m/s²)" in report and "six OSC arm commands" in report and "rad/s" not in report
 
 
+@pytest.mark.parametrize("task", [t for t in COVERED if t.startswith("libero_10/")])
+def test_the_expert_solves_the_covered_libero_10_tasks(task):
+    """Both subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (50/50 and 46/50
+    over the init states: benchmarks/README.md)."""
+    res = _run(task, 3, "expert")
+    assert res.success and res.ticks < STEP_CAPS["libero_10"], res.ticks
+
+
 def test_a_libero_10_task_end_to_end(tmp_path, capsys):
     """collect -> label -> eval on a two-object LIBERO-10 task, its 520-tick cap, through the CLIs."""
     import polars as pl

@@ -14,7 +14,7 @@ TASK = "libero_goal/open_the_middle_drawer_of_the_cabinet"
 @pytest.mark.parametrize("args, message", [
     (["--task", TASK, "--policy", "{tmp}", "--act"], "--policy DIR or --act, not both"),
     (["--task", TASK, "--policy", "{tmp}"], "no config.json (not a LeRobot policy folder)"),
-    (["--policy", "{tmp}"], "--task libero_goal/<task> is required"),
+    (["--policy", "{tmp}"], "--task libero_goal/<task> (or libero_10/<task>) is required"),
     (["--task", TASK, "--nominal", "act"], "unknown argument --nominal"),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(tmp_path, args, message):
