@@ -68,14 +68,20 @@ def describe(source: ResidualSource | None) -> dict | None:
 def governed_evaluator(h5: str, thresholds: str | None, mode: str, perception: str, task: str):
     """(evaluator, description): the consequence layer of a governed mode's episodes (a governed
     collection, a calibration), from the package that declares it (cerevla_data cannot import it)."""
-    found = list(entry_points(group=EVALUATOR_GROUP, name="h5"))
-    if not found:
-        raise InputError(None, "a governed mode needs the deploy extra (pip install -e .[deploy])")
-    try:
-        factory = found[0].load()
-    except ImportError as err:
-        raise InputError(None, f"a governed mode needs the models and deploy extras: {err}") from None
+    factory = _plugin(EVALUATOR_GROUP, "h5", None, "a governed mode needs the models and deploy extras "
+                                                    "(pip install -e .[deploy])")
     return factory(h5, thresholds, mode, perception, task)
+
+
+def _plugin(group: str, name: str, where, missing: str):
+    """The factory an installed package declares under `group`, or one InputError line naming what is missing."""
+    found = list(entry_points(group=group, name=name))
+    if not found:
+        raise InputError(where, missing)
+    try:
+        return found[0].load()
+    except ImportError as err:
+        raise InputError(where, f"{missing}: {err}") from None
 
 
 def policy_env_options(policy: str | None, task: str) -> dict:
@@ -94,11 +100,5 @@ def policy_env_options(policy: str | None, task: str) -> dict:
 def make_nominal(path: str, env, device: str = "cpu", replan_every: int = REPLAN_EVERY) -> ChunkPolicy:
     """A policy folder as the frozen nominal of `env` (its instruction and action size), from the
     package that declares the loader (collect and eval share it; cerevla_data cannot import it)."""
-    found = list(entry_points(group=NOMINAL_GROUP, name="lerobot"))
-    if not found:
-        raise InputError(path, "a policy nominal needs the models extra (pip install -e .[models])")
-    try:
-        load = found[0].load()
-    except ImportError as err:
-        raise InputError(path, f"a policy nominal needs the models extra: {err}") from None
+    load = _plugin(NOMINAL_GROUP, "lerobot", path, "a policy nominal needs the models extra (pip install -e .[models])")
     return load(path, replan_every, env.task.instruction, device, action_dim=getattr(env, "action_dim", 6))
