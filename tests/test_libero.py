@@ -527,6 +527,9 @@ def test_act_trained_on_libero_camera_demos_is_the_nominal_of_collect_and_eval(t
     import polars as pl
 
     from cerevla_data.cli import main as data_main
+    from cerevla_data.rollout.runner import Runner
+    from cerevla_data.runtime.sources import make_nominal, policy_env_options
+    from cerevla_data.sim.backends import make_env
     from cerevla_deploy.evaluation.cli import main as eval_main
     from cerevla_models.cli import main as models_main
 
@@ -546,10 +549,6 @@ def test_act_trained_on_libero_camera_demos_is_the_nominal_of_collect_and_eval(t
     sidecar = json.loads((out / "meta/cerevla.json").read_text())
     assert sidecar["policy"] == str(act) and "cameras" not in sidecar and not (out / "videos").exists()
     # the first recorded plan is the policy's chunk of the episode's first observation
-    from cerevla_data.rollout.runner import Runner
-    from cerevla_data.runtime.sources import make_nominal, policy_env_options
-    from cerevla_data.sim.backends import make_env
-
     env = make_env(DRAWER, **policy_env_options(str(act), DRAWER))
     policy = make_nominal(str(act), env)
     env.reset(1000)
