@@ -2,6 +2,7 @@
 nominal's own per-tick motion, and how often the detector fires on undisturbed episodes.
 
     python benchmarks/bench_vla_corrector.py [--train-episodes 6 40] [--steps 2000] [--eta 1.0] [--replan-every 5]
+        [--task libero_goal/open_the_middle_drawer_of_the_cabinet]   (LIBERO: in .venv-libero)
 
 For each training size N, f is `cerevla-models train-dynamics` on N base twin episodes (seeds
 900...; the tests fit it on 6 for 600 steps), the nominal replanning every `--replan-every` ticks
@@ -15,6 +16,9 @@ disturbs them but the nominal's own imperfection), open loop on the recorded tic
 - every checkable tick gets OGG's target (predicted minus observed change) and its first action
   is guided as `vla_corrector_ogg` does (`DynamicsPredictor.guide`, 0.55 eta on f's standardized
   increment): per joint median / p90 of |shift|, beside the nominal's per-tick |a_t - a_{t-1}|.
+With `--task` a LIBERO task (the original's own benchmark, OSC-delta actions): the episodes are
+`cerevla-data collect --mode base` (`base_r10` at `--replan-every 10`) -> `convert`, training seeds
+1000... (init states 0...), held out seeds 40-49 and 90-99 (init states 40-49, twice), 20 episodes.
 A JSON line comes last; its `false_triggers_per_100` and `ogg_shift_median_units` (per joint) are
 those of f on the most episodes.
 """
@@ -24,13 +28,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 
 from cerevla_data.rollout.frames import frames_from_runs
 from cerevla_data.rollout.runner import Runner
+from cerevla_data.seeds import ranges
 from cerevla_data.runtime.vla_corrector import DetectorConfig, ErrorDetector, VLACorrectorConfig, consequence_error
 from cerevla_data.sim.policies import NominalConfig, ScriptedNominal
 from cerevla_data.sim.twin import Twin
@@ -40,6 +47,26 @@ from cerevla_models.dynamics import DynamicsPredictor
 from cerevla_models.dynamics.training import prepare
 
 HELD_OUT = range(950, 970)
+LIBERO_HELD_OUT = [*range(40, 50), *range(90, 100)]
+
+
+def libero_frames(task: str, seeds: list[int], replan_every: int, folder: Path) -> Path:
+    """Base episodes of a LIBERO task through the commands a user runs; seeds as contiguous runs."""
+    mode = {5: "base", 10: "base_r10"}[replan_every]
+    tables = []
+    for first, last in ranges(seeds):
+        out = folder / f"collect_{first}"
+        for cmd in (["collect", "--task", task, "--mode", mode, "--episodes", str(last - first + 1), "--seed", str(first),
+                     "--out", str(out), "--workers", "2"], ["convert", str(out), "--out", f"{out}.parquet"]):
+            subprocess.run(["cerevla-data", *cmd, "--json"], check=True, stdout=subprocess.DEVNULL)
+        tables.append(f"{out}.parquet")
+    merged = folder / f"frames_{seeds[0]}_{len(seeds)}.parquet"
+    subprocess.run(["cerevla-data", "merge", *tables, "--out", str(merged), "--json"], check=True, stdout=subprocess.DEVNULL)
+    return merged
+
+
+def per_episode(path: Path) -> list[pl.DataFrame]:
+    return pl.read_parquet(path).partition_by("episode_index", maintain_order=True)
 
 
 def stats(x: np.ndarray) -> dict:
@@ -83,22 +110,30 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--replan-every", type=int, default=5)
     ap.add_argument("--eta", type=float, default=1.0)
+    ap.add_argument("--task", default=None, help="a LIBERO task (default: the twin)")
     args = ap.parse_args()
-    twin = Twin()
-    runner = Runner(twin, "noisy_expert", nominal=ScriptedNominal(twin, NominalConfig(replan_every=args.replan_every)))
-    held_out = [frames_from_runs(twin, [s], "base", runner=runner) for s in HELD_OUT]
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
+        if args.task:
+            held_out = per_episode(libero_frames(args.task, LIBERO_HELD_OUT, args.replan_every, Path(tmp)))
+        else:
+            twin = Twin()
+            runner = Runner(twin, "noisy_expert", nominal=ScriptedNominal(twin, NominalConfig(replan_every=args.replan_every)))
+            held_out = [frames_from_runs(twin, [s], "base", runner=runner) for s in HELD_OUT]
         for n in args.train_episodes:
             frames, folder = Path(tmp) / f"frames{n}.parquet", Path(tmp) / f"dynamics{n}"
-            frames_from_runs(twin, range(900, 900 + n), "base", runner=runner).write_parquet(frames)
+            if args.task:
+                frames = libero_frames(args.task, list(range(1000, 1000 + n)), args.replan_every, Path(tmp))
+            else:
+                frames_from_runs(twin, range(900, 900 + n), "base", runner=runner).write_parquet(frames)
             assert models_main(["train-dynamics", str(frames), "--out", str(folder), "--steps", str(args.steps), "--json"]) == 0
             out[f"train_{n}"] = row = evidence(DynamicsPredictor.load(folder), held_out, args.eta)
             print(f"f on {n} episodes: E median {row['E_median']}, {row['E_above_floor']:.0%} above the floor; fires / 100 "
                   f"ticks: {row['fires_per_100_ticks_succeeded']} succeeded, {row['fires_per_100_ticks_failed']} failed; "
                   f"OGG shift {row['ogg_shift']['median']} vs per tick {row['nominal_per_tick']['median']}", flush=True)
     last = out[f"train_{args.train_episodes[-1]}"]  # the issue's figures: f on the most episodes
-    print(json.dumps({"held_out_seeds": [HELD_OUT.start, HELD_OUT.stop - 1], "steps": args.steps, "eta": args.eta,
+    held = LIBERO_HELD_OUT if args.task else list(HELD_OUT)
+    print(json.dumps({"task": args.task or "so101_orange_basket", "held_out_seeds": ranges(held), "steps": args.steps, "eta": args.eta,
                       "replan_every": args.replan_every, "false_triggers_per_100": last["false_triggers_per_100"],
                       "ogg_shift_median_units": last["ogg_shift"]["median"], **out}))
 

@@ -29,9 +29,13 @@
 # the H1-geometric row under "h1_geometric".
 #
 #   scripts/paper_table.sh [--quick] [--out DIR]        (make paper-table [QUICK=1] [OUT=DIR])
+#   scripts/paper_table.sh --suite libero_goal [--quick] [--out DIR]   (LIBERO, in .venv-libero: scripts/libero_table.sh)
 #
 # Sizes: full about 2 h on 2 cores (most of it the 200-seed evaluation); --quick about 15 min.
 set -euo pipefail
+for a in "$@"; do  # a LIBERO suite: the same stages, one FRR / H5 / thresholds over its tasks
+  case "$a" in --suite|--suite=*) exec bash "$(dirname "$0")/libero_table.sh" "$@" ;; esac
+done
 OUT=out/paper_table
 QUICK=0
 while [ $# -gt 0 ]; do
@@ -39,7 +43,7 @@ while [ $# -gt 0 ]; do
     --quick) QUICK=1 ;;
     --out) OUT="$2"; shift ;;
     --out=*) OUT="${1#--out=}" ;;
-    *) echo "paper_table.sh: unknown argument $1 (use --quick, --out DIR)" >&2; exit 2 ;;
+    *) echo "paper_table.sh: unknown argument $1 (use --quick, --out DIR, --suite S)" >&2; exit 2 ;;
   esac
   shift
 done

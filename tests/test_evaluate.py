@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import polars as pl
+import pyarrow.parquet as pq
 import pytest
 from lerobot_fixtures import last_json
 
@@ -55,6 +56,8 @@ def test_episode_table(run):
     assert ep.columns == ["mode", "seed", "success", "ticks", "vetoes", "action_d3", "eef_jerk", "span_s", "command_jerk",
                           "accel_rms", "overhead_ms", "overhead_p50_ms", "replans", "triggers"]
     assert ep.height == 9 and ep.equals(ep.sort("mode", "seed"))
+    meta = pq.read_schema(run["out"] / "episodes.parquet").metadata  # named for `cerevla-eval suite`
+    assert (meta[b"cerevla.task"], meta[b"cerevla.perception"]) == (b"so101_orange_basket", b"truth")
     for mode in MODES:
         assert ep.filter(pl.col("mode") == mode)["seed"].to_list() == [0, 1, 2]
     gov, other = ep.filter(pl.col("mode") == "cerevla"), ep.filter(pl.col("mode") != "cerevla")

@@ -136,3 +136,36 @@ def test_bad_inputs_are_one_line(tmp_path, capsys, frames_path):
     assert main(["label", str(bad), "--out", str(tmp_path / "o.parquet")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sim_state has length" in err[0]
+
+
+def test_labels_of_two_collections_merge_into_one_h5_contract(frames_path, tmp_path, capsys):
+    """A suite's H5 learns from every task's anchors: labels tables merge like frames tables
+    (episodes renumbered, seeds united, one frames fingerprint), and fit-h5 takes the merge; labels
+    made with another K refuse in one line."""
+    from cerevla_models.cli import main as models_main
+
+    later = tmp_path / "later.parquet"
+    frames_from_runs(Twin(), [4, 5], max_ticks=160).write_parquet(later)
+    a, b, other_k = tmp_path / "a.parquet", tmp_path / "b.parquet", tmp_path / "k3.parquet"
+    _run(frames_path, a, "--workers", "1", capsys=capsys)
+    _run(later, b, "--workers", "1", capsys=capsys)
+    _run(later, other_k, "--workers", "1", "--k", "3", capsys=capsys)
+    out = tmp_path / "merged.parquet"
+    assert main(["merge", str(a), str(b), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    ta, tb, tm = pl.read_parquet(a), pl.read_parquet(b), pl.read_parquet(out)
+    assert (summary["table"], summary["episodes"], summary["frames"]) == ("labels", 6, ta.height + tb.height)
+    assert tm["episode_index"].to_list() == ta["episode_index"].to_list() + (tb["episode_index"] + 4).to_list()
+    assert tm.drop("episode_index").equals(pl.concat([ta, tb]).drop("episode_index"))
+    prov = {p: json.loads(pq.read_schema(p).metadata[b"cerevla.provenance"]) for p in (a, b, out)}
+    assert prov[out]["seeds"] == [[0, 5]] and prov[a]["seeds"] == [[0, 3]]
+    assert prov[out]["frames"] not in (prov[a]["frames"], prov[b]["frames"])
+    assert [(m["episodes"], m["episode_offset"]) for m in prov[out]["merged"]] == [(4, 0), (2, 4)]
+    assert models_main(["fit-h5", str(out), "--out", str(tmp_path / "h5"), "--folds", "2", "--json"]) == 0
+    contract = json.loads((tmp_path / "h5" / "h5.json").read_text())["contract"]
+    assert (contract["k"], contract["seeds"], contract["frames"]) == (5, [[0, 5]], prov[out]["frames"])
+    capsys.readouterr()
+    assert main(["merge", str(a), str(other_k), "--out", str(tmp_path / "bad.parquet")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "k=3" in err[0] and "k3.parquet" in err[0], err
+    assert not (tmp_path / "bad.parquet").exists()

@@ -45,6 +45,7 @@ else:  # names for parametrize only
 BOWL = "libero_goal/put_the_bowl_on_the_plate"
 DRAWER = "libero_goal/open_the_middle_drawer_of_the_cabinet"
 PUSH = "libero_goal/push_the_plate_to_the_front_of_the_stove"
+STOVE = "libero_goal/turn_on_the_stove"
 SOUP = "libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 
 
@@ -164,6 +165,47 @@ def test_push_aim_goes_round_what_it_would_shove():
     box = np.array([[[-0.04, 0.12], [0.04, 0.16]]])
     via = push_aim(View(**base, obstacles=box))
     assert via[0] == start[0] and via[1] > 0.28 - 1e-9
+
+
+def _box(lo, hi) -> np.ndarray:
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])], dtype=float)
+
+
+def test_the_hand_closes_across_a_width_its_body_clears_the_neighbours_at():
+    """A box graspable two ways: across its narrowest width, unless the hand's long side (0.2 m
+    along the fingers) would come down on a taller neighbour there; a flat box is taken high
+    enough that the open fingertips stay off the table it lies on."""
+    from cerevla_data.sim.libero.skills import FINGERS_OPEN, View, grasp_pose
+
+    corners = _box([-0.02, -0.03, 0.90], [0.02, 0.03, 0.96])  # 4 cm along x, 6 cm along y
+    base = dict(kind="pick", eef=np.array([0.0, 0.0, 1.1]), rot=np.eye(3), grip=-1.0, grasped=False, touching=False,
+                obj=np.array([0.0, 0.0, 0.9]), goal=np.array([0.0, 0.3, 0.9]), corners=corners)
+    _, free = grasp_pose(View(**base, neighbours=np.zeros((0, 2, 3))))
+    assert abs(free[:, 0] @ [1, 0, 0]) > 0.99  # fingers close along x, the narrowest
+    milk = np.array([[[0.06, -0.03, 0.90], [0.12, 0.03, 1.10]]])  # a tall carton 6 cm along +x
+    _, turned = grasp_pose(View(**base, neighbours=milk))
+    assert abs(turned[:, 0] @ [0, 1, 0]) > 0.99  # across y instead: the hand's long side clears it
+    low = np.array([[[0.06, -0.03, 0.90], [0.12, 0.03, 0.92]]])  # lower than the hand's body: no matter
+    _, same = grasp_pose(View(**base, neighbours=low))
+    assert np.allclose(same, free)
+    flat = View(**{**base, "corners": _box([-0.02, -0.03, 0.90], [0.02, 0.03, 0.918])}, neighbours=np.zeros((0, 2, 3)))
+    pos, _ = grasp_pose(flat)
+    assert pos[2] + FINGERS_OPEN[2] > 0.90  # fingertips (1.2 cm below the EEF) above the table
+
+
+def test_a_carried_object_is_let_go_where_the_target_stops_the_hand():
+    """In its goal region but held 6.6 cm up (the basket's rim under the hand): let go once the
+    hand rests on the target, not before."""
+    from cerevla_data.sim.libero.skills import CLOSE, OPEN, View, pick
+
+    corners = _box([-0.02, -0.03, 0.529], [0.02, 0.03, 0.547])
+    held = dict(kind="pick", eef=np.array([0.0, 0.0, 0.54]), rot=np.eye(3), grip=1.0, grasped=True, touching=True,
+                obj=np.array([0.0, 0.0, 0.538]), goal=np.array([0.0, 0.005, 0.463]), corners=corners, satisfied=True,
+                place_tol=0.02)
+    lowering = pick(View(**held, hand_on_target=False))
+    assert lowering[0].grip == CLOSE and lowering[0].pos[2] < 0.54
+    released = pick(View(**held, hand_on_target=True))
+    assert len(released) == 1 and released[0].grip == OPEN and np.allclose(released[0].pos, held["eef"])
 
 
 def test_plate_is_pushed_from_inside_its_rim():
@@ -301,6 +343,40 @@ def test_the_libero_table_script_aggregates_under_its_own_frr_and_evaluates_unse
     shutil.rmtree(out / "governor_r1/eval")
     assert run()["success"] == summary["success"]  # every stage before it skipped, the evaluation run again
     assert pl.read_parquet(out / "governor_r1/eval/episodes.parquet").drop("overhead_ms", "overhead_p50_ms").equals(first)
+
+
+def test_the_script_over_two_tasks_shares_one_frr_h5_and_thresholds_and_pools_table_one(tmp_path):
+    """`scripts/paper_table.sh --suite`'s path on two tasks (`libero_table.sh --task A,B`): every stage
+    collects both tasks on the same seeds and merges them, so one FRR trains on both tasks' episodes
+    and one H5 on both tasks' labels; each task is evaluated with those and `cerevla-eval suite`
+    pools the pairs."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    root, out = Path(__file__).resolve().parents[1], tmp_path / "suite"
+    env = {**os.environ, "N_TRAIN": "2", "N_AGG": "2", "N_SRC": "2", "N_THR": "2", "N_EVAL": "2", "FRR_STEPS": "50",
+           "PER_EPISODE": "5", "PYTHONPATH": str(root), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    done = subprocess.run(["bash", "scripts/libero_table.sh", "--task", f"{DRAWER},{STOVE}", "--quick", "--out", str(out)],
+                          cwd=root, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    merged = json.loads(pq.read_schema(out / "train.parquet").metadata[b"cerevla.merged"])
+    assert [(m["table"], m["episodes"], m["episode_offset"]) for m in merged] == [
+        (f"{out}/{t.replace('/', '__')}/train.parquet", 2, 2 * i) for i, t in enumerate((DRAWER, STOVE))]
+    assert len(json.loads((out / "frr_r1/config.json").read_text())["tasks"]) == 2  # one FRR for both
+    contract = json.loads((out / "governor_r1/h5/h5.json").read_text())["contract"]
+    labels = json.loads(pq.read_schema(out / "governor_r1/src_labels.parquet").metadata[b"cerevla.provenance"])
+    assert labels["config"]["label"]["task"] == [DRAWER, STOVE] and contract["frames"] == labels["frames"]
+    assert contract["seeds"] == [[2000, 2001]] and contract["time_limit"] == 300
+    assert summary["tasks"] == [DRAWER, STOVE]
+    for mode in ("base", "frr", "frr_mod", "cerevla"):
+        row = summary["modes"][mode]
+        assert row["n"] == 4 and row["mean"] == sum(row["tasks"].values()) / 2
+    assert summary["vs_frr_mod"]["cerevla"]["n"] == 4
+
 
 # -- the comparison modes (VLA-Corrector, FutureRTC, RTC) ----------------------------------------
 @pytest.fixture(scope="module")

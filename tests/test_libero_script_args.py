@@ -14,15 +14,19 @@ TASK = "libero_goal/open_the_middle_drawer_of_the_cabinet"
 @pytest.mark.parametrize("args, message", [
     (["--task", TASK, "--policy", "{tmp}", "--act"], "--policy DIR or --act, not both"),
     (["--task", TASK, "--policy", "{tmp}"], "no config.json (not a LeRobot policy folder)"),
-    (["--policy", "{tmp}"], "--task libero_goal/<task> (or libero_10/<task>) is required"),
+    (["--policy", "{tmp}"], "--task libero_goal/<task> (or libero_10/<task>, or a comma list) or --suite S is required"),
+    (["--task", TASK, "--suite", "libero_goal"], "--task or --suite, not both"),
+    (["--suite", "libero_90"], "--suite libero_90: libero_goal or libero_10"),
+    (["--task", f"{TASK},libero_goal/turn_on_the_stove", "--act"], "--act trains on one task's demos"),
     (["--task", TASK, "--nominal", "act"], "unknown argument --nominal"),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(tmp_path, args, message):
     out = tmp_path / "out"
-    done = subprocess.run(["bash", "scripts/libero_table.sh", *[a.format(tmp=tmp_path) for a in args], "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True)
-    assert done.returncode == 2 and message in done.stderr and len(done.stderr.strip().splitlines()) == 1
-    assert not out.exists()
+    for script in ("libero_table.sh", "paper_table.sh") if "--suite" in args else ("libero_table.sh",):
+        done = subprocess.run(["bash", f"scripts/{script}", *[a.format(tmp=tmp_path) for a in args], "--out", str(out)],
+                              cwd=ROOT, capture_output=True, text=True)
+        assert done.returncode == 2 and message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert not out.exists()
 
 
 def test_a_training_stage_over_its_init_states_is_refused(tmp_path):

@@ -378,7 +378,9 @@ def handle(args: EvaluateConfig) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     retries = Retries()
     episodes = evaluate(cfg, modes, seeds, args.workers, partial, done, args.executor, args.address, retries)
-    write_parquet(episodes.to_arrow(), args.out / "episodes.parquet")
+    # the task and perception named, so `cerevla-eval suite` can pool runs of a suite's tasks
+    write_parquet(episodes.to_arrow(), args.out / "episodes.parquet", {"cerevla.task": args.task,
+                                                                       "cerevla.perception": cfg.perception})
     partial.unlink(missing_ok=True)
     setup = _setup(args, cfg, seeds, residual, contract, governed, strategies, retries)
     summary = write_report(args.out, args.task, episodes, modes, setup, local, f"H1 {cfg.h1} + H5",

@@ -50,7 +50,8 @@ def contract_from_labels(labels_path: Path) -> dict[str, Any]:
         "h1": config.get("h1"),
         "k": label.get("k"),
         "eps": label.get("eps"),
-        "time_limit": _time_limit(label.get("task")),
+        # a merged suite's labels name their tasks and the time limit they share
+        "time_limit": prov.get("time_limit") or _time_limit(label.get("task")),
         "perception": source.get("cerevla.perception"),
         "frames": prov.get("frames"),  # fingerprint of the frames table the anchors come from
         "residual": _json(source.get("cerevla.residual")),  # {source, stand_in} of the collection; not checked
