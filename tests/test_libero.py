@@ -276,7 +276,7 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
 
 @pytest.mark.parametrize("task", [t for t in COVERED if t.startswith("libero_10/")])
 def test_the_expert_solves_the_covered_libero_10_tasks(task):
-    """Both subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (50/50 and 46/50
+    """Both subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (50/50, 46/50 and 43/50
     over the init states: benchmarks/README.md)."""
     res = _run(task, 3, "expert")
     assert res.success and res.ticks < STEP_CAPS["libero_10"], res.ticks

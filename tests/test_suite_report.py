@@ -30,6 +30,12 @@ def _suite(argv: list[str], capsys) -> tuple[int, dict | None, str]:
     return rc, json.loads(out.out.strip().splitlines()[-1]) if rc == 0 else None, out.err
 
 
+def _rows(out: Path) -> list[str]:
+    """Table I's method column in report.md, top to bottom."""
+    table = (out / "report.md").read_text().split("## Table I")[1].split("\n\n")[1]
+    return [line.split(" | ")[0].removeprefix("| ") for line in table.splitlines()[2:]]
+
+
 def test_rates_per_task_suite_means_and_pooled_pairs(tmp_path, capsys):
     T, F = True, False
     a = _run(tmp_path, "libero_goal/a", {"base": [T, F, F, T], "frr_mod": [F, F, F, T], "cerevla": [T, T, F, T]})
@@ -37,6 +43,11 @@ def test_rates_per_task_suite_means_and_pooled_pairs(tmp_path, capsys):
     c = _run(tmp_path, "libero_10/c", {"base": [F, F], "frr_mod": [T, T], "cerevla": [T, F]})
     rc, s, _ = _suite([str(a), str(b), str(c), "--out", str(tmp_path / "suite")], capsys)
     assert rc == 0 and s["tasks"] == ["libero_goal/a", "libero_goal/b", "libero_10/c"]
+    assert _rows(tmp_path / "suite") == ["Base", "FRR (modulation variant)", "CereVLA"]  # the registry's order
+    a2 = _run(tmp_path / "2", "libero_goal/a", {"cerevla": [T], "base@2": [T], "base": [T]})
+    b2 = _run(tmp_path / "2", "libero_goal/b", {"base": [F], "cerevla": [T], "base@2": [T]})
+    assert _suite([str(a2), str(b2), "--out", str(tmp_path / "suite2")], capsys)[0] == 0
+    assert _rows(tmp_path / "suite2")[:2] == ["Base", "Base (d = 2, uncompensated)"] and _rows(tmp_path / "suite2")[2] == "CereVLA"
     cerevla = s["modes"]["cerevla"]
     assert cerevla["tasks"] == {"libero_goal/a": 75.0, "libero_goal/b": 50.0, "libero_10/c": 50.0}
     assert cerevla["suites"] == {"libero_goal": 62.5, "libero_10": 50.0} and cerevla["mean"] == 56.25

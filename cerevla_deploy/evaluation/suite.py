@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 from cerevla_data.atomic import atomic_path, write_parquet
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
+from cerevla_data.runtime.modes import MODES
 from cerevla_deploy.evaluation.report import _fmt, _markdown, _p, _title, governor_markdown, governor_tests, paired_table
 
 PAIR_STRIDE = 1_000_000  # the pooled table's seed: task number * stride + the run's seed
@@ -52,6 +53,17 @@ def pooled(runs: list[Path]) -> tuple[pl.DataFrame, list[str], list[str], str]:
         parts.append(episodes.with_columns(pl.lit(task).alias("task"), pl.col("seed").alias("task_seed"),
                                            pl.col("seed") + i * PAIR_STRIDE))
     return pl.concat(parts), tasks, modes, perception
+
+
+def registry_order(modes: list[str]) -> list[str]:
+    """Rows in the mode registry's order (a delayed row after its mode's undelayed one)."""
+    order = list(MODES)
+
+    def key(mode: str) -> tuple[int, int]:
+        name, _, delay = mode.partition("@")
+        return (order.index(name) if name in order else len(order), int(delay) if delay.isdigit() else 0)
+
+    return sorted(modes, key=key)
 
 
 def suite_of(task: str) -> str:
@@ -90,6 +102,7 @@ def handle(args: "SuiteConfig") -> dict:
     if not args.runs:
         raise InputError(None, "suite takes one cerevla-eval run folder per task")
     episodes, tasks, modes, perception = pooled(args.runs)
+    modes = registry_order(modes)
     table = paired_table(episodes, modes)
     rates = success_table(episodes, tasks, modes)
     tests = governor_tests(episodes, modes)

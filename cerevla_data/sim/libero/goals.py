@@ -171,16 +171,19 @@ class GoalMap:
         mat = self.data.site_xmat[self.model.site(sg.target).id].reshape(3, 3)
         return (np.abs(mat) @ np.abs(np.asarray(site.size, dtype=float)))[:2]
 
-    def obstacles(self, sg: Subgoal) -> np.ndarray:
-        """(k, 2, 2) xy boxes (lo, hi) of the other movable objects: what a push would shove along."""
+    def neighbours(self, sg: Subgoal) -> np.ndarray:
+        """(k, 2, 3) world boxes (lo, hi) of the other movable objects."""
         m, d = self.model, self.data
         boxes = []
         for name in self.env.objects_dict:
             geoms = collision_geoms(m, self.env.obj_body_id[name])
             if name != sg.obj and len(geoms):
-                lo, hi = world_box(m, d, geoms)
-                boxes.append((lo[:2], hi[:2]))
-        return np.array(boxes).reshape(-1, 2, 2)
+                boxes.append(world_box(m, d, geoms))
+        return np.array(boxes).reshape(-1, 2, 3)
+
+    def obstacles(self, sg: Subgoal) -> np.ndarray:
+        """(k, 2, 2) xy boxes (lo, hi) of the other movable objects: what a push would shove along."""
+        return self.neighbours(sg)[:, :, :2]
 
     def headroom(self, sg: Subgoal) -> float:
         """Free height above the moved object's top (something may hang over it: an open drawer)."""
@@ -241,8 +244,18 @@ class GoalMap:
 
     def touching(self, sg: Subgoal) -> bool:
         """Any gripper geom in contact with the moved object or the articulated part."""
+        body = self.env.obj_body_id[sg.obj] if sg.kind in PLACE_KINDS else int(self.model.jnt_bodyid[sg.joint])
+        return self._hand_on(body)
+
+    def hand_on_target(self, sg: Subgoal) -> bool:
+        """A gripper geom in contact with the place target (the object a target region belongs to):
+        the hand can take what it carries no lower."""
+        site = self.env.object_sites_dict.get(sg.target)
+        body = self.env.obj_body_id.get(site.parent_name if site is not None else sg.target)
+        return body is not None and self._hand_on(body)
+
+    def _hand_on(self, body: int) -> bool:
         m, d = self.model, self.data
-        body = self.env.obj_body_id[sg.obj] if sg.kind in PLACE_KINDS else int(m.jnt_bodyid[sg.joint])
         g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
         b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
         hand = self._hand

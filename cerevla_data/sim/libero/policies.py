@@ -91,6 +91,8 @@ def view(env: LiberoEnv) -> View:
         place_tol=gm.place_tolerance(sg) if sg.kind == "pick" else 0.012,
         region=gm.region_half_size(sg) if sg.kind == "push" else None,
         obstacles=gm.obstacles(sg) if sg.kind == "push" else None,
+        neighbours=gm.neighbours(sg) if sg.kind == "pick" else None,
+        hand_on_target=gm.hand_on_target(sg) if sg.kind == "pick" else False,
     )
 
 

@@ -3,7 +3,8 @@
 A skill is memoryless, like the twin's planner: each call reads where things are (`View`) and
 returns the remaining plan as EEF poses (position, orientation, gripper command). The expert
 gives it the true state; the nominal stand-in a stale, biased, noisy estimate of the object.
-Families: `pick` (top-down; by the rim for objects wider than the hand), `push` (flat objects
+Families: `pick` (top-down, across the narrowest width at which the hand's body clears the taller
+neighbours; by the rim for objects wider than the hand), `push` (flat objects
 pushed into the goal region the way that shoves the other objects least; a dish from inside its
 rim), `articulate` (grasp a drawer handle from the front and pull or push it along the slide;
 push a knob's tab around its axis).
@@ -32,6 +33,11 @@ AIM_GRID = 5  # candidate aims per axis over the (shrunk) goal region
 SWEEP_LENGTH_COST = 0.05  # per metre of push, against the overlap depth (m) it shoves through, summed per cm
 RIM_CATCH = 0.008  # m: the EEF below the rim top plus this, the fingertips are below the rim
 OVERSHOOT = 0.025  # m a handle is moved past its goal before it is let go
+# The Panda hand about the EEF (robosuite's model): its body spans +-0.105 m along the fingers and
+# +-0.032 across from 0.026 m above the EEF up; the open fingers +-0.068 along, +-0.011 across, from
+# 0.012 below it.
+HAND_BODY = (0.105, 0.032, 0.026)
+FINGERS_OPEN = (0.068, 0.011, -0.012)
 HANDLE_PITCH = np.radians(20)  # the hand meets a drawer handle from the front and this much above:
 # the Panda hand is ~0.2 m wide along its fingers, so level and upright it hits what stands below
 
@@ -94,6 +100,8 @@ class View:
     place_tol: float = 0.012  # m (xy) from the goal point within which the object may be let go
     region: np.ndarray | None = None  # (x, y) half-size of the goal region about `goal` (push subgoals)
     obstacles: np.ndarray | None = None  # (k, 2, 2) xy boxes (lo, hi) of the other movable objects (push)
+    neighbours: np.ndarray | None = None  # (k, 2, 3) boxes (lo, hi) of the other movable objects (pick)
+    hand_on_target: bool = False  # the hand touches the place target (a basket's rim: it can go no lower)
 
     @property
     def travel_z(self) -> float:
@@ -137,12 +145,32 @@ def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
     widths = np.ptp(c @ dirs.T, axis=0)
     centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
     if widths.min() <= HAND_WIDTH - 0.01:
-        fingers = dirs[np.argmin(widths)]
         pos = centre - [0, 0, min(0.02, 0.5 * (hi[2] - lo[2]))]
+        # a flat box: the open fingertips stay above what it stands on (they would drag on it)
+        pos[2] = max(pos[2], lo[2] - FINGERS_OPEN[2] + 0.003)
+        # Across the narrowest width the hand clears the neighbours at; the narrowest if none is clear.
+        ways = [i for i in np.argsort(widths, kind="stable") if widths[i] <= HAND_WIDTH - 0.01]
+        fingers = dirs[min(ways, key=lambda i: _hand_overlap(pos, dirs[i], v.neighbours))]
     else:  # by the rim: the edge towards the robot (-x), fingers across the wall
         fingers = np.array([-1.0, 0.0, 0.0])
         pos = np.array([c[:, 0].min() + 0.004, centre[1], hi[2] - RIM_DEPTH])
     return pos, frame(DOWN, closest_fingers(v.rot, fingers))
+
+
+def _hand_overlap(pos: np.ndarray, fingers: np.ndarray, boxes: np.ndarray | None) -> int:
+    """How many points of the open hand's footprint at `pos` (fingers along `fingers`) lie in a
+    neighbour box tall enough to meet that part of the hand."""
+    if boxes is None or not len(boxes):
+        return 0
+    across = np.array([-fingers[1], fingers[0]])
+    hits = 0
+    for along_half, across_half, above in (HAND_BODY, FINGERS_OPEN):
+        grid = np.stack(np.meshgrid(np.linspace(-along_half, along_half, 9), np.linspace(-across_half, across_half, 3)), -1)
+        xy = pos[:2] + grid.reshape(-1, 2) @ np.stack([fingers[:2], across])
+        tall = boxes[boxes[:, 1, 2] > pos[2] + above]
+        inside = (xy[:, None, :] >= tall[None, :, 0, :2]) & (xy[:, None, :] <= tall[None, :, 1, :2])
+        hits += int(inside.all(axis=2).any(axis=1).sum())
+    return hits
 
 
 def pick(v: View) -> list[Pose]:
@@ -151,9 +179,10 @@ def pick(v: View) -> list[Pose]:
     lowering = v.obj[2] < v.travel_z - CLEARANCE
     over_goal = np.linalg.norm(v.obj[:2] - v.goal[:2]) < v.place_tol * (2.0 if lowering else 1.0)
     dz = v.obj[2] - v.goal[2]
-    # Set down, or low and already in the goal region (a basket's floor may stop it short of the goal
-    # point); a region's predicate can hold well above it, and dropped from there it bounces out.
-    if v.grasped and over_goal and (dz < 0.02 or (v.satisfied and dz < RELEASE_HEIGHT)):
+    # Set down, or already in the goal region and low, or as low as the hand can take it into the
+    # target (its rim stops the hand); a region's predicate can hold well above it, and dropped from
+    # higher it bounces out.
+    if v.grasped and over_goal and (dz < 0.02 or (v.satisfied and (dz < RELEASE_HEIGHT or v.hand_on_target))):
         return [Pose(v.eef, v.rot, OPEN)]
     if v.grasped and v.grip < 0.99:  # squeeze fully before lifting (a rim grasp slips otherwise)
         return [Pose(v.eef, v.rot, CLOSE)]
