@@ -152,50 +152,55 @@ def governed_row(episodes: pl.DataFrame, local: LocalMetrics | None, mode: str =
     }
 
 
-def _title(mode: str) -> str:
+def title(mode: str) -> str:
     try:
         return get_mode(mode).title
     except InputError:
         return mode
 
 
-def _fmt(value: float | None, digits: int = 2, sign: bool = False) -> str:
+def fmt(value: float | None, digits: int = 2, sign: bool = False) -> str:
     if value is None or not math.isfinite(value):
         return "--"
     return f"{value:+.{digits}f}" if sign else f"{value:.{digits}f}"
 
 
-def _markdown(header: list[str], rows: list[list[str]]) -> str:
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
     align = ["---"] + ["---:"] * (len(header) - 1)
     return "\n".join("| " + " | ".join(r) + " |" for r in [header, align, *rows])
+
+
+def rhn_cell(r: dict) -> str:
+    """A paired row's R/H/Net cell ("--" without a reference)."""
+    return "--" if r["net"] is None else f"{fmt(r['recovery'])}/{fmt(r['harm'])}/{fmt(r['net'], sign=True)}"
 
 
 def table1_markdown(table: pl.DataFrame, task: str) -> str:
     own = any(r not in (None, REFERENCE) for r in table["reference"])  # a delayed row against its base@D
     rows = []
     for r in table.iter_rows(named=True):
-        rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
-        success = f"{_fmt(r['success'])} [{_fmt(r['low'], 1)}, {_fmt(r['high'], 1)}]"
-        vs = [] if not own else ["--" if r["reference"] is None else _title(r["reference"])]
-        rows.append([_title(r["mode"]), success, rhn, *vs, _p(r["mcnemar_p"]), str(r["n"])])
+        rhn = rhn_cell(r)
+        success = f"{fmt(r['success'])} [{fmt(r['low'], 1)}, {fmt(r['high'], 1)}]"
+        vs = [] if not own else ["--" if r["reference"] is None else title(r["reference"])]
+        rows.append([title(r["mode"]), success, rhn, *vs, fmt_p(r["mcnemar_p"]), str(r["n"])])
     header = ["R/H/Net vs reference", "Reference"] if own else ["R/H/Net vs Base"]
-    return _markdown(["Method", f"{task} success (%) [95% CI]", *header, "McNemar p", "n"], rows)
+    return markdown_table(["Method", f"{task} success (%) [95% CI]", *header, "McNemar p", "n"], rows)
 
 
-def _p(value: float | None) -> str:
+def fmt_p(value: float | None) -> str:
     return "--" if value is None else f"{value:.3f}" if value >= 0.001 else f"{value:.1e}"
 
 
 def governor_markdown(tests: dict[str, dict]) -> str:
     def split(t: dict, side: str) -> list[str]:
         b = t.get("by_base")
-        return [] if b is None else [f"{b[side]['n01']}/{b[side]['n10']} of {b[side]['n']} ({_p(b[side]['mcnemar_p'])})"]
+        return [] if b is None else [f"{b[side]['n01']}/{b[side]['n10']} of {b[side]['n']} ({fmt_p(b[side]['mcnemar_p'])})"]
 
-    rows = [[_title(m), f"{_fmt(t['recovery'])}/{_fmt(t['harm'])}/{_fmt(t['net'], sign=True)}",
-             f"[{_fmt(t['net_low'], 1, sign=True)}, {_fmt(t['net_high'], 1, sign=True)}]", _p(t["mcnemar_p"]),
+    rows = [[title(m), f"{fmt(t['recovery'])}/{fmt(t['harm'])}/{fmt(t['net'], sign=True)}",
+             f"[{fmt(t['net_low'], 1, sign=True)}, {fmt(t['net_high'], 1, sign=True)}]", fmt_p(t["mcnemar_p"]),
              f"{t['n01']}/{t['n10']}", str(t["n"]), *split(t, "succeeds"), *split(t, "fails")] for m, t in tests.items()]
     by_base = any("by_base" in t for t in tests.values())
-    return _markdown(["Governed mode", "R/H/Net vs FRR (mod)", "Net 95 % CI (paired bootstrap)", "McNemar p",
+    return markdown_table(["Governed mode", "R/H/Net vs FRR (mod)", "Net 95 % CI (paired bootstrap)", "McNemar p",
                       "recovered/harmed", "n", *(["where base succeeds: recovered/harmed (p)",
                                                   "where base fails: recovered/harmed (p)"] if by_base else [])], rows)
 
@@ -204,15 +209,15 @@ def table2_markdown(row: dict, evaluator: str, more: list[tuple[str, dict]] = ()
     """Table II: `row` of the evaluator named `evaluator`, after the (name, row) pairs of `more`
     (the ablation rows, in the paper's order before the full governor)."""
     def cells(r: dict) -> list[str]:
-        out = [f"{_fmt(r[k])} [{_fmt(r[k + '_low'], 1)}, {_fmt(r[k + '_high'], 1)}]" if r[k + "_low"] is not None
-               else _fmt(r[k]) for k in ("br", "hr")] + [_fmt(r["veto_precision"])]
-        return out + [_fmt(r[k], sign=True) for k in ("steps_delta", "action_d3_delta", "eef_jerk_delta")] + [
-            _fmt(r["overhead_ms"], 3)]
+        out = [f"{fmt(r[k])} [{fmt(r[k + '_low'], 1)}, {fmt(r[k + '_high'], 1)}]" if r[k + "_low"] is not None
+               else fmt(r[k]) for k in ("br", "hr")] + [fmt(r["veto_precision"])]
+        return out + [fmt(r[k], sign=True) for k in ("steps_delta", "action_d3_delta", "eef_jerk_delta")] + [
+            fmt(r["overhead_ms"], 3)]
 
     header = ["Evaluator", "BR (%)", "HR (%)", "Veto Prec. (%)", "Steps Δ (%)", "Action D3 Δ (%)",
               "EEF Pos. Jerk Δ (%)", "Eval. Overhead (ms)"]
     rows = [[name, *cells(r)] for name, r in more] + ([[evaluator, *cells(row)]] if row is not None else [])
-    return _markdown(header, rows)
+    return markdown_table(header, rows)
 
 
 MOTION = ("ticks", "span_s", "command_jerk", "accel_rms")  # Table III, over successful trials
@@ -243,11 +248,11 @@ def motion_units(libero: bool = False) -> tuple[str, str]:
 def table3_markdown(table: pl.DataFrame, unit: str) -> str:
     rows = []
     for r in table.iter_rows(named=True):
-        cells = [f"{_fmt(r[f'{c}_mean'], 3 if c != 'ticks' else 2)} ± {_fmt(r[f'{c}_std'], 3 if c != 'ticks' else 2)}"
+        cells = [f"{fmt(r[f'{c}_mean'], 3 if c != 'ticks' else 2)} ± {fmt(r[f'{c}_std'], 3 if c != 'ticks' else 2)}"
                  for c in MOTION]
-        rows.append([_title(r["mode"]), f"{_fmt(100 * r['success'], 1)}%", *cells, str(r["n"])])
+        rows.append([title(r["mode"]), f"{fmt(100 * r['success'], 1)}%", *cells, str(r["n"])])
     header = ["Method", "Success", "Steps", "Span (s)", "Command Jerk Proxy", f"Acceleration RMS ({unit})", "n"]
-    return _markdown(header, rows)
+    return markdown_table(header, rows)
 
 
 def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
@@ -259,7 +264,7 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         import matplotlib.pyplot as plt
     except ImportError:
         return []
-    names = [_title(m) for m in table["mode"]]
+    names = [title(m) for m in table["mode"]]
     written = []
     fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
     s, lo, hi = (table[c].to_numpy() for c in ("success", "low", "high"))
@@ -279,7 +284,7 @@ def write_plots(table: pl.DataFrame, out: Path) -> list[Path]:
         for i, r in enumerate(paired.iter_rows(named=True)):
             top = max(r["recovery"], r["harm"])
             ax.annotate(f"Net {r['net']:+.1f}", (i, top), xytext=(0, 3), textcoords="offset points", ha="center", fontsize=8)
-        ax.set_xticks(list(x), [_title(m) for m in paired["mode"]], rotation=20, ha="right")
+        ax.set_xticks(list(x), [title(m) for m in paired["mode"]], rotation=20, ha="right")
         ax.margins(y=0.15)
         ax.set_ylabel("% of paired episodes")
         own = any(r != REFERENCE for r in paired["reference"])
@@ -349,20 +354,20 @@ def write_report(out: Path, task: str, episodes: pl.DataFrame, modes: list[str],
         if any("by_base" in t for t in tests.values()):
             lines.append("Split by base's outcome on the same seed: where base succeeds, a recovery against FRR (mod) is FRR's "
                          "harm undone; where base fails, a harm is FRR's recovery given up (each side's own McNemar p).")
-    more = [(_title(m), r) for m, r in ablations.items()]
+    more = [(title(m), r) for m, r in ablations.items()]
     if gov is not None or more:
         lines += ["", "## Table II: evaluator", "", table2_markdown(gov, f"CereVLA ({evaluator})" if more else evaluator,
                                                                    more), ""]
     if more:
         lines.append("Component rows: the same H5 and H1, each with the thresholds of its row, applying the eq:veto terms "
-                     + "; ".join(f"{_title(m)} d * {' * '.join(MODES[m].gates)}" for m in ablations)
+                     + "; ".join(f"{title(m)} d * {' * '.join(MODES[m].gates)}" for m in ablations)
                      + " (the full governor: d * h1 * h5 * cf). Vetoed ticks: "
-                     + ", ".join(f"{_title(m)} {_fmt(r['veto_rate'])} %" for m, r in ablations.items()) + ".")
+                     + ", ".join(f"{title(m)} {fmt(r['veto_rate'])} %" for m, r in ablations.items()) + ".")
     if gov is not None:
-        lines += [f"Steps, action D3 and EEF jerk: change of the episode mean relative to {_title(reference)} over the "
+        lines += [f"Steps, action D3 and EEF jerk: change of the episode mean relative to {title(reference)} over the "
                   f"common-success subset ({gov['common_success']} seeds where both succeeded); overhead: ms per "
                   f"tick of the evaluator (H1 + features + H5 + governor; mean, median episode median "
-                  f"{_fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {_fmt(gov['veto_rate'])} % of ticks."]
+                  f"{fmt(gov['overhead_p50_ms'], 3)} ms). Vetoes on {fmt(gov['veto_rate'])} % of ticks."]
         if local is None:
             lines.append("BR / HR / veto precision omitted: they need labelled anchors (`--labels labels.parquet`).")
         else:

@@ -19,7 +19,8 @@ from cerevla_data.atomic import atomic_path, write_parquet
 from cerevla_data.config.parse import CommandConfig
 from cerevla_data.errors import InputError
 from cerevla_data.runtime.modes import MODES
-from cerevla_deploy.evaluation.report import _fmt, _markdown, _p, _title, governor_markdown, governor_tests, paired_table
+from cerevla_deploy.evaluation.report import (fmt, fmt_p, governor_markdown, governor_tests, markdown_table,
+                                              paired_table, rhn_cell, title)
 
 PAIR_STRIDE = 1_000_000  # the pooled table's seed: task number * stride + the run's seed
 
@@ -89,13 +90,12 @@ def suite_markdown(rates: dict[str, dict], table: pl.DataFrame, tasks: list[str]
     rows = []
     for r in table.iter_rows(named=True):
         rate = rates[r["mode"]]
-        rhn = "--" if r["net"] is None else f"{_fmt(r['recovery'])}/{_fmt(r['harm'])}/{_fmt(r['net'], sign=True)}"
-        rows.append([_title(r["mode"]), *(_fmt(rate["tasks"][t], 1) for t in tasks),
-                     *(_fmt(rate["suites"][s], 1) for s in suites), *([_fmt(rate["mean"], 1)] if len(suites) > 1 else []),
-                     "--" if r["reference"] is None else _title(r["reference"]), rhn, _p(r["mcnemar_p"]), str(r["n"])])
+        rows.append([title(r["mode"]), *(fmt(rate["tasks"][t], 1) for t in tasks),
+                     *(fmt(rate["suites"][s], 1) for s in suites), *([fmt(rate["mean"], 1)] if len(suites) > 1 else []),
+                     "--" if r["reference"] is None else title(r["reference"]), rhn_cell(r), fmt_p(r["mcnemar_p"]), str(r["n"])])
     header = ["Method", *(t.partition("/")[2] or t for t in tasks), *(f"{s} (mean)" for s in suites),
               *(["equal-suite mean"] if len(suites) > 1 else []), "Reference", "R/H/Net, all pairs", "McNemar p", "pairs"]
-    return _markdown(header, rows)
+    return markdown_table(header, rows)
 
 
 def handle(args: "SuiteConfig") -> dict:
