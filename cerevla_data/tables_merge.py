@@ -27,17 +27,17 @@ import pyarrow.parquet as pq
 
 from cerevla_data.atomic import write_parquet
 from cerevla_data.errors import InputError
+from cerevla_data.labels.provenance import features_made_with
 from cerevla_data.seeds import expand, ranges
-from cerevla_data.sim.backends import time_limit_of
 from cerevla_data.tables_io import table_metadata
 
 SAME = ("table", "robot_type", "fps")  # metadata every frames input must share with the first
 
 
-def _kind(path: Path, meta: dict[str, str]) -> str:
+def _kind(path: Path, meta: dict[str, str], columns: list[str]) -> str:
     if meta.get("table") == "frames":
         return "frames"
-    if "provenance" in meta and "label" in pq.read_schema(path).names:
+    if "provenance" in meta and "label" in columns:
         return "labels"
     raise InputError(path, f"is not a frames table (cerevla.table: {meta.get('table')!r}) nor a labels table; merge takes "
                            "the frames tables of `cerevla-data convert` or the labels tables of `cerevla-data label`")
@@ -50,25 +50,18 @@ def _provenance(path: Path, meta: dict[str, str]) -> dict[str, Any]:
         raise InputError(path, "unreadable cerevla.provenance metadata") from None
 
 
-def _contract(path: Path, prov: dict[str, Any]) -> dict[str, Any]:
-    """What an H5 fitted on these labels checks at run time (`cerevla_models.h5.contract`)."""
-    config, label = prov.get("config", {}), prov.get("config", {}).get("label", {})
-    try:
-        limit = prov.get("time_limit") or (time_limit_of(label["task"]) if label.get("task") else None)
-    except KeyError:
-        raise InputError(path, f"labels of unknown task {label.get('task')!r}") from None
-    return {"h1": config.get("h1"), "k": label.get("k"), "eps": label.get("eps"), "time_limit": limit,
-            "perception": prov.get("source", {}).get("cerevla.perception"),
-            "robot_type": prov.get("source", {}).get("cerevla.robot_type")}
+def _contract(prov: dict[str, Any]) -> dict[str, Any]:
+    """What an H5 fitted on these labels checks at run time, and the robot they were made on."""
+    return {**features_made_with(prov), "robot_type": prov.get("source", {}).get("cerevla.robot_type")}
 
 
 def _read(path: Path) -> tuple[pa.Table, dict[str, str], str]:
     meta = table_metadata(path)
-    kind = _kind(path, meta)
     try:
-        return pq.read_table(path), meta, kind
+        table = pq.read_table(path)
     except (OSError, pa.ArrowException) as err:
         raise InputError(path, f"cannot read as Parquet ({type(err).__name__})") from None
+    return table, meta, _kind(path, meta, table.schema.names)
 
 
 def _joined(values: list[str | None]) -> str:
@@ -133,7 +126,7 @@ def _labels_metadata(provs: list[dict[str, Any]], contract: dict[str, Any], dige
     return {"cerevla.provenance": json.dumps(prov)}
 
 
-def merge_frames(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
+def merge_tables(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
     """Merge the frames (or labels) tables `paths` into `out` (written atomically); returns the summary dict."""
     paths, out = [Path(p) for p in paths], Path(out)
     if not paths:
@@ -158,7 +151,7 @@ def merge_frames(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
             fingerprint, entry = meta.get("fingerprint"), {"mode": meta.get("mode")}
         else:
             prov = _provenance(path, meta)
-            mine = _contract(path, prov)
+            mine = _contract(prov)
             contract = contract or mine
             for key, value in mine.items():
                 if value != contract[key]:

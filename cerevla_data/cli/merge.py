@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from cerevla_data.config.parse import CommandConfig
-from cerevla_data.tables_merge import merge_frames
+from cerevla_data.tables_merge import merge_tables
 
 
 @dataclass(kw_only=True)
@@ -26,7 +26,7 @@ CONFIG = MergeConfig
 
 
 def handle(args: MergeConfig) -> dict[str, Any]:
-    summary = merge_frames(args.tables, args.out)
+    summary = merge_tables(args.tables, args.out)
     if not args.json:
         parts = ", ".join(f"{m['table']} ({m['episodes']}, {m['mode']})" for m in summary["merged"])
         print(f"wrote {summary['out']}: {summary['episodes']} episodes, {summary['frames']} {'frames' if summary['table'] == 'frames' else 'anchors'}, "

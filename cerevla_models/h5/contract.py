@@ -22,10 +22,9 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from cerevla_data.errors import InputError
-from cerevla_data.labels.features import TIME_LIMIT_TICKS
+from cerevla_data.labels.provenance import features_made_with
 from cerevla_data.runtime.modes import MODES
 from cerevla_data.seeds import refuse_overlap
-from cerevla_data.sim.backends import time_limit_of
 from cerevla_data.sim.view import perception_kind
 
 CONTRACT_KEYS = ("h1", "k", "eps", "time_limit", "perception", "frames")
@@ -44,15 +43,9 @@ def provenance(labels_path: Path) -> dict[str, Any]:
 def contract_from_labels(labels_path: Path) -> dict[str, Any]:
     """The contract of features in a labels table; unknown parts are None."""
     prov = provenance(labels_path)
-    config, source = prov.get("config", {}), prov.get("source", {})
-    label = config.get("label", {})
+    source = prov.get("source", {})
     return {
-        "h1": config.get("h1"),
-        "k": label.get("k"),
-        "eps": label.get("eps"),
-        # a merged suite's labels name their tasks and the time limit they share
-        "time_limit": prov.get("time_limit") or _time_limit(label.get("task")),
-        "perception": source.get("cerevla.perception"),
+        **features_made_with(prov),
         "frames": prov.get("frames"),  # fingerprint of the frames table the anchors come from
         "residual": _json(source.get("cerevla.residual")),  # {source, stand_in} of the collection; not checked
         "collection": collection(source),
@@ -75,14 +68,6 @@ def _json(raw: str | None) -> Any:
         return json.loads(raw) if raw else None
     except ValueError:
         return None
-
-
-def _time_limit(task: str | None) -> int:
-    """The episode limit the labels' features used: their task's (the twin's when unnamed or unknown)."""
-    try:
-        return time_limit_of(task) if task else TIME_LIMIT_TICKS
-    except KeyError:
-        return TIME_LIMIT_TICKS
 
 
 def check(contract: dict[str, Any] | None, path: str | Path, **run: Any) -> dict[str, Any]:
