@@ -159,11 +159,11 @@ def test_push_aim_goes_round_what_it_would_shove():
     base = dict(kind="push", eef=np.zeros(3), rot=np.eye(3), grip=1.0, grasped=False, touching=False,
                 obj=start, goal=np.array([0.0, 0.3, 0.9]), corners=disc + start - [0, 0, 0.9],
                 region=np.array([0.04, 0.04]))
-    free = push_aim(View(**base, obstacles=np.zeros((0, 2, 2))))
+    free = push_aim(View(**base, neighbours=np.zeros((0, 2, 3))))
     assert np.allclose(free, [0.02, 0.28])  # straight for the nearest point of the region shrunk to half
     # A box beside the straight way: the plate would shove it; the push turns once, past it.
-    box = np.array([[[-0.04, 0.12], [0.04, 0.16]]])
-    via = push_aim(View(**base, obstacles=box))
+    box = np.array([[[-0.04, 0.12, 0.9], [0.04, 0.16, 0.95]]])
+    via = push_aim(View(**base, neighbours=box))
     assert via[0] == start[0] and via[1] > 0.28 - 1e-9
 
 

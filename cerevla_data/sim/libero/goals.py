@@ -172,7 +172,8 @@ class GoalMap:
         return (np.abs(mat) @ np.abs(np.asarray(site.size, dtype=float)))[:2]
 
     def neighbours(self, sg: Subgoal) -> np.ndarray:
-        """(k, 2, 3) world boxes (lo, hi) of the other movable objects."""
+        """(k, 2, 3) world boxes (lo, hi) of the other movable objects: what a pick's hand must clear,
+        what a push would shove along."""
         m, d = self.model, self.data
         boxes = []
         for name in self.env.objects_dict:
@@ -180,10 +181,6 @@ class GoalMap:
             if name != sg.obj and len(geoms):
                 boxes.append(world_box(m, d, geoms))
         return np.array(boxes).reshape(-1, 2, 3)
-
-    def obstacles(self, sg: Subgoal) -> np.ndarray:
-        """(k, 2, 2) xy boxes (lo, hi) of the other movable objects: what a push would shove along."""
-        return self.neighbours(sg)[:, :, :2]
 
     def headroom(self, sg: Subgoal) -> float:
         """Free height above the moved object's top (something may hang over it: an open drawer)."""

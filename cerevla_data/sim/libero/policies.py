@@ -90,8 +90,7 @@ def view(env: LiberoEnv) -> View:
         satisfied=gm.satisfied(sg), headroom=gm.headroom(sg) if sg.kind == "pick" else 1.0,
         place_tol=gm.place_tolerance(sg) if sg.kind == "pick" else 0.012,
         region=gm.region_half_size(sg) if sg.kind == "push" else None,
-        obstacles=gm.obstacles(sg) if sg.kind == "push" else None,
-        neighbours=gm.neighbours(sg) if sg.kind == "pick" else None,
+        neighbours=gm.neighbours(sg) if sg.kind in PLACE_KINDS else None,
         hand_on_target=gm.hand_on_target(sg) if sg.kind == "pick" else False,
     )
 

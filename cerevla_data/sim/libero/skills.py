@@ -99,8 +99,7 @@ class View:
     headroom: float = 1.0  # m of free space above the moved object
     place_tol: float = 0.012  # m (xy) from the goal point within which the object may be let go
     region: np.ndarray | None = None  # (x, y) half-size of the goal region about `goal` (push subgoals)
-    obstacles: np.ndarray | None = None  # (k, 2, 2) xy boxes (lo, hi) of the other movable objects (push)
-    neighbours: np.ndarray | None = None  # (k, 2, 3) boxes (lo, hi) of the other movable objects (pick)
+    neighbours: np.ndarray | None = None  # (k, 2, 3) boxes (lo, hi) of the other movable objects (pick, push)
     hand_on_target: bool = False  # the hand touches the place target (a basket's rim: it can go no lower)
 
     @property
@@ -250,7 +249,7 @@ def push_aim(v: View) -> np.ndarray:
                 if np.linalg.norm(via - start) < VIA_TOL:  # at the turn already: straight on
                     via = aim
                 path = np.concatenate([_segment(start, via), _segment(via, aim)])
-                cost = _sweep(path, radius, v.obstacles) + SWEEP_LENGTH_COST * (
+                cost = _sweep(path, radius, v.neighbours) + SWEEP_LENGTH_COST * (
                     np.linalg.norm(via - start) + np.linalg.norm(aim - via))
                 if cost < best_cost - 1e-9:
                     best, best_cost = via, cost
@@ -263,10 +262,10 @@ def _segment(a: np.ndarray, b: np.ndarray, step: float = 0.01) -> np.ndarray:
 
 
 def _sweep(points: np.ndarray, radius: float, boxes: np.ndarray | None) -> float:
-    """How deep a disc of `radius` moved through `points` cuts into the boxes, summed (m * points)."""
+    """How deep a disc of `radius` moved through `points` (xy) cuts into the boxes (their xy), summed (m * points)."""
     if boxes is None or not len(boxes):
         return 0.0
-    near = np.clip(points[:, None, :], boxes[None, :, 0], boxes[None, :, 1])  # closest box point
+    near = np.clip(points[:, None, :], boxes[None, :, 0, :2], boxes[None, :, 1, :2])  # closest box point
     return float(np.maximum(radius - np.linalg.norm(points[:, None, :] - near, axis=2), 0.0).sum())
 
 
