@@ -46,6 +46,8 @@ BOWL = "libero_goal/put_the_bowl_on_the_plate"
 DRAWER = "libero_goal/open_the_middle_drawer_of_the_cabinet"
 PUSH = "libero_goal/push_the_plate_to_the_front_of_the_stove"
 STOVE = "libero_goal/turn_on_the_stove"
+CABINET = "libero_10/KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"
+MICROWAVE = "libero_10/KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it"
 SOUP = "libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 
 
@@ -208,6 +210,83 @@ def test_a_carried_object_is_let_go_where_the_target_stops_the_hand():
     assert len(released) == 1 and released[0].grip == OPEN and np.allclose(released[0].pos, held["eef"])
 
 
+def test_an_object_comes_down_at_the_entry_and_slides_in_under_the_overhang():
+    """The goal is overhung (the bottom drawer's region beneath the upper drawer's handle): the held
+    object comes down at the entry to its lift, then goes across at that height to over the goal."""
+    from cerevla_data.sim.libero.skills import CLOSE, View, pick
+
+    corners = _box([-0.05, -0.05, 1.10], [0.05, 0.05, 1.15])
+    held = dict(kind="pick", rot=np.eye(3), grip=1.0, grasped=True, touching=True, corners=corners,
+                goal=np.array([0.0, 0.16, 0.925]), entry=np.array([0.0, 0.125, 0.99]), place_tol=0.01)
+    high = pick(View(**held, eef=np.array([0.0, 0.125, 1.15]), obj=np.array([0.0, 0.125, 1.10])))
+    assert [p.grip for p in high] == [CLOSE, CLOSE] and np.allclose(high[0].pos, [0.0, 0.125, 1.04])  # down at the entry
+    assert np.allclose(high[1].pos, [0.0, 0.16, 1.04])  # then across, as high
+    low = pick(View(**{**held, "corners": corners - [0, 0, 0.11]}, eef=np.array([0.0, 0.126, 1.04]),
+                    obj=np.array([0.0, 0.126, 0.99])))
+    assert len(low) == 1 and np.allclose(low[0].pos, [0.0, 0.16, 1.04])  # at the lift: straight across
+    over = pick(View(**{**held, "corners": corners - [0, 0, 0.11]}, eef=np.array([0.0, 0.158, 1.04]),
+                     obj=np.array([0.0, 0.158, 0.99])))
+    assert over[0].pos[2] < 1.0  # over the goal: let down
+
+
+def test_a_drawer_is_pushed_shut_from_in_front_of_its_handle():
+    from cerevla_data.sim.libero.skills import CLOSE, SHUT_GAP, View, plan
+
+    face = np.array([0.0, -1.0, 0.0])  # the drawer opens toward -y
+    handle = np.array([0.0, 0.04, 0.95])
+    base = dict(kind="close", rot=np.eye(3), grip=1.0, grasped=False, obj=handle, goal=handle + [0, 0.15, 0],
+                corners=np.zeros((1, 3)), axis=face, slide=True, closure=0.15)
+    away = plan(View(**base, eef=np.array([-0.05, 0.13, 1.05]), touching=False))
+    assert np.allclose(away[-1].pos, handle + face * SHUT_GAP) and all(p.grip == CLOSE for p in away)
+    assert away[-1].rot[:, 2] @ face < 0  # tilted toward the push: fingertips ahead of the wrist
+    pushing = plan(View(**base, eef=handle + face * 0.02, touching=True))
+    eef = handle + face * 0.02
+    assert len(pushing) == 1 and (pushing[0].pos - eef) @ face < -0.015  # on, into the cabinet, ahead of the hand
+
+
+def test_an_overhung_region_is_entered_where_nothing_hangs_over_the_object():
+    """The bottom drawer of KITCHEN_SCENE4: its region's centre is beneath the upper drawer's
+    handle. The bowl comes down in front of it, clear of the handle, over the front wall, and
+    slides back to where its footprint lies inside the region; closing it is not undone by the
+    implied open, which stops counting once the bowl is in."""
+    from cerevla_data.sim.libero.geometry import collision_geoms, geom_boxes, world_box
+
+    env = env_of(CABINET)
+    env.reset(0)
+    gm = env.task.bind(env.physics)
+    pick, close = gm.subgoals[1], gm.subgoals[2]
+    assert gm.subgoals[0].implied and pick.kind == "pick" and close.kind == "close"
+    entry, goal, lift = gm.place_points(pick)
+    centre = gm._target_centre(pick.target)[:2]
+    assert np.linalg.norm(entry - centre) > 0.02 and 0.0 < np.linalg.norm(goal - entry) < np.linalg.norm(centre - entry)
+    m, d = gm.model, gm.data
+    body = env.physics.env.obj_body_id[pick.obj]
+    lo, hi = world_box(m, d, collision_geoms(m, body))
+    foot = np.array([lo[:2], hi[:2]]) - d.xpos[body][:2]
+    handle = geom_boxes(m, d, np.array([m.geom("white_cabinet_1_g18").id]))[0]
+    overlaps = lambda xy: np.all((handle[1, :2] > xy + foot[0]) & (handle[0, :2] < xy + foot[1]))  # noqa: E731
+    assert overlaps(centre) and not overlaps(entry)
+    assert 0.04 < lift < 0.1  # over the drawer's front wall (5.6 cm above its floor)
+    assert np.allclose(gm.goal_point(pick)[:2], goal)
+
+
+@pytest.mark.parametrize("task", [CABINET, MICROWAVE])
+def test_the_goal_of_an_in_region_is_inside_the_box_libero_checks(task):
+    """`In(object, region)` holds when the object's origin is inside the region's box; the goal point
+    is there: on the microwave's floor, not on its roof (which the first surface down from above is)."""
+    env = env_of(task)
+    env.reset(0)
+    gm = env.task.bind(env.physics)
+    pick = next(s for s in gm.subgoals if s.kind == "pick")
+    site = env.physics.env.object_sites_dict[pick.target]
+    d = gm.data
+    sid = gm.model.site(pick.target).id
+    half = np.abs(d.site_xmat[sid].reshape(3, 3) @ np.asarray(site.size))  # LIBERO's in_box
+    lo, hi = d.site_xpos[sid] - half - [0, 0, 0.01], d.site_xpos[sid] + half
+    goal = gm.goal_point(pick)
+    assert np.all(goal > lo) and np.all(goal < hi), (goal, lo, hi)
+
+
 def test_plate_is_pushed_from_inside_its_rim():
     from cerevla_data.sim.tasks.base import PLACE
 
@@ -276,8 +355,8 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
 
 @pytest.mark.parametrize("task", [t for t in COVERED if t.startswith("libero_10/")])
 def test_the_expert_solves_the_covered_libero_10_tasks(task):
-    """Both subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (50/50, 46/50 and 43/50
-    over the init states: benchmarks/README.md)."""
+    """The subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (50/50, 46/50, 43/50 and
+    50/50 over the init states: benchmarks/README.md)."""
     res = _run(task, 3, "expert")
     assert res.success and res.ticks < STEP_CAPS["libero_10"], res.ticks
 

@@ -20,10 +20,16 @@ def collision_geoms(model: mujoco.MjModel, body: int) -> np.ndarray:
 
 def world_box(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned world box (lo, hi) around the geoms' own bounding boxes."""
+    boxes = geom_boxes(model, data, geoms)
+    return boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)
+
+
+def geom_boxes(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
+    """(n, 2, 3) axis-aligned world boxes (lo, hi) of each geom's own bounding box."""
     mat = data.geom_xmat[geoms].reshape(-1, 3, 3)
     centre = data.geom_xpos[geoms] + np.einsum("gij,gj->gi", mat, model.geom_aabb[geoms, :3])
     half = np.einsum("gij,gj->gi", np.abs(mat), model.geom_aabb[geoms, 3:])
-    return (centre - half).min(axis=0), (centre + half).max(axis=0)
+    return np.stack([centre - half, centre + half], axis=1)
 
 
 def surface_below(model: mujoco.MjModel, data: mujoco.MjData, point: np.ndarray, exclude_body: int,

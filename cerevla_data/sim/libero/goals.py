@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from cerevla_data.sim.libero.geometry import clearance_above, collision_geoms, handle_geom, rotate_about, surface_below, world_box
+from cerevla_data.sim.libero.geometry import (RAY_CLEARANCE, clearance_above, collision_geoms, geom_boxes, handle_geom,
+                                              rotate_about, surface_below, world_box)
 
 PLACE_KINDS = ("pick", "push")
 ARTICULATE = {"open": "default_open_ranges", "close": "default_close_ranges",
@@ -32,6 +33,9 @@ MAX_GRASP_WIDTH = 0.075  # m: the Panda opens to 0.08; wider objects are taken b
 FLAT = 0.03  # m: objects too wide to grasp and lower than this (plates) are pushed
 RANGE_MARGIN = 0.2  # fraction of a goal range kept clear at each end
 RELEASE_CLEARANCE = 0.05  # m: a handle let go counts as left once the EEF is this far from it
+PLACE_COLUMN = 0.2  # m of free height over a placed object's footprint: it comes down from its carrying height
+PLACE_STEP = 0.005  # m between the region points tried when its centre is overhung
+PLACE_MARGIN = 0.01  # m: what counts as standing over a placed object's footprint, and clearing it
 
 
 @dataclass(frozen=True)
@@ -119,9 +123,17 @@ class GoalMap:
         once all are done."""
         last = len(self.subgoals) - 1
         for i, sg in enumerate(self.subgoals):
+            if sg.implied and self.served(sg):
+                continue
             if not self.satisfied(sg) or (i < last and self.engaged(sg)):
                 return i
         return last
+
+    def served(self, sg: Subgoal) -> bool:
+        """An implied subgoal is done once what it was for holds: a drawer opened for an object is
+        left alone once the object is in (closing it is the goal's own subgoal, and a closing
+        drawer would otherwise be opened again)."""
+        return any(s.target == sg.obj and s.kind in PLACE_KINDS and self.satisfied(s) for s in self.subgoals)
 
     def engaged(self, sg: Subgoal) -> bool:
         """The hand is still on the subgoal: touching it, or (articulated) not yet backed off its handle."""
@@ -141,11 +153,7 @@ class GoalMap:
     def goal_point(self, sg: Subgoal) -> np.ndarray:
         m, d = self.model, self.data
         if sg.kind in PLACE_KINDS:
-            body = self.env.obj_body_id[sg.obj]
-            lo, _ = world_box(m, d, collision_geoms(m, body))
-            bottom = d.xpos[body][2] - lo[2]  # origin height above the object's lowest point
-            centre = self._target_centre(sg.target)
-            return np.array([centre[0], centre[1], surface_below(m, d, centre, body, self._robot) + bottom])
+            return self.resting_at(sg, self.place_points(sg)[1])
         handle = self.object_point(sg)
         q = self.joint_value(sg)
         goal = q - self.closure_error(sg)
@@ -153,6 +161,29 @@ class GoalMap:
         if m.jnt_type[sg.joint] == mujoco.mjtJoint.mjJNT_SLIDE:
             return handle + axis * (goal - q)
         return rotate_about(handle, d.xanchor[sg.joint], axis, goal - q)
+
+    def entry_point(self, sg: Subgoal) -> np.ndarray:
+        """Where a placed object comes down into its target and how low (`place_points`): its
+        origin, the lift above resting there."""
+        entry, _, lift = self.place_points(sg)
+        return self.resting_at(sg, entry) + [0.0, 0.0, lift]
+
+    def resting_at(self, sg: Subgoal, xy: np.ndarray) -> np.ndarray:
+        """The object's origin resting on what is under `xy`."""
+        m, d = self.model, self.data
+        body = self.env.obj_body_id[sg.obj]
+        lo, _ = world_box(m, d, collision_geoms(m, body))
+        bottom = d.xpos[body][2] - lo[2]  # origin height above the object's lowest point
+        return np.array([xy[0], xy[1], self._floor(sg, xy, body) + bottom])
+
+    def _floor(self, sg: Subgoal, xy: np.ndarray, body: int) -> float:
+        """What the object would rest on at `xy`: for `In` a region, the first surface down from
+        the region's centre (a microwave's floor, not its roof, which the region's box reaches
+        into); else the first down from above the target."""
+        m, d = self.model, self.data
+        point = np.array([xy[0], xy[1], self._target_centre(sg.target)[2]])
+        inside = sg.predicate[0] == "in" and self.region_half_size(sg) is not None
+        return surface_below(m, d, point, body, self._robot, start=0.0 if inside else RAY_CLEARANCE)
 
     def place_tolerance(self, sg: Subgoal) -> float:
         """How far (xy, m) from the goal point the object may be let go: a third of a target region's
@@ -163,8 +194,8 @@ class GoalMap:
         return float(np.clip(min(np.abs(site.size[:2])) / 3.0, 0.008, 0.03))
 
     def region_half_size(self, sg: Subgoal) -> np.ndarray | None:
-        """(x, y) half-size of the target region (LIBERO's `under` test: a box about the site), or
-        None when the target is an object."""
+        """(x, y) half-size of the target region (LIBERO's `in_box` and `under` tests: a box about
+        the site), or None when the target is an object."""
         site = self.env.object_sites_dict.get(sg.target)
         if site is None or site.size is None:
             return None
@@ -189,6 +220,58 @@ class GoalMap:
         lo, hi = world_box(m, d, collision_geoms(m, body))
         top = [[x, y, hi[2] + 0.002] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])] + [[*d.xpos[body][:2], hi[2] + 0.002]]
         return clearance_above(m, d, np.array(top), body, self._robot)
+
+    def place_points(self, sg: Subgoal) -> tuple[np.ndarray, np.ndarray, float]:
+        """(entry, goal, lift) of a place subgoal: xy where the object comes down, xy where it is let
+        go, and how far above its resting height it comes down at the entry.
+
+        Entry and goal are the target's centre, lift 0, unless something hangs over the object's
+        footprint there (a drawer's region runs on under the cabinet, beneath the upper drawer's
+        handle). Then the entry is the region's point nearest the centre where nothing reaching
+        above the placed object's top stands over its footprint, the lift clears the lower things
+        there (the drawer's front wall), and the goal is the first point from the entry toward the
+        centre with the footprint inside the region: the object comes down at the entry, slides in
+        under the overhang and is let down."""
+        body = self.env.obj_body_id[sg.obj]
+        centre = self._target_centre(sg.target)
+        half = self.region_half_size(sg)
+        c = centre[:2]
+        if half is None:
+            return c, c, 0.0
+        m, d = self.model, self.data
+        lo, hi = world_box(m, d, collision_geoms(m, body))
+        floor = self._floor(sg, c, body)
+        top = floor + (hi[2] - lo[2]) + PLACE_MARGIN
+        lo, hi = lo[:2] - d.xpos[body][:2], hi[:2] - d.xpos[body][:2]  # the footprint about the origin
+        boxes = geom_boxes(m, d, self._scenery(body))
+        boxes = boxes[(boxes[:, 1, 2] > floor + PLACE_MARGIN) & (boxes[:, 0, 2] < floor + PLACE_COLUMN)]
+
+        def under(xy: np.ndarray, which: np.ndarray) -> np.ndarray:  # (n, 2) points -> (n, boxes): over the footprint
+            return np.all((which[None, :, 1, :2] > xy[:, None] + lo) & (which[None, :, 0, :2] < xy[:, None] + hi), axis=2)
+
+        over, low = boxes[boxes[:, 1, 2] > top], boxes[boxes[:, 1, 2] <= top]
+        if not under(c[None], over).any():
+            return c, c, 0.0
+        axes = [np.concatenate([-np.arange(PLACE_STEP, h, PLACE_STEP)[::-1], np.arange(0.0, h, PLACE_STEP)]) for h in half]
+        points = c + np.array([[x, y] for x in axes[0] for y in axes[1]])
+        points = points[~under(points, over).any(axis=1)]
+        if not len(points):
+            return c, c, 0.0
+        entry = points[np.argmin(np.linalg.norm(points - c, axis=1))]
+        walls = low[under(entry[None], low)[0]]
+        lift = float(walls[:, 1, 2].max() - floor) + PLACE_MARGIN if len(walls) else PLACE_MARGIN
+        path = entry + np.linspace(0.0, 1.0, 21)[:, None] * (c - entry)
+        inside = np.all((path + lo >= c - half + PLACE_STEP) & (path + hi <= c + half - PLACE_STEP), axis=1)
+        return entry, (path[np.argmax(inside)] if inside.any() else c), lift
+
+    def _scenery(self, body: int) -> np.ndarray:
+        """Collision geoms of simple shape (boxes, cylinders...) that are neither the robot nor
+        `body`: a mesh's bounding box would cover its own hollows."""
+        m = self.model
+        geoms = np.nonzero((m.geom_contype != 0) | (m.geom_conaffinity != 0))[0]
+        keep = (m.geom_type[geoms] != mujoco.mjtGeom.mjGEOM_MESH) & (m.geom_bodyid[geoms] != body)
+        keep &= ~np.isin(m.geom_bodyid[geoms], self._robot) & (m.geom_bodyid[geoms] != 0)
+        return geoms[keep]
 
     def _target_centre(self, target: str) -> np.ndarray:
         d = self.data

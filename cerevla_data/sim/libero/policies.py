@@ -92,6 +92,7 @@ def view(env: LiberoEnv) -> View:
         region=gm.region_half_size(sg) if sg.kind == "push" else None,
         neighbours=gm.neighbours(sg) if sg.kind in PLACE_KINDS else None,
         hand_on_target=gm.hand_on_target(sg) if sg.kind == "pick" else False,
+        entry=gm.entry_point(sg) if sg.kind == "pick" else None,
     )
 
 

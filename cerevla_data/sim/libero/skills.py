@@ -6,8 +6,8 @@ gives it the true state; the nominal stand-in a stale, biased, noisy estimate of
 Families: `pick` (top-down, across the narrowest width at which the hand's body clears the taller
 neighbours; by the rim for objects wider than the hand), `push` (flat objects
 pushed into the goal region the way that shoves the other objects least; a dish from inside its
-rim), `articulate` (grasp a drawer handle from the front and pull or push it along the slide;
-push a knob's tab around its axis).
+rim), `articulate` (grasp a drawer handle from the front and pull it open along the slide; push a
+drawer shut from in front of its handle; push a knob's tab around its axis).
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ OVERSHOOT = 0.025  # m a handle is moved past its goal before it is let go
 # 0.012 below it.
 HAND_BODY = (0.105, 0.032, 0.026)
 FINGERS_OPEN = (0.068, 0.011, -0.012)
+SHUT_GAP = 0.03  # m in front of a drawer's handle the closed hand comes down to push it shut
+SHUT_PITCH = np.radians(35)  # the pushing hand's tilt from vertical toward the drawer
 HANDLE_PITCH = np.radians(20)  # the hand meets a drawer handle from the front and this much above:
 # the Panda hand is ~0.2 m wide along its fingers, so level and upright it hits what stands below
 
@@ -101,6 +103,7 @@ class View:
     region: np.ndarray | None = None  # (x, y) half-size of the goal region about `goal` (push subgoals)
     neighbours: np.ndarray | None = None  # (k, 2, 3) boxes (lo, hi) of the other movable objects (pick, push)
     hand_on_target: bool = False  # the hand touches the place target (a basket's rim: it can go no lower)
+    entry: np.ndarray | None = None  # where a placed object comes down, when not over its goal (it slides in)
 
     @property
     def travel_z(self) -> float:
@@ -113,7 +116,9 @@ def plan(v: View) -> list[Pose]:
         return pick(v)
     if v.kind == "push":
         return push(v)
-    return articulate(v) if v.slide else turn(v)
+    if v.slide:
+        return push_shut(v) if v.kind == "close" else articulate(v)
+    return turn(v)
 
 
 def _rise(v: View, to: np.ndarray, z: float) -> list[Pose]:
@@ -194,6 +199,8 @@ def pick(v: View) -> list[Pose]:
         above = np.array([place[0], place[1], travel])
         if over_goal:
             return [Pose(place, v.rot, CLOSE, tol=0.006), Pose(place, v.rot, OPEN)]
+        if v.entry is not None and np.linalg.norm(v.entry[:2] - v.goal[:2]) > v.place_tol:
+            return _slide_in(v, offset, travel)
         return _rise(v, above, travel) + [Pose(above, v.rot, CLOSE, tol=0.015), Pose(place, v.rot, CLOSE, tol=0.006),
                                           Pose(place, v.rot, OPEN)]
     pos, rot = grasp_pose(v)
@@ -209,6 +216,19 @@ def pick(v: View) -> list[Pose]:
         return [Pose(pos, rot, OPEN, tol=0.006), Pose(pos, rot, CLOSE)]
     return _rise(v, above, max(above[2], v.travel_z)) + [Pose(above, rot, OPEN, tol=0.008), Pose(pos, rot, OPEN, tol=0.006),
                                                         Pose(pos, rot, CLOSE)]
+
+
+def _slide_in(v: View, offset: np.ndarray, travel: float) -> list[Pose]:
+    """Down at the entry to its height, then across to over the goal (something hangs over the
+    goal itself: the object passes under it low), where the place proper lets it down."""
+    dest = v.entry + offset
+    span = v.goal[:2] - v.entry[:2]
+    t = np.clip((v.obj[:2] - v.entry[:2]) @ span / (span @ span), 0.0, 1.0)
+    on_path = np.linalg.norm(v.obj[:2] - (v.entry[:2] + t * span)) < 0.015
+    across = np.array([*(v.goal[:2] + offset[:2]), dest[2]])
+    if on_path and v.obj[2] < v.entry[2] + 0.01:
+        return [Pose(across, v.rot, CLOSE, tol=0.006)]
+    return _descend(v, dest, v.rot, CLOSE, height=max(travel - dest[2], CLEARANCE)) + [Pose(across, v.rot, CLOSE, tol=0.006)]
 
 
 # -- push --------------------------------------------------------------------------------
@@ -304,6 +324,23 @@ def articulate(v: View) -> list[Pose]:
     if v.grip < 0.0 and -0.01 < along < 0.09 and np.linalg.norm(rel + along * approach) < 0.012:
         return [Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
     return [Pose(pre, rot, OPEN, tol=0.008), Pose(v.obj, rot, OPEN, tol=0.006), Pose(v.obj, rot, CLOSE)]
+
+
+def push_shut(v: View) -> list[Pose]:
+    """A drawer to close: the closed hand comes down in front of its handle and pushes it in. No
+    grasp: the hand stays in front of the drawer, where the handle's pre-grasp pose, level and
+    further out, may be out of the arm's reach (something stands before the cabinet)."""
+    face = v.axis  # the opening direction: in front of the handle
+    if v.satisfied:  # shut: lift off
+        return [Pose(v.eef + [0, 0, 0.05], v.rot, CLOSE, tol=0.01)]
+    contact = v.obj + face * SHUT_GAP
+    # Fingertips tilted toward the push: the wrist and forearm stay back and up, off the cabinet.
+    approach = DOWN * np.cos(SHUT_PITCH) - face * np.sin(SHUT_PITCH)
+    rot = frame(approach, closest_fingers(v.rot, np.cross(face, [0.0, 0.0, 1.0])))  # the hand's narrow side to the face
+    rel = v.eef - contact
+    if np.linalg.norm(rel) < 0.012 or (v.touching and rel @ face < 0.01):
+        return [Pose(contact - face * 0.03, rot, CLOSE, tol=0.004)]
+    return _descend(v, contact, rot, CLOSE)
 
 
 def turn(v: View) -> list[Pose]:
