@@ -47,6 +47,7 @@ DRAWER = "libero_goal/open_the_middle_drawer_of_the_cabinet"
 PUSH = "libero_goal/push_the_plate_to_the_front_of_the_stove"
 STOVE = "libero_goal/turn_on_the_stove"
 CABINET = "libero_10/KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"
+MOKA = "libero_10/KITCHEN_SCENE8_put_both_moka_pots_on_the_stove"
 MICROWAVE = "libero_10/KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it"
 SOUP = "libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 
@@ -193,6 +194,62 @@ def test_the_hand_closes_across_a_width_its_body_clears_the_neighbours_at():
     flat = View(**{**base, "corners": _box([-0.02, -0.03, 0.90], [0.02, 0.03, 0.918])}, neighbours=np.zeros((0, 2, 3)))
     pos, _ = grasp_pose(flat)
     assert pos[2] + FINGERS_OPEN[2] > 0.90  # fingertips (1.2 cm below the EEF) above the table
+
+
+def test_the_hand_closes_down_at_the_grasp_height_a_centimetre_short():
+    """Low and near the robot's base the arm stalls about 1 cm short of the grasp point across:
+    down at its height it closes there; a centimetre above it, it does not."""
+    from cerevla_data.sim.libero.skills import CLOSE, OPEN, View, grasp_pose, pick
+
+    corners = _box([-0.02, -0.03, 0.44], [0.02, 0.03, 0.50])
+    base = dict(kind="pick", rot=np.eye(3), grip=-1.0, grasped=False, touching=False, obj=np.array([0.0, 0.0, 0.44]),
+                goal=np.array([0.0, 0.3, 0.46]), corners=corners, neighbours=np.zeros((0, 2, 3)))
+    pos, rot = grasp_pose(View(**base, eef=np.zeros(3)))
+    short = pick(View(**{**base, "rot": rot}, eef=pos + [-0.01, 0.0, 0.0]))
+    assert len(short) == 1 and short[0].grip == CLOSE
+    above = pick(View(**{**base, "rot": rot}, eef=pos + [-0.01, 0.0, 0.01]))
+    assert above[0].grip == OPEN  # still on the way down
+    closing = pick(View(**{**base, "rot": rot, "grip": 0.5}, eef=pos + [-0.01, 0.0, 0.0]))
+    assert closing[0].grip == CLOSE  # not taken for a miss while it closes there
+
+
+def test_a_solid_object_too_wide_for_the_hand_is_taken_by_its_handle():
+    """A moka pot: its body (8 x 7 cm) is wider than the hand and solid (its own top is its
+    floor); a 1.3 cm bar sticks out one side, a spout the other. The hand closes across the bar,
+    2 cm below its top. Hollow (a mug: its floor well below the rim), it is taken by the rim."""
+    from cerevla_data.sim.libero.skills import RIM_DEPTH, View, grasp_pose
+
+    body = _box([0.00, 0.00, 0.90], [0.08, 0.07, 1.03])
+    bar = _box([0.035, -0.05, 0.96], [0.048, -0.01, 1.03])
+    grip = _box([0.033, -0.012, 1.00], [0.05, 0.002, 1.03])  # where the bar meets the body
+    spout = _box([0.03, 0.07, 0.98], [0.05, 0.09, 1.03])
+    corners = np.concatenate([body, bar, grip, spout])
+    base = dict(kind="pick", eef=np.array([0.0, 0.0, 1.2]), rot=np.eye(3), grip=-1.0, grasped=False, touching=False,
+                obj=np.array([0.04, 0.035, 0.90]), goal=np.array([0.0, 0.3, 0.9]), corners=corners,
+                neighbours=np.zeros((0, 2, 3)))
+    pos, rot = grasp_pose(View(**base, floor=1.03))
+    assert -0.05 < pos[1] < 0.002 and 0.033 < pos[0] < 0.05 and np.isclose(pos[2], 1.01)
+    assert abs(rot[:, 0] @ [1, 0, 0]) > 0.99  # the fingers close across the bar's 1.3 cm
+    rim, _ = grasp_pose(View(**base, floor=0.91))  # hollow: by the rim facing the robot
+    assert np.isclose(rim[0], 0.004) and np.isclose(rim[2], 1.03 - RIM_DEPTH)
+
+
+def test_two_objects_into_one_region_take_a_slot_each():
+    """Both moka pots onto the stove's cook region: one slot each, along the region, both inside
+    the box LIBERO's On tests, far enough apart for two pots. Into a basket they share its centre."""
+    env = env_of(MOKA)
+    env.reset(0)
+    gm = env.task.bind(env.physics)
+    first, second = (s for s in gm.subgoals if s.kind == "pick")
+    a, b = gm.goal_point(first), gm.goal_point(second)
+    centre, half = gm._target_centre(first.target), gm.region_half_size(first)
+    assert np.linalg.norm(a[:2] - b[:2]) > 0.08
+    assert np.all(np.abs(a[:2] - centre[:2]) < half) and np.all(np.abs(b[:2] - centre[:2]) < half)
+    basket = env_of(SOUP)  # two objects *in* the basket's region: they may pile, both go to its centre
+    basket.reset(0)
+    gm = basket.task.bind(basket.physics)
+    soup, sauce = (s for s in gm.subgoals if s.kind == "pick")
+    assert np.allclose(gm.goal_point(soup)[:2], gm.goal_point(sauce)[:2])
 
 
 def test_a_carried_object_is_let_go_where_the_target_stops_the_hand():
@@ -355,8 +412,8 @@ def test_cerevla_eval_expert_and_base(tmp_path, capsys):
 
 @pytest.mark.parametrize("task", [t for t in COVERED if t.startswith("libero_10/")])
 def test_the_expert_solves_the_covered_libero_10_tasks(task):
-    """The subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (50/50, 46/50, 43/50 and
-    50/50 over the init states: benchmarks/README.md)."""
+    """The subgoals of a covered LIBERO-10 task in order, within its 520-tick cap (each at 80 % or more
+    over the 50 init states: benchmarks/README.md)."""
     res = _run(task, 3, "expert")
     assert res.success and res.ticks < STEP_CAPS["libero_10"], res.ticks
 

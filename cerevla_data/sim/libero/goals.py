@@ -34,6 +34,7 @@ FLAT = 0.03  # m: objects too wide to grasp and lower than this (plates) are pus
 RANGE_MARGIN = 0.2  # fraction of a goal range kept clear at each end
 RELEASE_CLEARANCE = 0.05  # m: a handle let go counts as left once the EEF is this far from it
 PLACE_COLUMN = 0.2  # m of free height over a placed object's footprint: it comes down from its carrying height
+SLOT_SPREAD = 0.6  # objects sharing a region are placed evenly along its longer side, within this fraction of its half-size
 PLACE_STEP = 0.005  # m between the region points tried when its centre is overhung
 PLACE_MARGIN = 0.01  # m: what counts as standing over a placed object's footprint, and clearing it
 
@@ -185,6 +186,13 @@ class GoalMap:
         inside = sg.predicate[0] == "in" and self.region_half_size(sg) is not None
         return surface_below(m, d, point, body, self._robot, start=0.0 if inside else RAY_CLEARANCE)
 
+    def _movable(self, sg: Subgoal) -> np.ndarray:
+        """Bodies of the movable objects other than the moved one and the place target."""
+        site = self.env.object_sites_dict.get(sg.target)
+        target = site.parent_name if site is not None else sg.target
+        return np.array([b for n, b in self.env.obj_body_id.items()
+                         if n in self.env.objects_dict and n not in (target, sg.obj)], dtype=self._robot.dtype)
+
     def place_tolerance(self, sg: Subgoal) -> float:
         """How far (xy, m) from the goal point the object may be let go: a third of a target region's
         half-size (up to 3 cm); 1.2 cm on another object (LIBERO's On wants the centres within 3 cm)."""
@@ -230,26 +238,40 @@ class GoalMap:
         handle). Then the entry is the region's point nearest the centre where nothing reaching
         above the placed object's top stands over its footprint, the lift clears the lower things
         there (the drawer's front wall), and the goal is the first point from the entry toward the
-        centre with the footprint inside the region: the object comes down at the entry, slides in
-        under the overhang and is let down."""
+        centre with the footprint inside the region and clear of what stands there (the entry if
+        none): the object comes down at the entry, slides in under the overhang and is let down.
+        Something standing in the region moves the entry aside. Objects placed on one region (both
+        moka pots on the stove) take a slot each, spread along its longer side, in place of the
+        centre; objects put in one (a basket's) may rest on each other and share its centre."""
         body = self.env.obj_body_id[sg.obj]
         centre = self._target_centre(sg.target)
         half = self.region_half_size(sg)
         c = centre[:2]
         if half is None:
             return c, c, 0.0
+        sharing = [s for s in self.subgoals if s.kind in PLACE_KINDS and s.target == sg.target]
+        if len(sharing) > 1 and sg.predicate[0] == "on":  # several objects on one region: a slot each (in a basket they may pile)
+            axis = int(half[1] > half[0])
+            c = c.copy()
+            c[axis] += np.linspace(-1.0, 1.0, len(sharing))[sharing.index(sg)] * SLOT_SPREAD * half[axis]
         m, d = self.model, self.data
         lo, hi = world_box(m, d, collision_geoms(m, body))
         floor = self._floor(sg, c, body)
         top = floor + (hi[2] - lo[2]) + PLACE_MARGIN
         lo, hi = lo[:2] - d.xpos[body][:2], hi[:2] - d.xpos[body][:2]  # the footprint about the origin
-        boxes = geom_boxes(m, d, self._scenery(body))
-        boxes = boxes[(boxes[:, 1, 2] > floor + PLACE_MARGIN) & (boxes[:, 0, 2] < floor + PLACE_COLUMN)]
+        geoms = self._scenery(body)
+        boxes = geom_boxes(m, d, geoms)
+        near = (boxes[:, 1, 2] > floor + PLACE_MARGIN) & (boxes[:, 0, 2] < floor + PLACE_COLUMN)
+        boxes, movable = boxes[near], np.isin(m.geom_bodyid[geoms[near]], self._movable(sg))
 
         def under(xy: np.ndarray, which: np.ndarray) -> np.ndarray:  # (n, 2) points -> (n, boxes): over the footprint
             return np.all((which[None, :, 1, :2] > xy[:, None] + lo) & (which[None, :, 0, :2] < xy[:, None] + hi), axis=2)
 
-        over, low = boxes[boxes[:, 1, 2] > top], boxes[boxes[:, 1, 2] <= top]
+        # Another object in the way counts however low (it is not passed over); the scene's own
+        # parts count when they reach above the placed object's top.
+        tall = movable | (boxes[:, 1, 2] > top)
+        over, low = boxes[tall], boxes[~tall]
+        solid = over[over[:, 0, 2] < top]  # standing below its top: not slid under either
         if not under(c[None], over).any():
             return c, c, 0.0
         axes = [np.concatenate([-np.arange(PLACE_STEP, h, PLACE_STEP)[::-1], np.arange(0.0, h, PLACE_STEP)]) for h in half]
@@ -262,7 +284,8 @@ class GoalMap:
         lift = float(walls[:, 1, 2].max() - floor) + PLACE_MARGIN if len(walls) else PLACE_MARGIN
         path = entry + np.linspace(0.0, 1.0, 21)[:, None] * (c - entry)
         inside = np.all((path + lo >= c - half + PLACE_STEP) & (path + hi <= c + half - PLACE_STEP), axis=1)
-        return entry, (path[np.argmax(inside)] if inside.any() else c), lift
+        inside &= ~under(path, solid).any(axis=1)
+        return entry, (path[np.argmax(inside)] if inside.any() else entry), lift
 
     def _scenery(self, body: int) -> np.ndarray:
         """Collision geoms of simple shape (boxes, cylinders...) that are neither the robot nor

@@ -22,6 +22,8 @@ TRAVEL_ABOVE = 0.22  # m: EEF height for carrying, above the lower of the object
 CLEARANCE = 0.08  # m above a grasp or place pose before descending to it
 HAND_WIDTH = 0.075  # widest grasp, m
 RIM_DEPTH = 0.015  # m below a rim the fingertips close
+HOLLOW = 0.02  # m: an object whose own floor lies this far below its top is hollow (taken by the rim)
+HANDLE_REACH = 0.05  # m (plan) from a handle's outermost box to the others that are part of it
 RELEASE_HEIGHT = 0.05  # m above its goal point an object already in its goal region may be let go
 LIFT_HEADROOM = 0.12  # m of free space above a held object before it is lifted straight up
 GRASP_ROT_TOL = 0.05  # rad: close only once the hand is turned to the grasp (a tilted rim grasp slips)
@@ -140,25 +142,67 @@ def _descend(v: View, pos: np.ndarray, rot: np.ndarray, grip: float, height: flo
 
 # -- pick and place ----------------------------------------------------------------------
 def grasp_pose(v: View) -> tuple[np.ndarray, np.ndarray]:
-    """(EEF position, orientation) that grasps the object: across its narrowest horizontal width,
-    or, wider than the hand, by the rim on the side facing the robot."""
+    """(EEF position, orientation) that grasps the object: across its narrowest horizontal width;
+    wider than the hand, by its handle when it is solid and has one (a moka pot), else by the rim
+    on the side facing the robot."""
     c = v.corners
+    if _widths(c).min() <= HAND_WIDTH - 0.01:
+        return _top_grasp(v, c, v.neighbours)
+    handle = _handle(v)
+    if handle is not None:
+        part, rest = handle
+        others = rest if v.neighbours is None else np.concatenate([v.neighbours, rest])
+        return _top_grasp(v, part, others)
     lo, hi = c.min(axis=0), c.max(axis=0)
-    angles = np.linspace(0.0, np.pi, 12, endpoint=False)
-    dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
-    widths = np.ptp(c @ dirs.T, axis=0)
-    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
-    if widths.min() <= HAND_WIDTH - 0.01:
-        pos = centre - [0, 0, min(0.02, 0.5 * (hi[2] - lo[2]))]
-        # a flat box: the open fingertips stay above what it stands on (they would drag on it)
-        pos[2] = max(pos[2], lo[2] - FINGERS_OPEN[2] + 0.003)
-        # Across the narrowest width the hand clears the neighbours at; the narrowest if none is clear.
-        ways = [i for i in np.argsort(widths, kind="stable") if widths[i] <= HAND_WIDTH - 0.01]
-        fingers = dirs[min(ways, key=lambda i: _hand_overlap(pos, dirs[i], v.neighbours))]
-    else:  # by the rim: the edge towards the robot (-x), fingers across the wall
-        fingers = np.array([-1.0, 0.0, 0.0])
-        pos = np.array([c[:, 0].min() + 0.004, centre[1], hi[2] - RIM_DEPTH])
+    fingers = np.array([-1.0, 0.0, 0.0])  # by the rim: the edge towards the robot (-x), fingers across the wall
+    pos = np.array([lo[0] + 0.004, (lo[1] + hi[1]) / 2, hi[2] - RIM_DEPTH])
     return pos, frame(DOWN, closest_fingers(v.rot, fingers))
+
+
+_ANGLES = np.linspace(0.0, np.pi, 12, endpoint=False)
+_DIRS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES), np.zeros_like(_ANGLES)], axis=1)
+
+
+def _widths(c: np.ndarray) -> np.ndarray:
+    """Horizontal widths of the points `c` along 12 directions over half a turn."""
+    return np.ptp(c @ _DIRS.T, axis=0)
+
+
+def _top_grasp(v: View, c: np.ndarray, others: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Top-down across the narrowest width of the points `c` at which the hand's body clears the
+    taller `others` (the narrowest if none is clear), 2 cm below their top."""
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    widths = _widths(c)
+    pos = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] - min(0.02, 0.5 * (hi[2] - lo[2]))])
+    # a flat box: the open fingertips stay above what it stands on (they would drag on it)
+    pos[2] = max(pos[2], lo[2] - FINGERS_OPEN[2] + 0.003)
+    ways = [i for i in np.argsort(widths, kind="stable") if widths[i] <= HAND_WIDTH - 0.01]
+    fingers = _DIRS[min(ways, key=lambda i: _hand_overlap(pos, _DIRS[i], others))]
+    return pos, frame(DOWN, closest_fingers(v.rot, fingers))
+
+
+def _handle(v: View) -> tuple[np.ndarray, np.ndarray] | None:
+    """(corners of the handle, (k, 2, 3) boxes of the rest) of a solid object too wide to grasp, or
+    None. The object's collision boxes (`v.corners`, 8 per box) that stand outside its widest box
+    (the body) in plan; the handle is the outermost of them and those within HANDLE_REACH of it
+    (a spout on the other side is not). A hollow object (its own floor well below its top: a mug,
+    a bowl) has a rim to take instead, and a handle thinner than the hand must fit in."""
+    boxes = v.corners.reshape(-1, 8, 3)
+    top = v.corners[:, 2].max()
+    if len(boxes) < 2 or top - v.floor > HOLLOW:
+        return None
+    lo, hi = boxes.min(axis=1), boxes.max(axis=1)
+    body = int(np.argmax(np.prod(hi[:, :2] - lo[:, :2], axis=1)))
+    centre = (lo + hi)[:, :2] / 2
+    outside = np.any((centre < lo[body, :2]) | (centre > hi[body, :2]), axis=1)
+    if not outside.any():
+        return None
+    dist = np.linalg.norm(centre - centre[body], axis=1)
+    tip = int(np.argmax(np.where(outside, dist, -1.0)))
+    part = outside & (np.linalg.norm(centre - centre[tip], axis=1) < HANDLE_REACH)
+    if _widths(boxes[part].reshape(-1, 3)).min() > HAND_WIDTH - 0.01:
+        return None
+    return boxes[part].reshape(-1, 3), np.stack([lo[~part], hi[~part]], axis=1)
 
 
 def _hand_overlap(pos: np.ndarray, fingers: np.ndarray, boxes: np.ndarray | None) -> int:
@@ -205,17 +249,23 @@ def pick(v: View) -> list[Pose]:
                                           Pose(place, v.rot, OPEN)]
     pos, rot = grasp_pose(v)
     above = pos + [0, 0, max(CLEARANCE, height)]
-    if v.grip > 0.0 and np.linalg.norm(v.eef - pos) > 0.012 or v.grip > 0.95:
+    if v.grip > 0.0 and not _at_grasp(v.eef, pos, slack=0.004) or v.grip > 0.95:
         up = v.eef + [0, 0, 0.02]
         return [Pose(up, v.rot, OPEN, tol=0.02)]  # closed on nothing, or missed: open up and retry
-    near = np.linalg.norm(v.eef - pos)
-    if near < 0.008 and np.linalg.norm(rotvec(rot @ v.rot.T)) < GRASP_ROT_TOL:
+    if _at_grasp(v.eef, pos) and np.linalg.norm(rotvec(rot @ v.rot.T)) < GRASP_ROT_TOL:
         return [Pose(pos, rot, CLOSE)]
     xy = np.linalg.norm(v.eef[:2] - pos[:2])
     if xy < 0.01 and v.eef[2] < above[2] + 0.01:
         return [Pose(pos, rot, OPEN, tol=0.006), Pose(pos, rot, CLOSE)]
     return _rise(v, above, max(above[2], v.travel_z)) + [Pose(above, rot, OPEN, tol=0.008), Pose(pos, rot, OPEN, tol=0.006),
                                                         Pose(pos, rot, CLOSE)]
+
+
+def _at_grasp(eef: np.ndarray, pos: np.ndarray, slack: float = 0.0) -> bool:
+    """Close enough to the grasp pose to close: within 8 mm, or down at its height and within 14 mm
+    across (low and near the robot's base the arm stalls about a centimetre short)."""
+    return bool(np.linalg.norm(eef - pos) < 0.008 + slack
+                or (abs(eef[2] - pos[2]) < 0.005 + slack and np.linalg.norm(eef[:2] - pos[:2]) < 0.014 + slack))
 
 
 def _slide_in(v: View, offset: np.ndarray, travel: float) -> list[Pose]:
