@@ -69,16 +69,31 @@ def _joined(values: list[str | None]) -> str:
     return values[0] if len(set(values)) == 1 and values[0] is not None else json.dumps(values)
 
 
-def _renumbered(path: Path, table: pa.Table, first: pa.Table, first_path: Path, offset: int,
+def _common_schema(tables: list[pa.Table]) -> pa.Schema:
+    """The first table's schema, but a fixed-size list column whose size differs between the inputs
+    becomes a list of the same values: a simulator's state is as long as its scene (LIBERO-10's
+    scenes differ), and the rows of each task keep their own length."""
+    fields = []
+    for field in tables[0].schema.remove_metadata():
+        types = {t.schema.field(field.name).type for t in tables if field.name in t.schema.names}
+        if len(types) > 1 and all(pa.types.is_fixed_size_list(t) for t in types) \
+                and len({t.value_type for t in types}) == 1:
+            field = field.with_type(pa.list_(field.type.value_type))
+        fields.append(field)
+    return pa.schema(fields)
+
+
+def _renumbered(path: Path, table: pa.Table, schema: pa.Schema, first_path: Path, offset: int,
                 tasks: dict[str, int]) -> tuple[pa.Table, int]:
-    """`table` cast to `first`'s schema, its episodes from `offset` on, its task_index over `tasks`."""
-    if table.schema.names != first.schema.names:
-        missing = sorted(set(first.schema.names) - set(table.schema.names))
-        extra = sorted(set(table.schema.names) - set(first.schema.names))
+    """`table` cast to `schema` (the first input's, `_common_schema`), its episodes from `offset` on,
+    its task_index over `tasks`."""
+    if table.schema.names != schema.names:
+        missing = sorted(set(schema.names) - set(table.schema.names))
+        extra = sorted(set(table.schema.names) - set(schema.names))
         raise InputError(path, f"columns differ from {first_path}'s (missing {missing}, extra {extra})")
     try:
-        table = table.cast(first.schema.remove_metadata()).replace_schema_metadata(None)
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as err:
+        table = table.cast(schema).replace_schema_metadata(None)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as err:
         raise InputError(path, f"a column's type does not fit {first_path}'s ({type(err).__name__})") from None
     index = pl.from_arrow(table.select([c for c in ("episode_index", "task_index", "task") if c in table.schema.names]))
     episodes = index.get_column("episode_index").rank("dense").cast(pl.Int64) - 1
@@ -160,10 +175,13 @@ def merge_tables(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
             provs.append(prov)
             fingerprint = prov.get("frames")
             entry = {"mode": prov.get("source", {}).get("cerevla.mode"), "task": prov.get("config", {}).get("label", {}).get("task")}
-        table, n = _renumbered(path, table, first, paths[0], offset, tasks)
-        merged.append({"table": str(path), "fingerprint": fingerprint, **entry, "episodes": n, "episode_offset": offset})
         tables.append(table)
         metas.append(meta)
+        merged.append({"table": str(path), "fingerprint": fingerprint, **entry})
+    schema = _common_schema(tables)
+    for i, (path, entry) in enumerate(zip(paths, merged)):
+        tables[i], n = _renumbered(path, tables[i], schema, paths[0], offset, tasks)
+        entry.update(episodes=n, episode_offset=offset)
         offset += n
     digest = hashlib.sha256("\n".join(str(m["fingerprint"]) for m in merged).encode()).hexdigest()
     metadata = _frames_metadata(metas, digest, merged) if kind == "frames" else _labels_metadata(provs, contract, digest, merged)

@@ -65,7 +65,27 @@ def test_episodes_renumbered_tasks_united_columns_carried(tmp_path, capsys):
     assert again.read_bytes() == out.read_bytes()
 
 
-@pytest.mark.parametrize("problem", ["labels", "robot", "columns", "self", "twice", "missing"])
+def test_vectors_of_another_length_merge_as_lists(tmp_path, capsys):
+    """A simulator's state is as long as its scene (LIBERO-10's scenes differ): a fixed-size vector
+    column of another size in one input merges as a list column, each row its own length."""
+    a = _frames(tmp_path, "a", [5, 7], 0, capsys)
+    b = _frames(tmp_path, "b", [4], 1, capsys)
+    ta = pq.read_table(a)
+    name = next(f.name for f in ta.schema if pa.types.is_fixed_size_list(f.type))
+    size, value = ta.schema.field(name).type.list_size, ta.schema.field(name).type.value_type
+    rows = pq.read_table(b).num_rows
+    longer = pa.FixedSizeListArray.from_arrays(pa.array(np.arange(rows * (size + 2), dtype=np.float64)).cast(value), size + 2)
+    b = _rewrite(b, tmp_path / "b2.parquet", {name: longer})
+    out = tmp_path / "m.parquet"
+    assert run_cli(["merge", str(a), str(b), "--out", str(out)], capsys)[0] == 0
+    tm = pq.read_table(out)
+    assert tm.schema.field(name).type == pa.list_(value)
+    lengths = pc.list_value_length(tm[name]).to_pylist()
+    assert lengths == [size] * ta.num_rows + [size + 2] * rows
+    assert tm[name].to_pylist()[ta.num_rows:] == longer.to_pylist()
+
+
+@pytest.mark.parametrize("problem", ["labels", "robot", "columns", "type", "self", "twice", "missing"])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, problem):
     a = _frames(tmp_path, "a", [5, 7], 0, capsys)
     out = tmp_path / "m.parquet"
@@ -82,6 +102,10 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, problem):
         bad = _rewrite(real, tmp_path / "real30.parquet", robot_type=pq.read_schema(a).metadata[b"cerevla.robot_type"].decode(),
                        fps=pq.read_schema(a).metadata[b"cerevla.fps"].decode())
         expected = "columns differ"
+    elif problem == "type":  # a column of another type: text where the first has numbers
+        rows = pq.read_table(a).num_rows
+        bad = _rewrite(a, tmp_path / "text.parquet", {"timestamp": pa.array(["late"] * rows)})
+        expected = "a column's type does not fit"
     elif problem == "self":
         bad, out = a, a
         expected = "is one of the inputs"
