@@ -6,12 +6,15 @@ grasp); `Open/Close(region or fixture)`, `Turnon/Turnoff(fixture)` -> an *articu
 that fixture's joint. `In(object, drawer region)` implies opening that drawer first. Order:
 opening first, then the goal's own order, closing last ("put the bowl in the drawer and close it").
 The active subgoal is the first one LIBERO's own predicate says is not yet satisfied, or that the
-hand is still on (so a drawer just opened is let go and backed off before the next subgoal starts).
+hand is still on (so a drawer just opened is let go and backed off before the next subgoal starts);
+an implied subgoal no longer counts once what it was for holds.
 
 Per subgoal (paper's Phi_k, metres and radians):
 - object point: the object's body origin (place) or the handle of the joint's moving part;
-- goal point: where that point should end: on/in the target's surface, found by a ray cast, above
-  the target's centre (place), or the handle moved to the joint's goal value (articulate);
+- goal point: where that point should end: on/in the target's surface, found by a ray cast, under
+  the target's centre, a slot of a region several objects are placed on, or the region's point the
+  object can slide to under an overhang (place, `place_points`), or the handle moved to the joint's
+  goal value (articulate);
 - closure error: joint value minus the nearest value inside the goal range, shrunk by a margin
   (0 for place subgoals).
 """

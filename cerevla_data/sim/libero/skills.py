@@ -4,7 +4,8 @@ A skill is memoryless, like the twin's planner: each call reads where things are
 returns the remaining plan as EEF poses (position, orientation, gripper command). The expert
 gives it the true state; the nominal stand-in a stale, biased, noisy estimate of the object.
 Families: `pick` (top-down, across the narrowest width at which the hand's body clears the taller
-neighbours; by the rim for objects wider than the hand), `push` (flat objects
+neighbours; wider than the hand, by the rim if hollow, by the handle if solid; set down from above,
+or, where something hangs over the goal, down beside it and slid in under it), `push` (flat objects
 pushed into the goal region the way that shoves the other objects least; a dish from inside its
 rim), `articulate` (grasp a drawer handle from the front and pull it open along the slide; push a
 drawer shut from in front of its handle; push a knob's tab around its axis).
