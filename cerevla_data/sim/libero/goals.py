@@ -157,7 +157,7 @@ class GoalMap:
     def goal_point(self, sg: Subgoal) -> np.ndarray:
         m, d = self.model, self.data
         if sg.kind in PLACE_KINDS:
-            return self.resting_at(sg, self.place_points(sg)[1])
+            return self.place_targets(sg)[0]
         handle = self.object_point(sg)
         q = self.joint_value(sg)
         goal = q - self.closure_error(sg)
@@ -166,11 +166,14 @@ class GoalMap:
             return handle + axis * (goal - q)
         return rotate_about(handle, d.xanchor[sg.joint], axis, goal - q)
 
-    def entry_point(self, sg: Subgoal) -> np.ndarray:
-        """Where a placed object comes down into its target and how low (`place_points`): its
-        origin, the lift above resting there."""
-        entry, _, lift = self.place_points(sg)
-        return self.resting_at(sg, entry) + [0.0, 0.0, lift]
+    def place_targets(self, sg: Subgoal) -> tuple[np.ndarray, np.ndarray]:
+        """(goal, entry) of a place subgoal from one `place_points`: the object's origin resting at
+        the goal, and where it comes down (its origin at the entry, the lift above resting there)."""
+        entry, goal, lift = self.place_points(sg)
+        at_goal = self.resting_at(sg, goal)
+        if lift == 0.0 and np.array_equal(entry, goal):
+            return at_goal, at_goal.copy()
+        return at_goal, self.resting_at(sg, entry) + [0.0, 0.0, lift]
 
     def resting_at(self, sg: Subgoal, xy: np.ndarray) -> np.ndarray:
         """The object's origin resting on what is under `xy`."""
@@ -249,7 +252,7 @@ class GoalMap:
         body = self.env.obj_body_id[sg.obj]
         centre = self._target_centre(sg.target)
         half = self.region_half_size(sg)
-        c = centre[:2]
+        c = region = centre[:2]
         if half is None:
             return c, c, 0.0
         sharing = [s for s in self.subgoals if s.kind in PLACE_KINDS and s.target == sg.target]
@@ -278,7 +281,7 @@ class GoalMap:
         if not under(c[None], over).any():
             return c, c, 0.0
         axes = [np.concatenate([-np.arange(PLACE_STEP, h, PLACE_STEP)[::-1], np.arange(0.0, h, PLACE_STEP)]) for h in half]
-        points = c + np.array([[x, y] for x in axes[0] for y in axes[1]])
+        points = region + np.array([[x, y] for x in axes[0] for y in axes[1]])  # origins inside the region
         points = points[~under(points, over).any(axis=1)]
         if not len(points):
             return c, c, 0.0
@@ -286,7 +289,7 @@ class GoalMap:
         walls = low[under(entry[None], low)[0]]
         lift = float(walls[:, 1, 2].max() - floor) + PLACE_MARGIN if len(walls) else PLACE_MARGIN
         path = entry + np.linspace(0.0, 1.0, 21)[:, None] * (c - entry)
-        inside = np.all((path + lo >= c - half + PLACE_STEP) & (path + hi <= c + half - PLACE_STEP), axis=1)
+        inside = np.all((path + lo >= region - half + PLACE_STEP) & (path + hi <= region + half - PLACE_STEP), axis=1)
         inside &= ~under(path, solid).any(axis=1)
         return entry, (path[np.argmax(inside)] if inside.any() else entry), lift
 

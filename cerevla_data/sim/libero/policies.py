@@ -82,17 +82,18 @@ def view(env: LiberoEnv) -> View:
         anchor = d.xanchor[sg.joint].copy()
         floor = float(corners[:, 2].max())
     eef = task.eef_position(p)
+    goal, entry = gm.place_targets(sg) if sg.kind == "pick" else (gm.goal_point(sg), None)
     return View(
         kind=sg.kind, eef=eef, rot=d.site_xmat[p.robot.eef_site_id].reshape(3, 3).copy(),
         grip=float(np.broadcast_to(p.robot.gripper.current_action, 2)[1]), grasped=gm.held(sg),
-        touching=gm.touching(sg), obj=gm.object_point(sg), goal=gm.goal_point(sg),
+        touching=gm.touching(sg), obj=gm.object_point(sg), goal=goal,
         corners=corners, floor=floor, axis=axis, anchor=anchor, slide=slide, closure=gm.closure_error(sg),
         satisfied=gm.satisfied(sg), headroom=gm.headroom(sg) if sg.kind == "pick" else 1.0,
         place_tol=gm.place_tolerance(sg) if sg.kind == "pick" else 0.012,
         region=gm.region_half_size(sg) if sg.kind == "push" else None,
         neighbours=gm.neighbours(sg) if sg.kind in PLACE_KINDS else None,
         hand_on_target=gm.hand_on_target(sg) if sg.kind == "pick" else False,
-        entry=gm.entry_point(sg) if sg.kind == "pick" else None,
+        entry=entry,
     )
 
 
